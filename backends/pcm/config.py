@@ -118,6 +118,10 @@ class PCMConfig(CoreConfig):
     input_scaling: Literal["fixed", "dynamic"] = Field(
         "fixed", description="fixed: DAC full scale is ±1, clip outside; dynamic: per-vector max|x|"
     )
+    array_dtype: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="precision of the array products (see backends/pcm/core.py): auto = "
+        "bfloat16 where native and the batch is large, else float32",
+    )
     adc_headroom: float = Field(
         4.0, gt=0.0, description="ADC full scale of a column = this × the column's target 2-norm"
     )

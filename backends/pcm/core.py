@@ -15,7 +15,13 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    mode devices read with reversed polarity lose ``one_phase_asymmetry`` of their current.
    Read noise is independent per device and per vector; summed over a column it is Gaussian with
    variance ``Σ_i q_i² Σ_dev σ_dev,ij²``, so it is added at the output with exactly that variance
-   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per vector).
+   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per vector;
+   both products run as one batched matmul).
+   Precision of that arithmetic (``array_dtype``): DAC codes are integers ≤ 127, exact in
+   bfloat16, and bfloat16 holds each effective weight to 0.4 % (8 significant bits), far below
+   the 3–10 % programming noise of the devices, so ``"auto"`` multiplies in bfloat16 (float32
+   accumulation) wherever that is native — CUDA, or a CPU with AMX/AVX512-BF16 — for batches of
+   at least ``BF16_MIN_BATCH`` vectors, and in float32 otherwise.
 3. ADC: 8-bit signed, full scale ``adc_headroom·‖target[:, j]‖₂`` per column, clip and round; we
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
@@ -24,7 +30,8 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+from dataclasses import dataclass, field
 
 import torch
 
@@ -38,12 +45,19 @@ log = get_logger(__name__)
 
 DAC_MAX = 2 ** (DAC_BITS - 1) - 1
 ADC_MAX = 2 ** (ADC_BITS - 1) - 1
-_ROUND = 1.5 * 2.0**23  # adding and subtracting it rounds float32 |v| < 2^22 to the nearest integer
+MVM_CHUNK = 1024
+"""Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in cache."""
+BF16_MIN_BATCH = 16
+"""Below this many vectors per call a bfloat16 matmul costs more than it saves (oneDNN setup)."""
 
 
-def _round_(t: torch.Tensor) -> torch.Tensor:
-    """In-place round half to even (much faster than ``torch.round`` on CPU)."""
-    return t.add_(_ROUND).sub_(_ROUND)
+@functools.cache
+def _native_bf16(device_type: str) -> bool:
+    """Whether bfloat16 matmuls are native (fast) here; ``torch.cpu`` exposes the CPU probes."""
+    if device_type == "cuda":
+        return True
+    probes = (getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+    return any(p is not None and p() for p in probes)
 
 
 @dataclass(frozen=True)
@@ -53,11 +67,20 @@ class _Effective:
     key: tuple[float, int]
     weights: torch.Tensor  # weight units, per cell
     variance: torch.Tensor  # read-noise variance, weight units², per cell
-    w_codes: torch.Tensor  # weights / (DAC_MAX · lsb)
-    var_codes: torch.Tensor  # variance / (DAC_MAX · lsb)²
-    pos_codes: torch.Tensor | None  # positive-pair part of w_codes (1-phase asymmetry only)
+    codes: torch.Tensor  # (2, rows, cols): weights / (DAC_MAX · lsb) and variance / (DAC_MAX · lsb)²
+    pos_codes: torch.Tensor | None  # positive-pair part of codes[0] (1-phase asymmetry only)
     neg_codes: torch.Tensor | None
     lsb: torch.Tensor  # ADC step per column, weight units
+    out_gain: torch.Tensor  # lsb × the local digital unit's per-column gain
+    out_offset: torch.Tensor
+    blocks: dict = field(default_factory=dict)  # (rows, cols, dtype, parts) → contiguous codes
+
+    def block(self, rows: slice, cols: slice, dtype: torch.dtype, parts: int) -> torch.Tensor:
+        """``codes[:parts]`` over a region, contiguous and in ``dtype`` (cached: deployments reuse regions)."""
+        key = (rows.start, rows.stop, cols.start, cols.stop, dtype, parts)
+        if key not in self.blocks:
+            self.blocks[key] = self.codes[:parts, rows, cols].to(dtype).contiguous()
+        return self.blocks[key]
 
 
 class PCMCore(MVMCore):
@@ -135,11 +158,12 @@ class PCMCore(MVMCore):
             key=key,
             weights=weights,
             variance=variance,
-            w_codes=weights * per_code,
-            var_codes=variance * per_code.square(),
+            codes=torch.stack((weights * per_code, variance * per_code.square())),
             pos_codes=pos * per_code if asym else None,
             neg_codes=neg * per_code if asym else None,
             lsb=lsb,
+            out_gain=lsb * self.col_gain,
+            out_offset=self.col_offset,
         )
         return self._cache
 
@@ -152,29 +176,45 @@ class PCMCore(MVMCore):
     def _dac(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.config.input_scaling == "dynamic":
             scale = x.abs().amax(dim=1, keepdim=True).clamp_min(1e-30)
-            return _round_(x * (DAC_MAX / scale)), scale
-        return _round_(x.clamp(-1.0, 1.0).mul_(DAC_MAX)), None
+            return (x * (DAC_MAX / scale)).round_(), scale
+        return x.clamp(-1.0, 1.0).mul_(DAC_MAX).round_(), None
 
-    def _adc_codes(self, q: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
+    def _array_dtype(self, batch: int) -> torch.dtype:
+        choice = self.config.array_dtype
+        if choice == "auto":
+            fast = batch >= BF16_MIN_BATCH and _native_bf16(torch.device(self.device).type)
+            return torch.bfloat16 if fast else torch.float32
+        return getattr(torch, choice)
+
+    def _adc_codes(self, q: torch.Tensor, rows: slice, cols: slice, dtype: torch.dtype) -> torch.Tensor:
         """Integer ADC codes per column for DAC codes ``q`` (noise drawn fresh)."""
         eff, cfg = self._effective(), self.config
-        y = q @ eff.w_codes[rows, cols]
+        noisy = cfg.read_noise_scale > 0
+        codes = eff.block(rows, cols, dtype, 2 if noisy else 1)
+        qq = torch.empty((codes.shape[0], *q.shape), dtype=dtype, device=self.device)
+        qq[0] = q
+        if noisy:
+            torch.mul(qq[0], qq[0], out=qq[1])  # q² ≤ 127² is exact in float32, rounded once in bfloat16
+        out = torch.bmm(qq, codes)
+        y = out[0].float()
         if eff.pos_codes is not None:  # 1-phase: reversed-polarity products conduct less
             a = cfg.one_phase_asymmetry
             y += a * (q.clamp_min(0.0) @ eff.neg_codes[rows, cols] + (-q).clamp_min(0.0) @ eff.pos_codes[rows, cols])
-        if cfg.read_noise_scale > 0:
-            std = (q * q).matmul(eff.var_codes[rows, cols]).sqrt_()
-            y.addcmul_(std, torch.randn(y.shape, generator=self.generator, device=self.device))
-        return _round_(y.clamp_(-ADC_MAX, ADC_MAX))
+        if noisy:
+            noise = torch.randn(y.shape, generator=self.generator, device=self.device)
+            y.addcmul_(out[1].sqrt_(), noise)
+        return y.clamp_(-ADC_MAX, ADC_MAX).round_()
 
     def _matvec(self, x, rows, cols):
-        q, in_scale = self._dac(x)
-        codes = self._adc_codes(q, rows, cols)
-        eff = self._effective()
-        y = torch.addcmul(self.col_offset[cols], codes, eff.lsb[cols] * self.col_gain[cols])
-        if in_scale is not None:
-            y.mul_(in_scale)
-        self._count(**cost.mvm_counters(self.config.mvm_phases, q.shape[1], y.shape[1], q.shape[0]))
+        eff, dtype = self._effective(), self._array_dtype(x.shape[0])
+        y = torch.empty((x.shape[0], cols.stop - cols.start), device=self.device)
+        for start in range(0, x.shape[0], MVM_CHUNK):  # chunks keep the intermediates in cache
+            q, in_scale = self._dac(x[start : start + MVM_CHUNK])
+            out = y[start : start + q.shape[0]]
+            torch.addcmul(eff.out_offset[cols], self._adc_codes(q, rows, cols, dtype), eff.out_gain[cols], out=out)
+            if in_scale is not None:
+                out.mul_(in_scale)
+        self._count(**cost.mvm_counters(self.config.mvm_phases, x.shape[1], y.shape[1], x.shape[0]))
         return y
 
     # ------------------------------------------------------------------ drift compensation
@@ -182,7 +222,7 @@ class PCMCore(MVMCore):
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
         full = slice(0, self.config.rows), slice(0, self.config.cols)
-        raw = self._adc_codes(self._dac(x)[0], *full) * self._effective().lsb
+        raw = self._adc_codes(self._dac(x)[0], *full, self._array_dtype(n)) * self._effective().lsb
         ideal = x @ self.target
         ideal_c, raw_c = ideal - ideal.mean(0), raw - raw.mean(0)
         var = ideal_c.square().mean(0)
@@ -191,6 +231,7 @@ class PCMCore(MVMCore):
         intercept = raw.mean(0) - slope * ideal.mean(0)
         self.col_gain = torch.where(valid, 1.0 / slope.clamp_min(1e-6), torch.ones_like(slope))
         self.col_offset = torch.where(valid, -intercept * self.col_gain, torch.zeros_like(slope))
+        self._version += 1
         counters = cost.mvm_counters(self.config.mvm_phases, self.config.rows, self.config.cols, n)
         self._count(calibration_mvms=n, **counters)
         log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(valid.sum()))

@@ -81,6 +81,23 @@ def test_mvm_error_fresh_after_a_day_and_corrected(preset):
     assert corrected - fresh < 0.5 * (day - fresh)  # most of the drift error is recovered
 
 
+def test_bfloat16_array_products_match_float32():
+    """The bfloat16 arithmetic of ``array_dtype`` changes the device model by far less than its
+    noise: same devices, same drift, the error against x@W agrees within 0.2 points, with and
+    without read noise, at small batches (float32 under "auto") and in chunked large batches."""
+    w, x = uniform((256, 256), 1), uniform((3000, 256), 2)
+    for read_noise in (0.0, 1.0):
+        errors = {}
+        for dtype in ("float32", "bfloat16", "auto"):
+            core = nmhw.create_core("pcm", seed=0, array_dtype=dtype, read_noise_scale=read_noise)
+            core.program(w)
+            core.advance_time(DAY_S)
+            core.drift_correct()
+            errors[dtype] = [relative_error(core.matvec(x[:n]), x[:n] @ w) for n in (8, 3000)]
+        for dtype in ("bfloat16", "auto"):
+            assert errors[dtype] == pytest.approx(errors["float32"], abs=0.002), (read_noise, errors)
+
+
 def test_drift_uses_each_devices_own_age():
     core = nmhw.create_core("pcm", seed=0, preset="pcmlike", read_noise_scale=0.0, prog_noise_scale=0.0)
     w = uniform((128, 256), 5).abs() + 0.1
