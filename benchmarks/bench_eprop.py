@@ -11,6 +11,8 @@ Goal (issue 6): ≤ 1.5 s at batch 90 on 2 cores, ≥ 3× faster than the straig
 from __future__ import annotations
 
 import argparse
+import os
+import platform
 import statistics
 import time
 
@@ -43,7 +45,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     trainee, lsg = Trainee(g), LearningSignalGenerator(g)
-    print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats}")
+    print(f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s), "
+          f"median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start")
     print(f"{'batch':>5} {'fast s/it':>10} {'plain s/it':>11} {'speed-up':>9}")
     for batch in args.batch:
         tasks = sample_tasks(batch, g)

@@ -16,6 +16,7 @@ import torch
 
 from l2l.eprop.checkpoint import BUNDLED, read_checkpoint
 from l2l.eprop.evaluate import SOFTWARE, EvaluationResult, evaluate
+from l2l.reporting import quoted_benchmark
 from nmhw import available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
@@ -142,15 +143,14 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
 
 
 def _speed(benchmark: str | os.PathLike[str] | None) -> list[str]:
-    if benchmark is None:
-        return []
-    text = Path(benchmark).read_text().strip()
-    return ["## Speed of meta-training", "",
-            ("Seconds per outer iteration (LSG + two trainee runs + update + loss + backward), the fast "
-            "implementation against the straightforward time loop (`l2l/eprop/reference.py`) in the "
-            "same run, as printed by `benchmarks/bench_eprop.py` (its first line gives threads and "
-            "repeats) on the 2-core CPU dev machine, while other training jobs shared its cores:"),
-            "", "```", text, "```", ""]
+    return quoted_benchmark(
+        benchmark,
+        "Speed of meta-training",
+        "Seconds per outer iteration (LSG + two trainee runs + update + loss + backward), the fast "
+        "implementation against the straightforward time loop (`l2l/eprop/reference.py`) in the "
+        "same run, as printed by `benchmarks/bench_eprop.py` (its first lines give threads, "
+        "repeats and machine load):",
+    )
 
 
 def write_report(

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import torch
 
+from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -58,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.set_defaults(func=run_train)
 
     e = cmds.add_parser("evaluate", help="few-shot adaptation on a backend, through the deploy API")
-    e.add_argument("--backend", default="ideal")
+    e.add_argument("--backend", default="ideal", help="NAME or NAME:KEY=VALUE,... (backend options)")
     e.add_argument("--checkpoint", type=Path, help="default: the bundled 32-bit checkpoint")
     e.add_argument("--tasks", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
@@ -82,7 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = cmds.add_parser("report", help="write docs/results-maml.md and its figures")
     r.add_argument("--out", type=Path, default=Path("docs/results-maml.md"))
     r.add_argument("--checkpoints", type=Path, nargs="+", help="default: the bundled ones")
-    r.add_argument("--backends", nargs="+", help="default: every registered backend")
+    r.add_argument(
+        "--backends", nargs="+", help="NAME or NAME:KEY=VALUE,... each (default: ideal quantized pcm)"
+    )
     r.add_argument("--tasks", type=int, default=100)
     r.add_argument(
         "--more-tasks",
@@ -91,11 +94,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="also evaluate the first checkpoint on this many tasks",
     )
     r.add_argument(
-        "--more-backends", nargs="+", default=["ideal", "pcm"], help="backends for --more-tasks"
+        "--more-backends", nargs="+", default=["ideal", "pcm"], help="backend specs for --more-tasks"
     )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--data-dir", type=Path)
     r.add_argument("--threads", type=int)
+    r.add_argument("--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py")
     r.set_defaults(func=run_report)
 
 
@@ -149,13 +153,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from l2l.maml.evaluate import evaluate_checkpoint, format_result
 
     _threads(args)
+    backend, options = backend_spec(args.backend)
     result = evaluate_checkpoint(
         args.checkpoint,
-        backend=args.backend,
+        backend=backend,
         tasks=args.tasks,
         seed=args.seed,
         cores=args.cores,
-        backend_config=args.backend_config,
+        backend_config={**options, **args.backend_config},
         data_dir=args.data_dir,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
@@ -188,6 +193,7 @@ def run_report(args: argparse.Namespace) -> int:
         more_backends=tuple(args.more_backends),
         seed=args.seed,
         data_dir=args.data_dir,
+        benchmark=args.benchmark,
     )
     print(f"wrote {path}")
     return 0

@@ -30,6 +30,7 @@ from l2l.maml.quantize import stochastic_round_4bit
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
+from nmhw.cli.options import format_backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy
 from nmhw.errors import StateError
@@ -99,6 +100,11 @@ class EvaluationResult:
     @property
     def tasks(self) -> int:
         return self.per_task.shape[1]
+
+    @property
+    def label(self) -> str:
+        """The backend with its options, as ``--backend`` takes it (``pcm:preset=pcmlike``)."""
+        return format_backend_spec(self.backend, self.extra.get("backend_config", {}))
 
     @property
     def accuracy(self) -> list[float]:
@@ -238,12 +244,14 @@ def evaluate_checkpoint(
     )
     result.checkpoint = str(meta.path)
     result.extra["meta_iterations"] = meta.iteration
+    if backend_config:
+        result.extra["backend_config"] = dict(backend_config)
     return result
 
 
 def format_result(result: EvaluationResult) -> str:
     lines = [
-        f"{result.backend}, {result.bits}-bit model, {result.tasks} tasks ({result.checkpoint})"
+        f"{result.label}, {result.bits}-bit model, {result.tasks} tasks ({result.checkpoint})"
     ]
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")

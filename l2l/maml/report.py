@@ -14,6 +14,8 @@ from pathlib import Path
 import torch
 
 from l2l.maml.evaluate import EvaluationResult, bundled_checkpoint, evaluate_checkpoint
+from l2l.reporting import quoted_benchmark
+from nmhw.cli.options import backend_spec
 from nmhw.io import atomic_write_bytes, load_state
 from nmhw.registry import available_backends
 
@@ -38,6 +40,9 @@ PROTOCOL = """## Protocol
   delta-rule updates Δθ = α/B (Y − F)ᵀ H from the hardware's features and softmax outputs on the
   25 support images, re-programming only the head; accuracy on the 25 queries after each.
   A 4-bit model programs its 4-bit stochastic rounding (host keeps the float head).
+- **Backends**: `pcm` is the backend's default device fit (HERMES, two devices per polarity);
+  `pcm:preset=pcmlike` is the PCMLike fit (Joshi et al. 2020), the PCM model of the study's own
+  code (SPEC §3a). Both fresh (no drift), 4-phase, 8-bit DAC/ADC; see `docs/pcm.md`.
 - **Full scale (the study)**: 30,000 meta-iterations × meta-batch 40 — on a GPU:
   `l2l maml train --bits 32 --meta-batch 40 --iterations 30000 --device cuda`
   (data-parallel: `torchrun --nproc-per-node N -m l2l.cli maml train ...`). The runs above are
@@ -114,7 +119,7 @@ def _plot_accuracy(results: dict[str, list[EvaluationResult]], path: Path) -> No
                 yerr=[100 * c for c in r.ci95],
                 marker="o",
                 capsize=3,
-                label=r.backend,
+                label=r.label,
             )
         ax.set(
             xlabel="on-chip updates",
@@ -147,7 +152,7 @@ def _plot_histograms(results: dict[str, list[EvaluationResult]], path: Path) -> 
                 width=width,
                 label=f"after {s}",
             )
-        ax.set(title=f"{label} on {r.backend}", xlabel="weight / max|weight|")
+        ax.set(title=f"{label} on {r.label}", xlabel="weight / max|weight|")
         ax.set_xticks(centres)
     axes[0][0].set_ylabel("% of head weights")
     axes[0][-1].legend(fontsize=7)
@@ -175,9 +180,11 @@ def write_report(
     more_backends: tuple[str, ...] = ("ideal", "pcm"),
     seed: int = 0,
     data_dir: str | os.PathLike[str] | None = None,
+    benchmark: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Evaluate every checkpoint on every backend on ``tasks`` test tasks (and the first
-    checkpoint on ``more_backends`` on ``more_tasks`` tasks, if given), then write the page."""
+    checkpoint on ``more_backends`` on ``more_tasks`` tasks, if given), then write the page;
+    the saved output of ``benchmarks/bench_maml.py`` in ``benchmark`` is quoted as the speed section."""
     out = Path(out)
     figures = out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -185,26 +192,35 @@ def write_report(
         checkpoints = [p for p in (bundled_checkpoint(32), bundled_checkpoint(4)) if p.is_file()]
     registered = available_backends()
     backends = backends or [b for b in DEFAULT_BACKENDS if b in registered]
+    specs = {spec: backend_spec(spec) for spec in [*backends, *more_backends]}
     states = {}
     for path in checkpoints:
         state = load_state(path)
         states[f"{state['config']['bits']}-bit"] = state | {"path": str(path)}
     results: dict[str, list[EvaluationResult]] = {label: [] for label in states}
     for label, state in states.items():
-        for backend in backends:
+        for spec in backends:
+            name, config = specs[spec]
             results[label].append(
                 evaluate_checkpoint(
-                    state["path"], backend=backend, tasks=tasks, seed=seed, data_dir=data_dir
+                    state["path"],
+                    backend=name,
+                    backend_config=config,
+                    tasks=tasks,
+                    seed=seed,
+                    data_dir=data_dir,
                 )
             )
 
     larger = []
     if more_tasks:
         first = next(iter(states))
-        for backend in [b for b in more_backends if b in registered]:
+        for spec in [b for b in more_backends if specs[b][0] in registered]:
+            name, config = specs[spec]
             r = evaluate_checkpoint(
                 states[first]["path"],
-                backend=backend,
+                backend=name,
+                backend_config=config,
                 tasks=more_tasks,
                 seed=seed,
                 data_dir=data_dir,
@@ -272,7 +288,7 @@ def write_report(
     for label, r in rows:
         cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95))
         lines.append(
-            f"| {label} | {r.backend} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
+            f"| {label} | {r.label} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
         )
     lines += [
         "",
@@ -287,6 +303,13 @@ def write_report(
         "",
         "![head weight histograms](figures/maml_head_histograms.png)",
         "",
+        *quoted_benchmark(
+            benchmark,
+            "Speed of meta-training",
+            "Seconds per meta-iteration, the batched path against a plain per-task loop in the same "
+            "run, and the fraction of this machine's measured matmul FLOP rate each reaches, as "
+            "printed by `benchmarks/bench_maml.py` (its first lines give the machine, threads and load):",
+        ),
         PROTOCOL,
     ]
     atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())

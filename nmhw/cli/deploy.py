@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
 
 import torch
 from rich.console import Console
 
+from nmhw.cli.options import backend_options
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
@@ -88,19 +88,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _backend_config(options: list[str]) -> dict[str, Any]:
-    config: dict[str, Any] = {}
-    for option in options:
-        key, sep, value = option.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--backend-option {option!r}: write it as KEY=VALUE")
-        try:
-            config[key] = json.loads(value)
-        except json.JSONDecodeError:
-            config[key] = value
-    return config
-
-
 def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tensor, torch.Tensor]:
     """Calibration and verification batches: the user's data, else uniform [0, 1) samples."""
     if args.calibration:
@@ -154,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         cores=args.cores,
         seed=args.seed,
         calibration=calibration,
-        backend_config=_backend_config(args.backend_option),
+        backend_config=backend_options(args.backend_option),
         progress=True,
         source=loaded.source,
     )
