@@ -5,14 +5,17 @@
 Starts ``nmhw serve --backend ideal --cores 2`` in a subprocess (127.0.0.1, ephemeral port),
 then
 
-1. *overhead*: one client, ``matvec`` at ``--batch`` on a 256 × 256 core, remote and local
-   ``ideal`` timed alternately (so machine load hits both alike); medians and their ratio;
+1. *overhead*: one client, ``matvec`` at ``--batch`` on a 256 × 256 core; local ``ideal``, remote,
+   remote without the network (both ends' code in this process, no sockets) and a bare ZeroMQ
+   echo of the same bytes (the transport alone, a floor for remote) timed alternately, so
+   machine load hits all alike; medians and their ratios to local;
 2. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
    ``--requests`` matvecs of distinct random inputs, stopping at ``--max-seconds`` at the latest;
    every reply is checked bit for bit against ``x @ W`` computed here, so a lost, failed or
    mixed-up result is counted. Prints throughput and latency percentiles.
 
-Both sides use ``--threads`` torch threads (1: one compute unit per process).
+Both sides use ``--threads`` torch threads (1: one compute unit per process). The load average
+is printed before and after: on a shared machine the ratios move with it.
 """
 
 from __future__ import annotations
@@ -31,10 +34,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import zmq
 
 import nmhw
 from nmhw.remote import CoreServer, HostedCores
 from nmhw.remote.keys import new_token
+from nmhw.remote.protocol import PROTOCOL_VERSION, pack
 
 URL_LINE = re.compile(r"at (tcp://127\.0\.0\.1:\d+)")
 
@@ -48,6 +53,37 @@ def start_server(token_file: Path, threads: int, cores: int) -> tuple[subprocess
         if m := URL_LINE.search(line):
             return proc, m.group(1)
     raise SystemExit("nmhw serve exited before listening")
+
+
+ECHO_SERVER = """
+import zmq
+sock = zmq.Context().socket(zmq.ROUTER)
+print(sock.bind_to_random_port("tcp://127.0.0.1"), flush=True)
+while True:
+    sock.send_multipart(sock.recv_multipart(copy=False), copy=False)
+"""
+
+
+class Echo:
+    """A bare ZeroMQ round trip of a matvec request's frames, sent back as they came (the reply
+    of a matvec has the same size): the transport's share of a remote call, with no code at
+    either end."""
+
+    def __init__(self) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER], stdout=subprocess.PIPE, text=True)
+        self.sock = zmq.Context.instance().socket(zmq.DEALER)
+        self.sock.linger = 0
+        self.sock.connect(f"tcp://127.0.0.1:{int(self.proc.stdout.readline())}")
+
+    def matvec(self, x: torch.Tensor) -> None:
+        header = {"v": PROTOCOL_VERSION, "id": 0, "op": "matvec", "token": "x" * 43, "core": 0}
+        self.sock.send_multipart(pack(header, arrays=(x,), args={"rows": [0, 256], "cols": [0, 256]}))
+        self.sock.recv_multipart(copy=False)
+
+    def close(self) -> None:
+        self.sock.close()
+        self.proc.kill()
+        self.proc.wait()
 
 
 class InProcessSocket:
@@ -81,23 +117,29 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
     in_process = CoreServer(HostedCores([nmhw.create_core("ideal") for _ in range(2)]), token=token)
     no_network = nmhw.create_core("remote", url=url, token_file=token_file, core=1)
     no_network.connection._socket = InProcessSocket(in_process)
+    echo = Echo()
     cores = {"local": local, "remote": remote, "remote, no network": no_network}
     for core in cores.values():
         core.program(w)
     for name, core in cores.items():
         assert torch.equal(core.matvec(x), local.matvec(x)), f"{name} and local results differ"
-    times: dict[str, list[float]] = {name: [] for name in cores}
+    # Local runs right after the CPU-bound in-process call, as before the echo was added: a call
+    # right after one that waited on a socket finds its caches cold, which would slow local down.
+    calls = {"local": local.matvec, "remote": remote.matvec, "ZeroMQ echo, same bytes": echo.matvec,
+             "remote, no network": no_network.matvec}
+    times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(repeats):
-        for name, core in cores.items():
+        for name, call in calls.items():
             t = time.perf_counter()
-            core.matvec(x)
+            call(x)
             times[name].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"overhead at batch {batch}, {repeats} alternating repeats (medians):")
-    for name in cores:
-        print(f"  {name:20s} {med[name] * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
+    for name in calls:
+        print(f"  {name:24s} {med[name] * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
     print("  (goal: remote <= 3 x local)")
     remote.close()
+    echo.close()
 
 
 def load(url: str, token_file: Path, clients: int, requests: int, batch: int, max_seconds: float,
@@ -175,6 +217,7 @@ def main() -> None:
         try:
             overhead(url, token_file, args.batch, args.repeats, args.seed)
             load(url, token_file, args.clients, args.requests, args.batch, args.max_seconds, args.cores, args.seed)
+            print(f"load average at the end {os.getloadavg()[0]:.2f}")
         finally:
             proc.terminate()
             proc.wait(timeout=30)

@@ -5,7 +5,8 @@ the hosted core's shape, so ``describe()`` is the *server's* description (its ba
 bit widths) and the deploy stack plans against the real device. The server owns the core's
 state: ``state_dict()`` fetches it, ``load_state_dict()`` sends it, ``stats`` and ``time_s``
 are read from it, and randomness comes from the server's cores (the client's ``seed`` does not
-reseed them). Inputs are checked here first (the base class), then again by the server.
+reseed them). Inputs are checked by the server's core; the client converts (and so checks) only
+what does not travel as it is, so a float32 batch is not scanned twice.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from backends.remote.connection import Connection
 from nmhw import CoreConfig, CoreDescription, MVMCore, ProgramReport
+from nmhw.core import Region
 from nmhw.errors import ConfigError
 from nmhw.remote.keys import load_curve_keys, read_token_file
 from nmhw.remote.protocol import Hello
@@ -143,6 +145,15 @@ class RemoteCore(MVMCore):
     def _program(self, weights, rows, cols, mask):
         raise NotImplementedError("RemoteCore.program sends whole blocks; the server's core applies the mask")
 
+    def matvec(self, x: Any, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
+        """``x @ W[rows, cols]`` on the server's core. A 2-D float32 CPU tensor is sent as it is:
+        the hosted core checks it (shape, NaN) and its errors arrive as the same exceptions, so
+        it is not scanned twice. Anything else the base class converts and checks first."""
+        if type(x) is not torch.Tensor or x.dtype != torch.float32 or x.dim() != 2 or x.device.type != "cpu":
+            return super().matvec(x, rows=rows, cols=cols)
+        rs = self._region(rows, self.config.rows, "rows")
+        return self._matvec(x, rs, self._region(cols, self.config.cols, "cols"))
+
     def _read(self, rows: slice, cols: slice) -> torch.Tensor:
         return self._call("read", _span_args(rows, cols))
 
@@ -151,8 +162,9 @@ class RemoteCore(MVMCore):
         per_vector = 4 * max(x.shape[1], cols.stop - cols.start)
         chunk = max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
         args = _span_args(rows, cols)
-        parts = [self._call("matvec", args, (x[i : i + chunk],)) for i in range(0, x.shape[0], chunk)]
-        return parts[0] if len(parts) == 1 else torch.cat(parts)
+        if x.shape[0] <= chunk:
+            return self._call("matvec", args, (x,))
+        return torch.cat([self._call("matvec", args, (x[i : i + chunk],)) for i in range(0, x.shape[0], chunk)])
 
     def _drift_correct(self) -> None:
         self._call("drift_correct")

@@ -13,6 +13,8 @@ import json
 import signal
 from typing import Any
 
+import torch
+
 from nmhw.constants import DEFAULT_CORES
 from nmhw.errors import ConfigError
 from nmhw.registry import create_core
@@ -39,6 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--curve-secret-key-file", metavar="FILE",
                    help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)")
     p.add_argument("--workers", type=int, default=4, help="request-handling threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads per operation (default 1: concurrent requests already use the cores)")
     p.add_argument("--max-message-mib", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
                    help="largest message accepted (default: %(default)g MiB)")
     p.set_defaults(func=run)
@@ -57,6 +61,9 @@ def _backend_config(text: str) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     if args.cores < 1:
         raise ConfigError("--cores must be at least 1")
+    if args.threads < 1:
+        raise ConfigError("--threads must be at least 1")
+    torch.set_num_threads(args.threads)
     config = _backend_config(args.backend_config)
     cores = [
         create_core(args.backend, seed=None if args.seed is None else args.seed + i, **config)

@@ -35,8 +35,8 @@ from nmhw.remote.protocol import (
 
 log = get_logger(__name__)
 
-Result = tuple[Any, list[torch.Tensor]]
-"""What an operation returns: a tree for the reply (may hold tensors) and the tensors it was sent."""
+BUSY = object()
+"""What ``execute(..., wait=False)`` returns when the core's lock is held: nothing was run."""
 
 
 class HostedCores:
@@ -88,8 +88,13 @@ class HostedCores:
         """Each hosted core's description, as JSON values."""
         return [c.describe().model_dump(mode="json") for c in self.cores]
 
-    def execute(self, op: str, index: int | None, args: dict[str, Any], tensors: list[torch.Tensor]) -> Any:
-        """Run core operation ``op`` on core ``index``; raises nmhw errors for bad input."""
+    def execute(
+        self, op: str, index: int | None, args: dict[str, Any], tensors: list[torch.Tensor], *, wait: bool = True
+    ) -> Any:
+        """Run core operation ``op`` on core ``index``; raises nmhw errors for bad input.
+
+        ``wait=False`` returns :data:`BUSY` at once, without running anything, if another thread
+        holds the core's lock."""
         if index is None:
             raise ProtocolError(f"{op!r} needs the index of a core in the header's 'core' field")
         if index >= len(self.cores):
@@ -98,11 +103,15 @@ class HostedCores:
                 f"core(s), indices 0..{len(self.cores) - 1}"
             )
         parsed = validate(OP_ARGS[op], args, f"{op} arguments")
-        core = self.cores[index]
-        with self.locks[index]:
+        core, lock = self.cores[index], self.locks[index]
+        if not lock.acquire(blocking=wait):
+            return BUSY
+        try:
             result = self._ops[op](core, parsed, tensors)
             if op in MUTATING_OPS and self.state_dir is not None:
                 save_state(core.state_dict(), self.state_path(index))
+        finally:
+            lock.release()
         return result
 
     # ------------------------------------------------------------------ operations

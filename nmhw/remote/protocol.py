@@ -16,7 +16,6 @@ A peer that speaks another ``v`` gets a ``protocol`` error naming both versions.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from typing import Annotated, Any, Literal
@@ -24,6 +23,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, ValidationError
+from pydantic_core import from_json, to_json
 
 from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError
 from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerError
@@ -195,19 +195,27 @@ def encode_tree(obj: Any, arrays: list[np.ndarray], depth: int = 0) -> Any:
     if obj is None or type(obj) in _JSON_SCALARS:
         return obj
     if isinstance(obj, torch.Tensor):
-        obj = obj.detach().cpu().numpy()
+        obj = obj.numpy(force=True)  # detached, on the CPU
     if isinstance(obj, np.ndarray):
         name = DTYPE_NAMES.get(obj.dtype) or DTYPE_NAMES.get(obj.dtype.newbyteorder("<"))
         if name is None:
             raise TypeError(f"arrays of dtype {obj.dtype} cannot travel; use one of {sorted(DTYPES)}")
         arrays.append(np.ascontiguousarray(obj, dtype=DTYPES[name]))
         return {ARRAY_KEY: len(arrays) - 1}
+    # Containers pass their plain scalars through without a call per element (as deep as allowed).
     if isinstance(obj, dict):
         if not all(isinstance(k, str) for k in obj) or ARRAY_KEY in obj:
             raise TypeError(f"dict keys must be strings other than {ARRAY_KEY!r}")
-        return {k: encode_tree(v, arrays, depth + 1) for k, v in obj.items()}
+        if obj and depth >= MAX_TREE_DEPTH:
+            raise TypeError(f"value nested deeper than {MAX_TREE_DEPTH} levels")
+        return {
+            k: v if v is None or type(v) in _JSON_SCALARS else encode_tree(v, arrays, depth + 1)
+            for k, v in obj.items()
+        }
     if isinstance(obj, (list, tuple)):
-        return [encode_tree(v, arrays, depth + 1) for v in obj]
+        if obj and depth >= MAX_TREE_DEPTH:
+            raise TypeError(f"value nested deeper than {MAX_TREE_DEPTH} levels")
+        return [v if v is None or type(v) in _JSON_SCALARS else encode_tree(v, arrays, depth + 1) for v in obj]
     if isinstance(obj, (np.integer, np.floating, np.bool_)):
         return obj.item()
     if isinstance(obj, (bool, int, float, str)):
@@ -240,8 +248,8 @@ def pack(header: dict[str, Any], *, arrays: Sequence[Any] = (), **trees: Any) ->
         encode_tree(a, out)
     body = {**header, **{key: encode_tree(tree, out) for key, tree in trees.items()}}
     body["arrays"] = [{"dtype": DTYPE_NAMES[a.dtype], "shape": list(a.shape)} for a in out]
-    head = json.dumps(body, separators=(",", ":")).encode()
-    return [head, *(a.reshape(-1).view(np.uint8) for a in out)]
+    # NaN is written as Python's json writes it (the core refuses it); arrays go as their buffers.
+    return [to_json(body, inf_nan_mode="constants"), *out]
 
 
 def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any], list[memoryview]]:
@@ -250,7 +258,7 @@ def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any
         raise ProtocolError("empty message")
     if len(frames) > MAX_ARRAYS + 1:
         raise ProtocolError(f"{len(frames)} frames; a message has a header and at most {MAX_ARRAYS} arrays")
-    views = [memoryview(f.buffer if hasattr(f, "buffer") else f) for f in frames]
+    views = [memoryview(f) for f in frames]
     total = sum(v.nbytes for v in views)
     if total > max_message_bytes:
         raise ProtocolError(
@@ -259,8 +267,8 @@ def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any
     if views[0].nbytes > MAX_HEADER_BYTES:
         raise ProtocolError(f"header of {views[0].nbytes} bytes exceeds {MAX_HEADER_BYTES}")
     try:
-        header = json.loads(str(views[0], "utf-8"))
-    except (UnicodeDecodeError, ValueError, RecursionError):
+        header = from_json(views[0].tobytes())
+    except ValueError:
         raise ProtocolError("frame 0 is not a UTF-8 JSON header; is this an nmhw client/server?") from None
     if not isinstance(header, dict):
         raise ProtocolError("the header must be a JSON object")
@@ -288,8 +296,8 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
                 f"array {i} ({spec.dtype}, shape {spec.shape}) needs {expected} bytes, its frame has "
                 f"{frame.nbytes} (truncated or padded)"
             )
-        raw = np.frombuffer(frame, dtype=np.uint8)
         # A bool frame may hold any byte; normalise to 0/1 rather than trust it.
-        arr = (raw != 0 if spec.dtype == "bool" else raw.view(dtype)).reshape(spec.shape)
+        arr = np.frombuffer(frame, np.uint8) != 0 if spec.dtype == "bool" else np.frombuffer(frame, dtype)
+        arr = arr.reshape(spec.shape)
         tensors.append(torch.from_numpy(arr if arr.flags.writeable else arr.copy()))
     return tensors

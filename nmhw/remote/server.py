@@ -1,11 +1,14 @@
 """The ZeroMQ server behind ``nmhw serve``.
 
-Clients talk to a ROUTER socket; a proxy (libzmq's, in C) hands each request to a pool of worker
-threads over an in-process DEALER, and a worker's reply goes back the same way to the client that
-asked. A worker checks, in order: size and frame limits, the JSON header and protocol version, the
-bearer token, the header's schema, each array's bytes against its declared dtype and shape — then
-runs the operation through :class:`~nmhw.remote.hosting.HostedCores` (which locks the core).
-Whatever goes wrong becomes an error reply; no request can stop the server.
+Clients talk to a ROUTER socket owned by one thread, which checks each request in order: size
+and frame limits, the JSON header and protocol version, the bearer token, the header's schema,
+each array's bytes against its declared dtype and shape. A request that leaves its core unchanged
+(``matvec``, ``read``, ...) it then runs itself when the core's lock is free, so the common round
+trip crosses no thread inside the server. A request that changes a core (and writes its state to
+disk) or finds its core busy goes to a pool of worker threads; a worker's reply comes back to the
+socket's thread over an in-process socket. Every operation runs through
+:class:`~nmhw.remote.hosting.HostedCores`, under its core's lock. Whatever goes wrong becomes an
+error reply; no request can stop the server.
 Oversized frames never reach Python: libzmq's ``MAXMSGSIZE`` drops the sending connection.
 """
 
@@ -14,6 +17,7 @@ from __future__ import annotations
 import ipaddress
 import itertools
 import os
+import queue
 import threading
 from typing import Any
 
@@ -23,11 +27,12 @@ from typing_extensions import Self
 from nmhw.errors import ConfigError
 from nmhw.logs import get_logger
 from nmhw.remote.errors import AuthenticationError
-from nmhw.remote.hosting import HostedCores
+from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import load_curve_keys, token_matches
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
+    MUTATING_OPS,
     OP_ARGS,
     PROTOCOL_VERSION,
     Hello,
@@ -42,8 +47,6 @@ from nmhw.remote.protocol import (
 log = get_logger(__name__)
 
 _instances = itertools.count()
-POLL_MS = 100
-"""How often an idle worker checks whether the server is stopping."""
 
 
 def is_loopback(host: str) -> bool:
@@ -82,7 +85,9 @@ class CoreServer:
         )
         self._token = token
         self._context: zmq.Context | None = None
+        self._frontend: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
+        self._jobs: queue.SimpleQueue[list[Any] | None] = queue.SimpleQueue()
         self._stopping = threading.Event()
         self._stopped = threading.Event()
         self.url: str | None = None
@@ -113,34 +118,39 @@ class CoreServer:
             ctx.term()
             self._context = None
             raise ConfigError(f"cannot listen on {host}:{self.port}: {exc}") from None
+        frontend.copy_threshold = COPY_BELOW_BYTES
         self.url = f"tcp://{host}:{self.port}"
         if not is_loopback(self.host):
             log.warning("listening_beyond_loopback", url=self.url, curve=self.curve_keys is not None)
-        backend = ctx.socket(zmq.DEALER)
-        backend.linger = 0
-        backend.bind(f"{name}-workers")
+        replies = ctx.socket(zmq.PULL)
+        replies.linger = 0
+        replies.bind(f"{name}-replies")
         control = ctx.socket(zmq.PAIR)
         control.bind(f"{name}-control")
         self._control = ctx.socket(zmq.PAIR)
         self._control.connect(f"{name}-control")
-        self._threads = [threading.Thread(target=self._proxy, args=(frontend, backend, control), daemon=True)]
-        self._threads += [
-            threading.Thread(target=self._work, args=(f"{name}-workers",), daemon=True)
+        self._frontend = threading.Thread(target=self._serve, args=(frontend, replies, control), daemon=True)
+        self._threads = [
+            threading.Thread(target=self._work, args=(f"{name}-replies",), daemon=True)
             for _ in range(self.workers)
         ]
-        for t in self._threads:
+        for t in (self._frontend, *self._threads):
             t.start()
         log.info("serving", url=self.url, cores=len(self.hosted.cores), workers=self.workers)
         return self.url
 
     def stop(self) -> None:
-        """Stop serving (idempotent); operations in progress finish first."""
+        """Stop serving (idempotent); operations in progress finish first, queued ones are dropped."""
         if self._context is None or self._stopping.is_set():
             return
         self._stopping.set()
-        self._control.send(b"TERMINATE")
-        for t in self._threads:
+        for _ in self._threads:
+            self._jobs.put(None)
+        for t in self._threads:  # the socket's thread still forwards their last replies
             t.join()
+        self._control.send(b"TERMINATE")
+        assert self._frontend is not None
+        self._frontend.join()
         self._control.close()
         self._context.term()
         self._stopped.set()
@@ -157,32 +167,50 @@ class CoreServer:
         self.stop()
 
     # ------------------------------------------------------------------ threads
-    @staticmethod
-    def _proxy(frontend: zmq.Socket, backend: zmq.Socket, control: zmq.Socket) -> None:
+    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket) -> None:
+        """The socket's thread: answers what it can at once, queues the rest for the workers."""
+        poller = zmq.Poller()
+        for sock in (frontend, replies, control):
+            poller.register(sock, zmq.POLLIN)
         try:
-            zmq.proxy_steerable(frontend, backend, None, control)
+            while True:
+                ready = dict(poller.poll())
+                if control in ready:
+                    return
+                if replies in ready:
+                    frontend.send_multipart(replies.recv_multipart(copy=False), copy=False)
+                if frontend in ready:
+                    frames = frontend.recv_multipart(copy=False)
+                    reply = self.handle(frames[1:], wait=False)
+                    if reply is None:
+                        self._jobs.put(frames)
+                    else:
+                        frontend.send_multipart([frames[0], *reply], copy=False)
         finally:
-            for s in (frontend, backend, control):
-                s.close()
+            for sock in (frontend, replies, control):
+                sock.close()
 
     def _work(self, address: str) -> None:
+        """A worker: runs queued requests, which may wait for their core or write to disk."""
         assert self._context is not None
-        sock = self._context.socket(zmq.DEALER)
+        sock = self._context.socket(zmq.PUSH)
         sock.linger = 0
         sock.copy_threshold = COPY_BELOW_BYTES
         sock.connect(address)
         try:
-            while not self._stopping.is_set():
-                if not sock.poll(POLL_MS):
-                    continue
-                frames = sock.recv_multipart(copy=False)
-                sock.send_multipart([frames[0], *self.handle(frames[1:])], copy=False)
+            while (frames := self._jobs.get()) is not None:
+                if not self._stopping.is_set():
+                    sock.send_multipart([frames[0], *self.handle(frames[1:])], copy=False)
         finally:
             sock.close()
 
     # ------------------------------------------------------------------ one request
-    def handle(self, frames: list[Any]) -> list[Any]:
-        """The reply frames for one request's frames; never raises."""
+    def handle(self, frames: list[Any], *, wait: bool = True) -> list[Any] | None:
+        """The reply frames for one request's frames; never raises.
+
+        ``wait=False`` (the socket's thread) answers None instead of running an operation that
+        changes a core or would wait for the core's lock: those go to a worker, which calls
+        this again with ``wait=True``."""
         rid = None
         op = None
         try:
@@ -198,8 +226,12 @@ class CoreServer:
             if op == "hello":
                 validate(OP_ARGS[op], request.args, "hello arguments")
                 result = self.hello()
+            elif not wait and op in MUTATING_OPS:
+                return None
             else:
-                result = self.hosted.execute(op, request.core, request.args, tensors)
+                result = self.hosted.execute(op, request.core, request.args, tensors, wait=wait)
+                if result is BUSY:
+                    return None
             return pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)
         except Exception as exc:  # every failure becomes a reply; the server keeps serving
             code = error_code(exc)
@@ -210,7 +242,8 @@ class CoreServer:
                 (log.warning if code == "auth" else log.info)(
                     "request_refused", op=op, code=code, reason=str(exc)[:200]
                 )
-                message = str(exc)
+                # Headers are UTF-8: a lone surrogate in a message must not stop the reply.
+                message = str(exc).encode("utf-8", "backslashreplace").decode()
             error = {"code": code, "message": message}
             return pack({"v": PROTOCOL_VERSION, "id": rid, "ok": False, "error": error})
 

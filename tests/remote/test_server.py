@@ -14,7 +14,8 @@ import zmq.auth
 
 import nmhw
 from nmhw.errors import ConfigError, CoreInputError, StateError
-from nmhw.remote import AuthenticationError, ProtocolError, RemoteTimeoutError
+from nmhw.remote import AuthenticationError, HostedCores, ProtocolError, RemoteTimeoutError
+from nmhw.remote.hosting import BUSY
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
 
 from .conftest import TOKEN, remote, thread_server
@@ -149,6 +150,15 @@ def test_invalid_tensors_and_ranges_get_input_errors(server, op, arrays, args, m
     assert_still_serving(server)
 
 
+def test_an_error_message_that_is_not_utf8_still_gets_a_reply(server, monkeypatch):
+    def fail(*args, **kwargs):
+        raise CoreInputError("bad \ud800 value")
+
+    monkeypatch.setattr(server.hosted, "execute", fail)
+    header = json.loads(bytes(server.handle(request("read"))[0]))
+    assert header["error"] == {"code": "input", "message": "bad \\ud800 value"}
+
+
 def test_errors_reach_the_client_as_the_core_error_classes(server):
     core = remote(server)
     with pytest.raises(CoreInputError, match="finite"):
@@ -261,6 +271,41 @@ def test_concurrent_clients_get_their_own_results(server):
         t.join(timeout=60)
     assert not any(t.is_alive() for t in threads)
     assert failures == []
+
+
+def test_a_slow_write_holds_up_only_its_own_core():
+    """Writes run on workers: while one is slow, the other core answers and its own core waits."""
+    with thread_server() as server:
+        hosted_core = server.hosted.cores[0]
+        program, writing = hosted_core.program, threading.Event()
+
+        def slow_program(*args, **kwargs):
+            writing.set()  # called under core 0's lock
+            time.sleep(2.0)
+            return program(*args, **kwargs)
+
+        hosted_core.program = slow_program
+        writer, reader0, reader1 = (remote(server, core=i, timeout_s=30.0) for i in (0, 0, 1))
+        w, x = torch.rand(256, 256), torch.rand(4, 256)
+        thread = threading.Thread(target=writer.program, args=(w,))
+        thread.start()
+        try:
+            assert writing.wait(10)
+            assert torch.equal(reader1.matvec(x), torch.zeros(4, 256))
+            assert thread.is_alive()  # core 1 answered while core 0 was still being written
+            assert torch.equal(reader0.matvec(x), x @ w)  # core 0 waited for the write
+        finally:
+            thread.join(timeout=30)
+            for c in (writer, reader0, reader1):
+                c.close()
+
+
+def test_execute_without_waiting_leaves_a_busy_core_alone():
+    hosted = HostedCores([nmhw.create_core("ideal")])
+    with hosted.locks[0]:
+        assert hosted.execute("advance_time", 0, {"seconds": 1.0}, [], wait=False) is BUSY
+    assert hosted.cores[0].time_s == 0.0
+    assert hosted.execute("advance_time", 0, {"seconds": 1.0}, [], wait=False) == {"time_s": 1.0}
 
 
 # ---------------------------------------------------------------------- CURVE encryption
