@@ -1,15 +1,25 @@
 """Seconds per MAML meta-iteration (Omniglot CNN, 5-way 5-shot, 4 head-only inner steps,
-second order) — batched over tasks (``l2l.maml.MAML``) against a plain per-task loop, measured
-side by side in one run — and the fraction of this machine's matmul FLOP rate each reaches.
+second order, Adam step included) — batched over tasks (``l2l.maml.MAML``) against a plain
+per-task loop, measured side by side in one run — and the fraction of this machine's matmul
+FLOP rate each reaches.
 
-    python benchmarks/bench_maml.py [--meta-batch 40] [--repeats 3] [--threads 2]
+    python benchmarks/bench_maml.py [--meta-batch 40] [--repeats 5] [--threads 2] [--chunks 0 8]
+
+The variants and the matmul probe run round-robin, once per round, so load from other
+processes on a shared machine hits all of them alike; medians over rounds are reported, with
+the load average. FLOPs counted: the body's conv multiply-adds (×2) — forward, weight
+gradient, and input gradient for every conv but the first (whose input needs none); the head
+and the elementwise ops (ReLU, batch norm, pooling) are left out, so the fraction is a lower
+bound on arithmetic done, and an honest measure of useful work.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -19,26 +29,17 @@ from l2l.models import OmniglotCNN
 from l2l.omniglot.tasks import TaskBatch
 
 
-def body_flops_per_image(model: OmniglotCNN, side: int = 28) -> float:
-    """Forward FLOPs of the conv body (2 per multiply-add)."""
-    flops, x = 0.0, torch.zeros(1, 1, side, side)
+def body_flops_per_image(model: OmniglotCNN, side: int = 28) -> tuple[float, float]:
+    """(forward, backward) FLOPs of the conv body per image, 2 per multiply-add."""
+    forward, first, x = 0.0, None, torch.zeros(1, 1, side, side)
     for m in model.features:
         y = m(x)
         if isinstance(m, torch.nn.Conv2d):
-            flops += 2 * m.in_channels * m.kernel_size[0] * m.kernel_size[1] * y.numel()
+            conv = 2 * m.in_channels * m.kernel_size[0] * m.kernel_size[1] * y.numel()
+            first = conv if first is None else first
+            forward += conv
         x = y
-    return flops
-
-
-def matmul_rate(n: int = 2048, repeats: int = 5) -> float:
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - t0)
-    return 2 * n**3 / statistics.median(times)
+    return forward, 2 * forward - first
 
 
 def batch_of(tasks: int) -> TaskBatch:
@@ -65,21 +66,39 @@ def per_task_loop(
     return total / batch.tasks
 
 
-def time_iteration(step, repeats: int) -> float:
-    step()  # warm-up
-    times = []
+def matmul_probe(n: int = 2048) -> tuple[Callable[[], None], float]:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return (lambda: a @ b), 2.0 * n**3
+
+
+def timed_rounds(
+    runs: dict[str, Callable[[], object]], repeats: int
+) -> dict[str, tuple[float, float]]:
+    """Median (wall, process CPU) seconds of each run over ``repeats`` rounds; every round runs
+    each once. CPU time shows how much of the wall time this process actually ran (on a shared
+    machine the rest went to other processes — or, with several threads, includes spinning)."""
+    for run in runs.values():
+        run()  # warm-up
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in runs}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, run in runs.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            run()
+            times[name].append((time.perf_counter() - t0, time.process_time() - c0))
+    return {
+        name: (statistics.median(t for t, _ in ts), statistics.median(c for _, c in ts))
+        for name, ts in times.items()
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--meta-batch", type=int, default=40)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument(
+        "--chunks", type=int, nargs="+", default=[0, 8], help="task_chunk values (0: all)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -87,35 +106,43 @@ def main() -> None:
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     batch = batch_of(args.meta_batch)
 
-    def step(loss_fn):
-        def run():
+    def step(loss_fn: Callable[[], torch.Tensor]) -> Callable[[], None]:
+        def run() -> None:
             optimizer.zero_grad()
             loss_fn().backward()
             optimizer.step()
 
         return run
 
-    timings = {}
-    for chunk in (None, 4, 1):
-        maml = MAML(model, task_chunk=chunk)
-        name = f"batched, task_chunk={chunk or 'all'}"
-        timings[name] = time_iteration(step(lambda m=maml: m.meta_loss(batch)[0]), args.repeats)
-    looped = time_iteration(step(lambda: per_task_loop(model, batch)), args.repeats)
-    timings["per-task loop (baseline)"] = looped
-    rate = matmul_rate()
+    runs: dict[str, Callable[[], object]] = {}
+    for chunk in args.chunks:
+        maml = MAML(model, task_chunk=chunk or None)
+        runs[f"batched, task_chunk={chunk or 'all'}"] = step(lambda m=maml: m.meta_loss(batch)[0])
+    loop = "per-task loop (baseline)"
+    runs[loop] = step(lambda: per_task_loop(model, batch))
+    probe, probe_flops = matmul_probe()
+    runs["matmul"] = probe
+    load_before = os.getloadavg()[0]
+    timings = timed_rounds(runs, args.repeats)
+    load_after = os.getloadavg()[0]
+    rate = probe_flops / timings.pop("matmul")[0]
     images = args.meta_batch * 50
-    work = 3 * body_flops_per_image(model) * images  # forward + backward ≈ 3 × forward
+    forward, backward = body_flops_per_image(model)
+    work = (forward + backward) * images
     print(
-        f"threads {args.threads}, meta-batch {args.meta_batch} ({images} images), repeats {args.repeats}"
+        f"threads {args.threads}, meta-batch {args.meta_batch} ({images} images), "
+        f"{args.repeats} rounds, load average {load_before:.2f} → {load_after:.2f}"
     )
     print(
-        f"matmul 2048³ fp32: {rate / 1e9:.1f} GFLOP/s; body fwd+bwd work {work / 1e9:.2f} GFLOP per iteration"
+        f"matmul 2048³ fp32: {rate / 1e9:.1f} GFLOP/s; body conv work "
+        f"{work / 1e9:.2f} GFLOP per iteration ({forward / 1e6:.2f} + {backward / 1e6:.2f} "
+        "MFLOP per image, forward + backward)"
     )
-    for name, t in timings.items():
-        frac = work / t / rate
+    for name, (t, cpu) in timings.items():
         print(
-            f"{name:28s} {t:7.3f} s/iteration  {1e3 * t / args.meta_batch:6.1f} ms/task  "
-            f"{100 * frac:5.1f} % of matmul rate  {looped / t:4.2f}× the loop"
+            f"{name:28s} {t:7.3f} s/iteration (CPU {cpu:6.3f} s)  "
+            f"{1e3 * t / args.meta_batch:6.1f} ms/task  {100 * work / t / rate:5.1f} % of matmul "
+            f"rate  {timings[loop][0] / t:5.2f}× the loop"
         )
 
 

@@ -18,7 +18,9 @@ class OmniglotCNN(nn.Module):
     (im2col with a bias row) and the head 56: 85,680 weights = 342,720 devices.
     """
 
-    def __init__(self, ways: int = 5, channels: int = OMNIGLOT_CHANNELS, in_channels: int = 1) -> None:
+    def __init__(
+        self, ways: int = 5, channels: int = OMNIGLOT_CHANNELS, in_channels: int = 1
+    ) -> None:
         super().__init__()
         blocks: list[nn.Module] = []
         for i in range(4):
@@ -40,8 +42,63 @@ class OmniglotCNN(nn.Module):
         """The 56 max-pooled features h that the dense head (and the delta rule) sees."""
         return self.pool(self.features(x)).flatten(1)
 
+    def embed_groups(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`embed` of many batches at once: (groups, n, C, H, W) → (groups, n, 56), each
+        group normalised with its own batch statistics — the same numbers as one ``embed`` call
+        per group, to float rounding. The convs run once for all groups, in ``channels_last``
+        (oneDNN's fast layout here; ``clone`` sets it even for one input channel, where
+        ``contiguous`` would keep NCHW strides)."""
+        groups, n = x.shape[:2]
+        h = x.flatten(0, 1).clone(memory_format=torch.channels_last)
+        for m in self.features:
+            if isinstance(m, nn.BatchNorm2d):
+                h = group_batch_norm(h, groups, m.eps)
+            elif isinstance(m, nn.ReLU):
+                h = h.relu_()  # on the conv's fresh output, which nothing else keeps
+            else:
+                h = m(h)
+        return self.pool(h).view(groups, n, -1)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embed(x))
+
+
+def group_batch_norm(h: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+    """Batch norm without affine parameters on ``groups`` consecutive equal batches of ``h``
+    (N, C, H, W), each normalised with its own (biased) batch statistics, as ``nn.BatchNorm2d``
+    in training mode does for one batch. Works on the NHWC view, so a ``channels_last`` input
+    needs no copy and the output keeps that layout. (PyTorch's own channels-last batch-norm
+    kernel is faster but accumulates carelessly: its features are ~10× further from a float64
+    reference than the NCHW kernel's, too far from the per-task loop's gradients.)"""
+    n, c, height, width = h.shape
+    y = _GroupBatchNorm.apply(h.permute(0, 2, 3, 1).reshape(groups, -1, c), eps)
+    return y.view(n, height, width, c).permute(0, 3, 1, 2)
+
+
+class _GroupBatchNorm(torch.autograd.Function):
+    """Normalise (groups, L, C) over L with two-pass statistics (mean, then the centred sum of
+    squares; float32 accumulation: features within ~2× the NCHW kernel's rounding error, which
+    accumulates in float64 at 15× the cost). The hand-written backward — the standard
+    dx = (dy − mean(dy) − ŷ·mean(dy·ŷ)) / σ — makes about five passes over the activations,
+    where autograd of the formula makes a dozen (outside the convs the body is memory bound). Differentiable once: when only the head adapts the body is never
+    differentiated twice; full-network MAML takes the generic path with ``nn.BatchNorm2d``."""
+
+    @staticmethod
+    def forward(ctx, v: torch.Tensor, eps: float) -> torch.Tensor:
+        y = v - v.mean(dim=1, keepdim=True)
+        scale = torch.rsqrt(torch.linalg.vecdot(y, y, dim=1).unsqueeze(1) / v.shape[1] + eps)
+        y.mul_(scale)
+        ctx.save_for_backward(y, scale)
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dy: torch.Tensor) -> tuple[torch.Tensor, None]:
+        y, scale = ctx.saved_tensors
+        mean_dy = dy.mean(dim=1, keepdim=True)
+        mean_dy_y = torch.linalg.vecdot(dy, y, dim=1).unsqueeze(1) / y.shape[1]
+        dv = torch.addcmul(-mean_dy * scale, y, -mean_dy_y * scale)
+        return dv.addcmul_(dy, scale), None
 
 
 def omniglot_cnn(ways: int = 5) -> OmniglotCNN:

@@ -8,12 +8,13 @@ with L the cross-entropy averaged over the support batch; the meta-loss is the q
 cross-entropy at φ_τ^(n), averaged over tasks. Second order (default) differentiates through
 the inner updates; first order treats the inner gradients as constants.
 
-All tasks run at once: adapted parameters carry a leading task dimension and the model is
-evaluated with ``torch.func.vmap`` over tasks, so every batch-norm layer sees exactly one task's
-batch (numerically the same as running the tasks one by one) while convolutions run as one
-big call. When only a final submodule adapts (the study's dense head) and the model has an
-``embed`` method giving that submodule's input, the body runs once for support and query of
-all tasks and the inner loop touches only the head.
+All tasks run at once: adapted parameters carry a leading task dimension. In general the model
+is evaluated with ``torch.func.vmap`` over tasks, so every batch-norm layer sees exactly one
+task's batch (numerically the same as running the tasks one by one). When only a final linear
+layer adapts (the study's dense head) and the model has an ``embed_groups`` method giving that
+layer's input for many batch-norm groups at once, the body runs once, as plain batched convs,
+for support and query of all tasks; the inner loop then touches only the head, with its
+cross-entropy gradient in closed form (batched small matmuls, differentiable to second order).
 """
 
 from __future__ import annotations
@@ -49,6 +50,13 @@ def task_losses(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     return per_example.view(labels.shape).mean(dim=1)
 
 
+def head_residual(probs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """(softmax − onehot) / n for outputs ``probs`` (…, n, ways): the mean cross-entropy of a
+    linear head has ∂L/∂W = residualᵀ h and ∂L/∂b = Σ residual. The on-chip delta rule and the
+    batched inner loop both step along it."""
+    return (probs - F.one_hot(labels, probs.shape[-1]).to(probs.dtype)) / probs.shape[-2]
+
+
 class MAML:
     """Model-agnostic meta-learning around ``model``.
 
@@ -56,8 +64,11 @@ class MAML:
     a list of parameter-name prefixes, or ``"all"`` for full-network MAML.
     ``weight_transform``: applied to every parameter in each forward pass (the body once per
     meta-batch, adapted weights after every inner update), e.g. 4-bit stochastic rounding.
-    ``task_chunk``: tasks per body call (``vmap`` chunk size; None: all at once). On a CPU
-    whose cache one big batch overflows, small chunks are faster; results are the same.
+    ``embed``: the model's method mapping (groups, n, …) inputs to the head's input
+    (groups, n, features), each group normalised on its own (see ``OmniglotCNN.embed_groups``);
+    None, or a head that is not an ``nn.Linear``, selects the generic path.
+    ``task_chunk``: tasks per body call (None: all at once). On a CPU whose cache one big
+    batch overflows, smaller chunks can be faster; results are the same.
     """
 
     def __init__(
@@ -69,7 +80,7 @@ class MAML:
         inner_lr: float = 0.1,
         first_order: bool = False,
         weight_transform: WeightTransform | None = None,
-        embed: str | None = "embed",
+        embed: str | None = "embed_groups",
         task_chunk: int | None = None,
     ) -> None:
         if inner_steps < 0:
@@ -78,6 +89,7 @@ class MAML:
         self.inner_steps = inner_steps
         self.inner_lr = inner_lr
         self.first_order = first_order
+        self.weight_transform = weight_transform
         self.transform = weight_transform or (lambda w: w)
         self.task_chunk = task_chunk
         names = [n for n, _ in model.named_parameters()]
@@ -99,24 +111,53 @@ class MAML:
             and adapt != "all"
             and embed is not None
             and callable(getattr(model, embed, None))
+            and isinstance(model.get_submodule(adapt), nn.Linear)
         ):
             self.head = adapt
             self._embedder = _Method(model, embed)
-            self._head_module = model.get_submodule(adapt)
 
     # ---- forward passes, batched over tasks --------------------------------------------------
 
-    def _embed(self, shared: dict[str, torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    def _features(
+        self, shared: dict[str, torch.Tensor], batch: TaskBatch
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Head inputs (tasks, examples, features) of support and query; the support and the
+        query set of each task are separate batch-norm groups, as when embedded one by one."""
         params = {"module." + n: t for n, t in shared.items()}
-        return vmap(
-            lambda xg: functional_call(self._embedder, params, (xg,), strict=False),
-            chunk_size=self.task_chunk,
-        )(x)
 
-    def _head_logits(self, fast: dict[str, torch.Tensor], h: torch.Tensor) -> torch.Tensor:
-        cut = len(self.head) + 1  # type: ignore[arg-type]
-        local = {n[cut:]: t for n, t in fast.items()}
-        return vmap(lambda p, hg: functional_call(self._head_module, p, (hg,)))(local, h)
+        def embed(x: torch.Tensor) -> torch.Tensor:
+            return functional_call(self._embedder, params, (x,), strict=False)
+
+        chunk = self.task_chunk or batch.tasks
+        support, query = [], []
+        for start in range(0, batch.tasks, chunk):
+            part = batch.shard(start, start + chunk)
+            if part.support_x.shape == part.query_x.shape:
+                both = embed(torch.stack([part.support_x, part.query_x], 1).flatten(0, 1))
+                h_s, h_q = both.unflatten(0, (-1, 2)).unbind(1)
+            else:
+                h_s, h_q = embed(part.support_x), embed(part.query_x)
+            support.append(h_s)
+            query.append(h_q)
+        return torch.cat(support), torch.cat(query)
+
+    def _head_logits(self, weights: dict[str, torch.Tensor], h: torch.Tensor) -> torch.Tensor:
+        logits = h @ weights[f"{self.head}.weight"].transpose(1, 2)
+        bias = weights.get(f"{self.head}.bias")
+        return logits if bias is None else logits + bias.unsqueeze(1)
+
+    def _head_grads(
+        self, weights: dict[str, torch.Tensor], h: torch.Tensor, labels: torch.Tensor
+    ) -> list[torch.Tensor]:
+        """Gradient of each task's mean support cross-entropy w.r.t. the (transformed) head in
+        closed form — ∂L/∂W = (softmax − onehot)ᵀ h / n, ∂L/∂b = Σ (softmax − onehot) / n —
+        built from differentiable ops, so the meta-gradient through it is exactly second order,
+        without ``autograd.grad(create_graph=True)`` on the graph of a batched forward."""
+        residual = head_residual(torch.softmax(self._head_logits(weights, h), -1), labels)
+        grads = {f"{self.head}.weight": residual.transpose(1, 2) @ h}
+        if f"{self.head}.bias" in weights:
+            grads[f"{self.head}.bias"] = residual.sum(1)
+        return [grads[n] for n in weights]
 
     def _model_logits(
         self, shared: dict[str, torch.Tensor], fast: dict[str, torch.Tensor], x: torch.Tensor
@@ -143,17 +184,8 @@ class MAML:
         shared = {n: self.transform(params[n]) for n in self.shared}
         fast = {n: params[n].unsqueeze(0).expand(tasks, *params[n].shape) for n in self.adapted}
         if self.head is not None:
-            if batch.support_x.shape == batch.query_x.shape:
-                h = self._embed(shared, torch.cat([batch.support_x, batch.query_x]))
-                inputs_s, inputs_q = h[:tasks], h[tasks:]
-            else:
-                inputs_s, inputs_q = (
-                    self._embed(shared, batch.support_x),
-                    self._embed(shared, batch.query_x),
-                )
-
-            def logits(f: dict[str, torch.Tensor], inputs: torch.Tensor) -> torch.Tensor:
-                return self._head_logits(f, inputs)
+            inputs_s, inputs_q = self._features(shared, batch)
+            logits = self._head_logits
         else:
             inputs_s, inputs_q = batch.support_x, batch.query_x
 
@@ -170,8 +202,22 @@ class MAML:
                 weights = {n: self.transform(t) for n, t in fast.items()}
                 if all_steps:
                     outputs.append(logits(weights, inputs_q))
-                loss = task_losses(logits(weights, inputs_s), batch.support_y).sum()
-                grads = torch.autograd.grad(loss, list(fast.values()), create_graph=create_graph)
+                if self.head is None:
+                    loss = task_losses(logits(weights, inputs_s), batch.support_y).sum()
+                    grads = torch.autograd.grad(
+                        loss, list(fast.values()), create_graph=create_graph
+                    )
+                else:
+                    grads = self._head_grads(weights, inputs_s, batch.support_y)
+                    if not create_graph:
+                        grads = [g.detach() for g in grads]
+                    if self.weight_transform is not None:  # chain rule through the transform
+                        grads = torch.autograd.grad(
+                            list(weights.values()),
+                            list(fast.values()),
+                            grads,
+                            create_graph=create_graph,
+                        )
                 fast = {n: t - self.inner_lr * g for (n, t), g in zip(fast.items(), grads)}
             outputs.append(logits({n: self.transform(t) for n, t in fast.items()}, inputs_q))
         return outputs

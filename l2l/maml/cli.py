@@ -52,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--task-chunk",
         type=int,
-        help="tasks per conv-body call (default: all; 1 is fastest on small CPUs)",
+        help="tasks per conv-body call (default: all; 4 was fastest on the 2-core dev machine)",
     )
     t.add_argument("--data-dir", type=Path, help="folder with the Omniglot zips or folders")
     t.add_argument("--no-progress", action="store_true")

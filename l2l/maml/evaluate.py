@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import stochastic_round_4bit
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
@@ -75,8 +76,7 @@ def delta_rule(
 ) -> torch.Tensor:
     """θ + α/B (Y − F)ᵀ H: one SGD step on the batch-mean cross-entropy of a bias-free linear
     head, computed from the hardware's features ``h`` (B, in) and softmax outputs ``f`` (B, out)."""
-    y = torch.nn.functional.one_hot(labels, f.shape[1]).to(f.dtype)
-    return weight + lr / h.shape[0] * (y - f).T @ h
+    return weight - lr * head_residual(f, labels).T @ h
 
 
 def _normalised_histogram(w: torch.Tensor) -> torch.Tensor:

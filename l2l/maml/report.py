@@ -31,8 +31,10 @@ PROTOCOL = """## Protocol
 - **Model**: `l2l.models.OmniglotCNN` — 4 × [3×3 conv stride 2 (+bias), ReLU, batch norm without
   affine, per-task batch statistics], 56 filters, global max pool, 56 × 5 head without bias.
 - **MAML**: head-only inner loop, n = 4 SGD steps, α = 0.1, second order, Adam β = 0.001.
-  All tasks of a meta-batch go through the conv body in one `vmap`-ed call with per-task batch
-  norm (tested equal to running each task alone). "4 bit": every weight stochastically rounded
+  The tasks of a meta-batch (in chunks of `--task-chunk`) go through the conv body in one
+  channels-last call, support and query sets each normalised with their own batch statistics,
+  and the head's inner loop runs in closed form as batched matmuls (tested equal to running
+  each task alone, second order exact). "4 bit": every weight stochastically rounded
   to k/8, k = −8…7, in each forward pass (body once per meta-iteration, head after each inner
   update), straight-through gradient.
 - **On-chip evaluation** (`l2l maml evaluate`): deploy via `nmhw.deploy.deploy` on 2 cores
