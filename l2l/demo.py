@@ -18,6 +18,7 @@ from rich.table import Table
 
 from l2l.eprop import evaluate as eprop
 from l2l.maml import evaluate as maml
+from nmhw.cli.options import backend_spec
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
 STUDY_EPROP = {"software": "0.038 / 0.036 rad/s, 2.21 cm", "hardware": "0.127 / 0.067 rad/s, 6.69 cm"}
@@ -26,7 +27,8 @@ STUDY_EPROP = {"software": "0.038 / 0.036 rad/s, 2.21 cm", "hardware": "0.127 / 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="bundled models adapting on a backend (the README's main job)",
                        description=__doc__)
-    p.add_argument("--backend", default="pcm", help="backend to adapt on (default: pcm)")
+    p.add_argument("--backend", default="pcm",
+                   help="backend to adapt on, NAME or NAME:KEY=VALUE,... (default: pcm)")
     p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
     p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
     p.add_argument("--seed", type=int, default=0)
@@ -40,14 +42,17 @@ def run(args: argparse.Namespace) -> int:
     console.width = max(console.width, 100)  # the tables need 100 columns; pipes report 80
     started = time.perf_counter()
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
-    for backend in dict.fromkeys(["ideal", args.backend]):
-        console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{backend}[/] ({args.tasks} tasks) …")
-        r = maml.evaluate_checkpoint(backend=backend, tasks=args.tasks, seed=args.seed, data_dir=args.data_dir)
-        results["maml"][backend] = r.public()
-    for backend in dict.fromkeys([eprop.SOFTWARE, args.backend]):
-        console.print(f"[bold]e-prop[/] one-shot robot arm on [cyan]{backend}[/] ({args.trajectories} targets) …")
-        r = eprop.evaluate(backend, trajectories=args.trajectories, seed=1234 + args.seed)
-        results["eprop"][backend] = r.summary()
+    for spec in dict.fromkeys(["ideal", args.backend]):
+        name, config = backend_spec(spec)
+        console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{spec}[/] ({args.tasks} tasks) …")
+        r = maml.evaluate_checkpoint(backend=name, backend_config=config, tasks=args.tasks, seed=args.seed,
+                                     data_dir=args.data_dir)
+        results["maml"][spec] = r.public()
+    for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
+        name, config = backend_spec(spec)
+        console.print(f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …")
+        r = eprop.evaluate(name, backend_config=config, trajectories=args.trajectories, seed=1234 + args.seed)
+        results["eprop"][spec] = r.summary()
     results["wall_s"] = round(time.perf_counter() - started, 1)
     if args.json:
         print(json.dumps(results, indent=2))
