@@ -32,18 +32,22 @@ class _LeakyFilter(torch.autograd.Function):
 
 
 def _scan(x: torch.Tensor, decay: float, reverse: bool) -> torch.Tensor:
-    out = torch.empty_like(x)
-    steps = range(x.shape[1] - 1, -1, -1) if reverse else range(x.shape[1])
+    """The filter over dim 1, run on time-major storage so that each step is one contiguous add."""
+    xt = x.transpose(0, 1).contiguous()
+    out = torch.empty_like(xt)
+    steps = range(xt.shape[0] - 1, -1, -1) if reverse else range(xt.shape[0])
     acc = None
     for t in steps:
-        acc = x[:, t] if acc is None else torch.add(x[:, t], acc, alpha=decay)
-        out[:, t] = acc
-    return out
+        acc = out[t].copy_(xt[t]) if acc is None else torch.add(xt[t], acc, alpha=decay, out=out[t])
+    return out.transpose(0, 1)
 
 
 def leaky_filter(x: torch.Tensor, decay: float, *, reverse: bool = False) -> torch.Tensor:
-    """y_t = decay·y_{t−1} + x_t along dim 1 of ``x`` (batch, T, …), y_{−1} = 0."""
-    return _LeakyFilter.apply(x.contiguous(), float(decay), reverse)
+    """y_t = decay·y_{t−1} + x_t along dim 1 of ``x`` (batch, T, …), y_{−1} = 0.
+
+    The result is a view of time-major storage; ``x`` may be one too (then nothing is copied).
+    """
+    return _LeakyFilter.apply(x, float(decay), reverse)
 
 
 def weight_change(u: torch.Tensor, psi: torch.Tensor, learning_signal: torch.Tensor, alpha: float, eta: float = ETA) -> torch.Tensor:

@@ -39,8 +39,9 @@ class Episode:
 
 def presynaptic(x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """u_t = [x_t, z_{t−1}] (B, T, 5 + n): what the trainee's synapses see at each step."""
-    z_prev = torch.cat([z.new_zeros(z.shape[0], 1, z.shape[2]), z[:, :-1]], 1)
-    return torch.cat([x.expand(z.shape[0], -1, -1), z_prev], -1)
+    z = z.transpose(0, 1)  # built time-major, as the trace filter and the spiking run store it
+    z_prev = torch.cat([z.new_zeros(1, *z.shape[1:]), z[:-1]])
+    return torch.cat([x.unsqueeze(1).expand(-1, z.shape[1], -1), z_prev], -1).transpose(0, 1)
 
 
 def apply_update(theta: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -50,12 +51,16 @@ def apply_update(theta: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return theta + delta * keep
 
 
-def run_episode(trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch) -> Episode:
+def run_episode(
+    trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch, *, bf16_backward: bool = False
+) -> Episode:
+    """One episode; ``bf16_backward`` runs the LSG's backward recurrence in bfloat16 (forward and
+    loss unchanged, LSG input/recurrent gradients ≈ 0.04 % off; see :func:`~l2l.eprop.recurrent.spiking_run`)."""
     steps = tasks.omega.shape[1]
     x = clock(steps).to(tasks.omega)
     group = trainee.group
     theta = trainee.theta()
-    learning_signal, lsg_spikes = lsg(tasks.lsg_input)
+    learning_signal, lsg_spikes = lsg(tasks.lsg_input, bf16_backward=bf16_backward)
     batch = len(tasks)
     first = spiking_run((x @ theta[:CLOCK_NEURONS]).expand(batch, -1, -1), theta[CLOCK_NEURONS:], group)
     delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)

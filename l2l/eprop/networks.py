@@ -17,7 +17,7 @@ from torch import nn
 
 from l2l.eprop.eligibility import leaky_filter
 from l2l.eprop.neurons import READOUT_TAU_MS, NeuronGroup, decay, no_autapses
-from l2l.eprop.recurrent import spiking_run
+from l2l.eprop.recurrent import spike_readout, spiking_run
 from l2l.eprop.task import CLOCK_NEURONS
 
 TRAINEE_NEURONS = 250
@@ -62,7 +62,7 @@ class Trainee(nn.Module):
 
     def velocities(self, z: torch.Tensor) -> torch.Tensor:
         """The leaky readout (B, T, 2) of spikes (B, T, n)."""
-        return leaky_filter(z @ self.readout, KAPPA)
+        return leaky_filter((z.transpose(0, 1) @ self.readout).transpose(0, 1), KAPPA)
 
 
 class LearningSignalGenerator(nn.Module):
@@ -82,7 +82,10 @@ class LearningSignalGenerator(nn.Module):
         self.w_rec = nn.Parameter(no_autapses(_gaussian(g, n, n, scale=1 / math.sqrt(n))))
         self.w_out = nn.Parameter(_gaussian(g, n, signals, scale=1 / math.sqrt(n)))
 
-    def forward(self, lsg_input: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Learning signals L (B, T, 250) and the LSG's spikes (B, T, 800) for inputs (B, T, 53)."""
-        run = spiking_run(lsg_input @ self.w_in, no_autapses(self.w_rec), self.group)
-        return leaky_filter(run.z @ self.w_out, KAPPA), run.z
+    def forward(self, lsg_input: torch.Tensor, *, bf16_backward: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Learning signals L (B, T, 250) and the LSG's spikes (B, T, 800) for inputs (B, T, 53);
+        ``bf16_backward``: see :func:`~l2l.eprop.recurrent.spiking_run`."""
+        # time-major products: the spiking run keeps (T, B, n) storage and hands out (B, T, n) views
+        current = (lsg_input.transpose(0, 1) @ self.w_in).transpose(0, 1)
+        run = spiking_run(current, no_autapses(self.w_rec), self.group, bf16_backward=bf16_backward)
+        return leaky_filter(spike_readout(run, self.w_out), KAPPA), run.z

@@ -8,11 +8,13 @@ Two ways, one set of equations (:mod:`l2l.eprop.neurons`):
 * :func:`spiking_run` — every run in meta-training (LSG, the trainee's two runs) as one autograd
   node with a hand-written backward (BPTT's adjoint recursion), for a shared recurrent matrix or
   one per trajectory (after the one-shot update). It returns the spikes and e-prop's ψ, and
-  propagates gradients into both (ψ depends on v, which the meta-gradient must see).
+  propagates gradients into both (ψ depends on v, which the meta-gradient must see), plus the
+  spikes' indices for sparse products (:func:`spike_readout`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -24,6 +26,7 @@ from l2l.eprop.neurons import DAMPENING, NeuronGroup, initial_state, neuron_step
 class Run(NamedTuple):
     z: torch.Tensor  # (B, T, n) spikes
     psi: torch.Tensor  # (B, T, n) pseudo-derivatives
+    spikes: torch.Tensor | None = None  # (2, nnz) [t·B + b, neuron] of z's ones (from spiking_run)
 
 
 def simulate(
@@ -42,83 +45,184 @@ def simulate(
     return Run(torch.stack(zs, 1), torch.stack(psis, 1))
 
 
-def _recurrent(z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """z (B, n) times a shared (n, n) or per-trajectory (B, n, n) matrix."""
-    return z @ w if w.dim() == 2 else torch.bmm(z.unsqueeze(1), w).squeeze(1)
+def _recurrent(out: torch.Tensor, b: torch.Tensor, i: torch.Tensor, w: torch.Tensor) -> None:
+    """``out`` += z w for the spikes z (B, n) at (trajectory b, neuron i) and a shared (n, n) or
+    per-trajectory (B, n, n) contiguous w.
+
+    Spikes are sparse (10–20 Hz: 1–2 % of entries), so the rows of w of the neurons that spiked
+    are gathered and summed instead of a dense product: the same sum in another order.
+    """
+    rows = w.index_select(0, i) if w.dim() == 2 else w.flatten(0, 1).index_select(0, b * w.shape[1] + i)
+    out.index_add_(0, b, rows)
+
+
+def _spike_matrix(index: torch.Tensor, shape: tuple[int, int], like: torch.Tensor, coalesced: bool) -> torch.Tensor:
+    """A sparse COO matrix of ones at ``index`` (2, nnz), built from nonzero() (valid by construction)."""
+    return torch.sparse_coo_tensor(index, like.new_ones(index.shape[1]), shape,
+                                   check_invariants=False, is_coalesced=coalesced)
 
 
 class _SpikingRun(torch.autograd.Function):
     """Forward: the neuron equations for all T steps. Backward, with q_t = ∂L/∂z_t·ψ_t + ∂L/∂ψ_t·ψ'_t:
 
         δv_t = q_t + α δv_{t+1}
-        δb_t = −β m (q_t + z_{t−1} δv_t) + ρ δb_{t+1}                 (ALIF, m = adaptive mask)
+        δb_t = −β (q_t + z_{t−1} δv_t) + ρ δb_{t+1}                   (ALIF neurons)
         ∂L/∂z_t = g_t + δv_{t+1} W_recᵀ − A_{t+1} δv_{t+1} + δb_{t+1}  (g_t: from outside)
 
-    and ∂L/∂I_t = δv_t, ∂L/∂W_rec = Σ_t z_{t−1}ᵀ δv_t as one matmul.
+    and ∂L/∂I_t = δv_t, ∂L/∂W_rec = Σ_t z_{t−1}ᵀ δv_t as one sparse × dense product.
+
+    All per-step state lives in preallocated time-major (T, B, n) buffers that the step's ops
+    write into (``out=``/in place), so a step is a handful of kernels and no allocations;
+    ψ and ψ' are computed for all steps at once after the loop.
     """
 
     @staticmethod
-    def forward(ctx, current, w_rec, group: NeuronGroup):
-        batch, steps, n = current.shape
-        alpha, v_th, n_ref = group.alpha, group.v_th, group.refractory_steps
-        adaptive = group.adaptive_mask(current) * group.beta if group.n_adaptive else None
-        v, z, r = (current.new_zeros(batch, n) for _ in range(3))
-        b = current.new_zeros(batch, n) if adaptive is not None else None
-        zs, psis, slopes = (current.new_empty(batch, steps, n) for _ in range(3))
-        thresholds = current.new_empty(batch, steps, n) if adaptive is not None else None
-        threshold = v_th
-        for t, i_t in enumerate(current.unbind(1)):
-            if b is not None:
-                b = group.rho * b + z
-                threshold = v_th + adaptive * b
-                thresholds[:, t] = threshold
-            v = alpha * v + i_t + _recurrent(z, w_rec) - threshold * z
-            v_scaled = (v - threshold) / v_th
-            active = (r <= 0).to(v.dtype)
-            inside = (v_scaled.abs() < 1.0).to(v.dtype) * active
-            z = (v_scaled > 0).to(v.dtype) * active
-            psis[:, t] = DAMPENING * torch.clamp(1.0 - v_scaled.abs(), min=0.0) / v_th * active
-            slopes[:, t] = -DAMPENING / v_th**2 * torch.sign(v_scaled) * inside
-            zs[:, t] = z
-            r = torch.clamp(r + n_ref * z - 1.0, 0.0, n_ref)
-        ctx.group = group
-        ctx.save_for_backward(w_rec, zs, psis, slopes, thresholds, adaptive)
-        return zs, psis
+    def forward(ctx, current, w_rec, group: NeuronGroup, bf16_backward: bool):
+        ctx.set_materialize_grads(False)
+        cur = current.transpose(0, 1).contiguous()  # (T, B, n)
+        w_rec = w_rec.contiguous()  # flattened per step for the row gather
+        steps, batch, n = cur.shape
+        alpha, v_th, beta, n_ref = group.alpha, group.v_th, group.beta, group.refractory_steps
+        ada = slice(n - group.n_adaptive, n)
+        zs = torch.empty_like(cur)
+        v_minus_a = torch.empty_like(cur)  # v_t − A_t + v_th: the spike condition is v_minus_a > v_th
+        active = torch.empty_like(cur)  # 1.0 where not refractory (float: bool kernels are slower)
+        bs = cur.new_empty(steps, batch, group.n_adaptive) if group.n_adaptive else None
+        v = cur.new_zeros(batch, n)
+        z = cur.new_zeros(batch, n)
+        r = cur.new_zeros(batch, n)
+        b = cur.new_zeros(batch, group.n_adaptive) if bs is not None else None
+        spike_index = []  # (trajectory, neuron) of each step's spikes
+        for t in range(steps):
+            if bs is None:  # LIF: v is v_minus_a
+                v = torch.add(cur[t], v, alpha=alpha, out=v_minus_a[t])
+            else:
+                v.mul_(alpha).add_(cur[t])
+            if t > 0:
+                _recurrent(v, *spike_index[-1], w_rec)
+            v.sub_(z, alpha=v_th)
+            if bs is not None:
+                b = torch.add(z[:, ada], b, alpha=group.rho, out=bs[t])
+                v[:, ada].addcmul_(z[:, ada], b, value=-beta)
+                v_minus_a[t] = v
+                v_minus_a[t, :, ada].sub_(b, alpha=beta)
+            torch.le(r, 0.0, out=active[t])
+            z = torch.gt(v_minus_a[t], v_th, out=zs[t]).mul_(active[t])
+            r.add_(z, alpha=n_ref).sub_(1.0).clamp_(0.0, n_ref)
+            spike_index.append(z.nonzero(as_tuple=True))
+        psi = (v_minus_a - v_th).div_(v_th).abs_().neg_().add_(1.0).clamp_(min=0.0)
+        psi.mul_(DAMPENING / v_th).mul_(active)
+        step = torch.cat([torch.full_like(traj, k) for k, (traj, _) in enumerate(spike_index)])
+        spikes = torch.stack([step * batch + torch.cat([traj for traj, _ in spike_index]),
+                              torch.cat([neuron for _, neuron in spike_index])])
+        ctx.mark_non_differentiable(spikes)
+        ctx.group, ctx.bf16_backward = group, bf16_backward
+        ctx.save_for_backward(w_rec, zs, v_minus_a, active, bs, psi, spikes)
+        return zs.transpose(0, 1), psi.transpose(0, 1), spikes
 
     @staticmethod
-    def backward(ctx, grad_z, grad_psi):
-        w_rec, zs, psis, slopes, thresholds, adaptive = ctx.saved_tensors
+    def backward(ctx, grad_z, grad_psi, _):
+        w_rec, zs, v_minus_a, active, bs, psi, spikes = ctx.saved_tensors
         group = ctx.group
-        alpha, v_th, rho = group.alpha, group.v_th, group.rho
+        alpha, v_th, beta, rho = group.alpha, group.v_th, group.beta, group.rho
+        steps, batch, n = zs.shape
+        ada = slice(n - group.n_adaptive, n)
+        shared = w_rec.dim() == 2
         w_t = w_rec.transpose(-1, -2)
+        if not shared:  # bmm would copy a transposed batch of matrices at every step
+            w_t = w_t.contiguous()
+        elif ctx.bf16_backward:
+            w_t = w_t.to(torch.bfloat16)
+        grad_z = grad_z.transpose(0, 1) if grad_z is not None else None
+        slope_term = None  # ∂L/∂ψ_t·ψ'_t with ψ' = −λ/v_th² sign(v_scaled) inside the triangle
+        if grad_psi is not None:
+            v_scaled = (v_minus_a - v_th).div_(v_th)
+            inside = (v_scaled.abs() < 1.0).to(active.dtype).mul_(active)
+            slope_term = grad_psi.transpose(0, 1) * v_scaled.sign_().mul_(inside).mul_(-DAMPENING / v_th**2)
         grad_current = torch.empty_like(zs)
         delta = delta_b = None  # dL/dv_{t+1}, dL/db_{t+1}
-        for t in range(zs.shape[1] - 1, -1, -1):
-            gz = grad_z[:, t]
-            if delta is not None:
-                reset = thresholds[:, t + 1] * delta if adaptive is not None else v_th * delta
-                gz = gz + _recurrent(delta, w_t) - reset
+        for t in range(steps - 1, -1, -1):
+            if delta is None:
+                g = grad_z[t].clone(memory_format=torch.contiguous_format) if grad_z is not None else zs.new_zeros(batch, n)
+            else:
+                if shared and ctx.bf16_backward:
+                    g = torch.mm(delta.to(w_t.dtype), w_t).to(delta.dtype)
+                    if grad_z is not None:
+                        g.add_(grad_z[t])
+                elif shared:
+                    g = torch.mm(delta, w_t) if grad_z is None else torch.addmm(grad_z[t], delta, w_t)
+                else:
+                    g = torch.bmm(delta.unsqueeze(1), w_t).squeeze(1)
+                    if grad_z is not None:
+                        g.add_(grad_z[t])
+                g.sub_(delta, alpha=v_th)
                 if delta_b is not None:
-                    gz = gz + delta_b
-            q = gz * psis[:, t] + grad_psi[:, t] * slopes[:, t]
-            delta = q if delta is None else q + alpha * delta
-            grad_current[:, t] = delta
-            if adaptive is not None:
-                z_prev = zs[:, t - 1] if t > 0 else torch.zeros_like(q)
-                new_b = -adaptive * (q + z_prev * delta)
-                delta_b = new_b if delta_b is None else new_b + rho * delta_b
+                    g[:, ada].addcmul_(bs[t + 1], delta[:, ada], value=-beta).add_(delta_b)
+            q = g.mul_(psi[t])
+            if slope_term is not None:
+                q.add_(slope_term[t])
+            delta = grad_current[t].copy_(q) if delta is None else torch.add(q, delta, alpha=alpha, out=grad_current[t])
+            if bs is not None:
+                new_b = q[:, ada] if t == 0 else torch.addcmul(q[:, ada], zs[t - 1, :, ada], delta[:, ada])
+                new_b = new_b.mul(-beta)
+                delta_b = new_b if delta_b is None else new_b.add_(delta_b, alpha=rho)
         grad_w = None
         if ctx.needs_input_grad[1]:
-            z_prev = torch.cat([zs.new_zeros(zs.shape[0], 1, zs.shape[2]), zs[:, :-1]], 1)
-            if w_rec.dim() == 2:
-                grad_w = z_prev.flatten(0, 1).T @ grad_current.flatten(0, 1)
-            else:
-                grad_w = torch.bmm(z_prev.transpose(1, 2), grad_current)
-        return grad_current, grad_w, None
+            grad_w = _spike_outer_sum(spikes, grad_current[1:], w_rec.shape)
+        return grad_current.transpose(0, 1), grad_w, None, None
 
 
-def spiking_run(current: torch.Tensor, w_rec: torch.Tensor, group: NeuronGroup) -> Run:
+def _spike_outer_sum(spikes: torch.Tensor, later: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """Σ_t z_{t−1}ᵀ δ_t (summed over trajectories for a shared ``shape`` (n, n), per trajectory
+    for (B, n, n)) as one sparse × dense product, from the spikes and δ_{1…T−1} (T − 1, B, n).
+
+    Spikes are 1–2 % of z, so this skips the ~99 % zero terms of the dense (n × TB)(TB × n).
+    """
+    steps, batch, n = later.shape
+    rows, i = spikes[:, spikes[0] < steps * batch]  # z_0 … z_{T−2}: row t·B + b meets δ_{t+1}
+    out_rows = i if len(shape) == 2 else rows % batch * n + i
+    prev = _spike_matrix(torch.stack([out_rows, rows]), (math.prod(shape[:-1]), steps * batch), later, False)
+    return torch.sparse.mm(prev, later.flatten(0, 1)).view(shape)
+
+
+class _SpikeReadout(torch.autograd.Function):
+    """z W for spikes z (B, T, n) given as indices: sparse forward and ∂L/∂W, dense ∂L/∂z."""
+
+    @staticmethod
+    def forward(ctx, z, spikes, w):
+        batch, steps, n = z.shape
+        matrix = _spike_matrix(spikes, (steps * batch, n), w, True)
+        ctx.save_for_backward(matrix, w)
+        ctx.shape = (steps, batch, n)
+        return torch.sparse.mm(matrix, w).view(steps, batch, -1).transpose(0, 1)
+
+    @staticmethod
+    def backward(ctx, grad):
+        matrix, w = ctx.saved_tensors
+        steps, batch, n = ctx.shape
+        grad = grad.transpose(0, 1).reshape(steps * batch, -1)
+        grad_z = (grad @ w.T).view(steps, batch, n).transpose(0, 1) if ctx.needs_input_grad[0] else None
+        grad_w = torch.sparse.mm(matrix.t(), grad) if ctx.needs_input_grad[2] else None
+        return grad_z, None, grad_w
+
+
+def spike_readout(run: Run, w: torch.Tensor) -> torch.Tensor:
+    """``run.z @ w`` (B, T, m) for a run of :func:`spiking_run`, using the spikes' sparsity;
+    the result is a view of time-major storage."""
+    return _SpikeReadout.apply(run.z, run.spikes, w)
+
+
+def spiking_run(current: torch.Tensor, w_rec: torch.Tensor, group: NeuronGroup, *, bf16_backward: bool = False) -> Run:
     """A LIF/ALIF population driven by ``current`` (B, T, n) with recurrent weights ``w_rec``
-    ((n, n) shared, or (B, n, n) per trajectory; diagonal already zero), as one autograd node."""
-    z, psi = _SpikingRun.apply(current.contiguous(), w_rec, group)
-    return Run(z, psi)
+    ((n, n) shared, or (B, n, n) per trajectory; diagonal already zero), as one autograd node.
+
+    ``z`` and ``psi`` are (B, T, n) views of time-major storage: a time-major caller gets
+    contiguous (T, B, n) tensors back with ``.transpose(0, 1)``, and may pass ``current`` that way.
+
+    ``bf16_backward`` (shared ``w_rec`` only; off by default): the backward's per-step product
+    δv_{t+1} W_recᵀ takes bfloat16 operands and result (8-bit mantissa; ~5× faster where the
+    CPU has AMX). The forward — spikes, ψ, the loss — is unchanged; the gradients of the weights
+    before this run differ by ≈ 0.04 % (relative norm, full model at batch 90; tested to < 1 %
+    in ``tests/l2l/test_eprop_gradients.py``), so it is an explicit choice, not exact.
+    """
+    return Run(*_SpikingRun.apply(current, w_rec, group, bf16_backward))

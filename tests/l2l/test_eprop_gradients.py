@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from l2l.eprop.eligibility import leaky_filter
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.neurons import NeuronGroup, no_autapses
@@ -63,3 +64,47 @@ def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive):
         torch.autograd.grad((plain.z * gz).sum() + (plain.psi * gp).sum(), (current, w)),
     ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_spiking_run_refractoriness_and_strided_weights():
+    """Refractory periods change the spikes (so the comparison above exercises them), and a
+    per-trajectory slice of a larger tensor (as θ¹[:, 5:]) gives the same run as a copy."""
+    torch.manual_seed(1)
+    group = NeuronGroup(12, v_th=0.6)
+    current = torch.randn(3, 40, 12).double() * 0.8 + 0.5
+    theta = torch.randn(3, 17, 12).double() * 0.4
+    w = no_autapses(theta[:, 5:])
+    run = spiking_run(current, w, group)
+    assert torch.equal(run.z, spiking_run(current, w.contiguous(), group).z)
+    plain = simulate(group, current.unbind(1), lambda d, z: d + torch.bmm(z.unsqueeze(1), w).squeeze(1))
+    assert torch.equal(run.z, plain.z)
+    torch.testing.assert_close(run.psi, plain.psi, rtol=1e-12, atol=1e-12)
+    no_refractory = NeuronGroup(12, v_th=0.6, refractory_steps=0)
+    assert not torch.equal(run.z, spiking_run(current, w, no_refractory).z)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_leaky_filter_matches_loop(reverse):
+    x = torch.randn(2, 30, 4, dtype=torch.float64, requires_grad=True)
+    y = leaky_filter(x, 0.9, reverse=reverse)
+    acc, expected = torch.zeros(2, 4, dtype=torch.float64), []
+    for t in (range(29, -1, -1) if reverse else range(30)):
+        acc = 0.9 * acc + x[:, t]
+        expected.append(acc)
+    expected = torch.stack(expected[::-1] if reverse else expected, 1)
+    torch.testing.assert_close(y, expected, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(y)
+    torch.testing.assert_close(*(torch.autograd.grad((o * g).sum(), x)[0] for o in (y, expected)))
+
+
+def test_bf16_backward_keeps_forward_and_approximates_gradients():
+    trainee, lsg, tasks = _small()
+    exact, loss_exact, grads_exact = _loss_and_grads(run_episode, trainee, lsg, tasks)
+    approx, loss_approx, grads_approx = _loss_and_grads(
+        lambda *a: run_episode(*a, bf16_backward=True), trainee, lsg, tasks)
+    assert torch.equal(exact.second.z, approx.second.z)
+    assert torch.equal(loss_exact, loss_approx)
+    for ge, ga in zip(grads_exact, grads_approx):
+        assert (ge - ga).norm() <= 1e-2 * ge.norm()
+    lsg_w_rec = len(list(trainee.parameters())) + 1
+    assert not torch.equal(grads_exact[lsg_w_rec], grads_approx[lsg_w_rec])  # the option is in effect
