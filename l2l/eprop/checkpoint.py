@@ -1,9 +1,10 @@
 """Saving and loading e-prop meta-training state (atomic, never unpickling code).
 
 A training checkpoint holds everything a resumed run needs (networks, Adam, the task RNG,
-history, wall time). A *bundle* is the shippable form (< 10 MB): networks in float32, Adam's
-moments in bfloat16, and the metadata (command, seed, iterations, wall time) — it can be
-evaluated, or continued with ``l2l eprop train --init-from`` (moments restored from bfloat16).
+history, wall time). A *bundle* is the shippable form (< 5 MB): the networks in float32 and the
+metadata (command, seed, iterations, wall time), without Adam's moments — it can be evaluated, or
+continued with ``l2l eprop train --init-from`` (Adam starts afresh; resume a run directory to
+keep its moments).
 """
 
 from __future__ import annotations
@@ -12,8 +13,6 @@ import json
 import os
 from pathlib import Path
 from typing import Any
-
-import torch
 
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from nmhw.errors import StateError
@@ -41,29 +40,9 @@ def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerat
 
 def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write the shippable form of a training checkpoint, and its metadata beside it as JSON."""
-    optimizer = {
-        "param_groups": state["optimizer"]["param_groups"],
-        "state": {
-            k: {n: (v.to(torch.bfloat16) if torch.is_tensor(v) and v.numel() > 1 else v) for n, v in s.items()}
-            for k, s in state["optimizer"]["state"].items()
-        },
-    }
-    path = save_state({**state, "optimizer": optimizer}, path)
+    path = save_state({**state, "optimizer": None}, path)
     meta = {k: state.get(k) for k in ("command", "iteration", "wall_time_s", "world_size")}
     meta |= {"seed": state["config"]["seed"], "batch": state["config"]["batch"],
              "encoding": state["config"]["task"]["encoding"], "format": FORMAT}
     atomic_write_bytes(path.with_suffix(".json"), (json.dumps(meta, indent=2) + "\n").encode())
     return path
-
-
-def optimizer_state(state: dict[str, Any]) -> dict[str, Any]:
-    """Adam's state dict from a checkpoint or bundle (bfloat16 moments back to float32)."""
-    opt = state["optimizer"]
-    return {
-        "param_groups": opt["param_groups"],
-        "state": {
-            k: {n: (v.float() if torch.is_tensor(v) and v.dtype == torch.bfloat16 else v) for n, v in s.items()}
-            for k, s in opt["state"].items()
-        },
-    }
-

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(train)
     train.set_defaults(func=_train)
 
-    pack = commands.add_parser("bundle", help="write a run's latest checkpoint as the shippable bundle (< 10 MB)")
+    pack = commands.add_parser("bundle", help="write a run's latest checkpoint as the shippable bundle (< 5 MB, without Adam moments)")
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
     pack.set_defaults(func=_bundle)

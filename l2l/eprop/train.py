@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from l2l.eprop.checkpoint import FORMAT, networks_from, optimizer_state, read_checkpoint
+from l2l.eprop.checkpoint import FORMAT, networks_from, read_checkpoint
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.task import TaskConfig, sample_tasks
@@ -84,7 +84,7 @@ def train(
     params = list(trainee.parameters()) + list(lsg.parameters())
     optimizer = torch.optim.Adam(params, lr=config.lr)
     if state["optimizer"] is not None:
-        optimizer.load_state_dict(optimizer_state(state))
+        optimizer.load_state_dict(state["optimizer"])
     task_rng = torch.Generator().manual_seed(config.seed + 1)
     if state["task_rng"] is not None:
         task_rng.set_state(state["task_rng"])

@@ -34,7 +34,7 @@ def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path
     assert torch.count_nonzero(torch.diagonal(rec)) == 0
     assert torch.count_nonzero(torch.diagonal(lsg.w_rec)) == 0
     path = bundle(state, tmp_path / "bundle.pt")
-    assert path.stat().st_size < 10e6
+    assert path.stat().st_size < 5e6
     meta = read_checkpoint(path)
     assert meta["iteration"] == 1 and meta["config"]["seed"] == 0 and meta["wall_time_s"] > 0
     assert meta["command"]
