@@ -50,12 +50,14 @@ def main() -> None:
     pcm.advance_time(3600.0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, preset {args.preset}, "
           f"{args.phases}-phase, median of {args.repeats}")
-    print("| batch | ideal matvec | pcm matvec | ratio |")
-    print("|---:|---:|---:|---:|")
+    print("| batch | ideal matvec | pcm matvec | ratio | of which: read-noise draws alone |")
+    print("|---:|---:|---:|---:|---:|")
     for batch in (1, 100, 4096):
         x = torch.rand(batch, 256, generator=gen) * 2 - 1
         t_ideal, t_pcm = _median_pair(lambda: ideal.matvec(x), lambda: pcm.matvec(x), args.repeats)
-        print(f"| {batch} | {t_ideal * 1e6:.0f} µs | {t_pcm * 1e6:.0f} µs | {t_pcm / t_ideal:.2f}× |")
+        t_draw, _ = _median_pair(lambda: torch.randn((batch, 256), generator=gen), lambda: None, args.repeats)
+        print(f"| {batch} | {t_ideal * 1e6:.0f} µs | {t_pcm * 1e6:.0f} µs | {t_pcm / t_ideal:.2f}× "
+              f"| {t_draw * 1e6:.0f} µs ({t_draw / t_ideal:.2f}× ideal) |")
     times = []
     for seed in range(max(3, args.repeats // 6)):
         core = create_core("pcm", seed=seed, preset=args.preset)

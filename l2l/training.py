@@ -6,11 +6,15 @@
 * Resumable checkpoints written atomically (``nmhw.io``): a run killed at any moment restarts
   from the last complete checkpoint, RNG states included, so it continues exactly.
 * A progress bar that only rank 0 shows.
+* A graceful stop: SIGTERM (a scheduler's pre-emption, ``kill``) or a first Ctrl-C ends the run
+  after the current iteration with a checkpoint, so no work since the last one is lost.
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -103,6 +107,42 @@ class Checkpointer:
 
     def load(self) -> dict[str, Any]:
         return load_state(self.path)
+
+
+class GracefulStop:
+    """While active, SIGTERM and the first Ctrl-C only ask the loop to stop (a second Ctrl-C
+    interrupts at once); :meth:`requested` is agreed over ranks, so all of them stop together."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self, ctx: DistributedContext = DistributedContext()) -> None:
+        self.ctx = ctx
+        self.signal: str | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+        log.warning("stop_requested", signal=self.signal, action="finishing the iteration, then saving a checkpoint")
+
+    def __enter__(self) -> GracefulStop:
+        if threading.current_thread() is threading.main_thread():  # handlers can only be set there
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
+
+    def requested(self) -> bool:
+        flag = self.signal is not None
+        if not self.ctx.enabled:
+            return flag
+        t = torch.tensor([float(flag)])
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
 
 
 def progress_bar(ctx: DistributedContext = DistributedContext(), *, enabled: bool = True) -> Progress:

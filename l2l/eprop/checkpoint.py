@@ -41,7 +41,7 @@ def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerat
 def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write the shippable form of a training checkpoint, and its metadata beside it as JSON."""
     path = save_state({**state, "optimizer": None}, path)
-    meta = {k: state.get(k) for k in ("command", "iteration", "wall_time_s", "world_size")}
+    meta = {k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")}
     meta |= {"seed": state["config"]["seed"], "batch": state["config"]["batch"],
              "encoding": state["config"]["task"]["encoding"], "format": FORMAT}
     atomic_write_bytes(path.with_suffix(".json"), (json.dumps(meta, indent=2) + "\n").encode())

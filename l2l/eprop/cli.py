@@ -74,7 +74,7 @@ def _train(args: argparse.Namespace) -> int:
     )
     state = train(config, args.run_dir, device=args.device, init_from=args.init_from,
                   progress=not args.no_progress)
-    if args.bundle:
+    if args.bundle and state["iteration"] >= config.iterations:
         bundle(state, args.bundle)
     return 0
 

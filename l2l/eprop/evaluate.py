@@ -59,6 +59,13 @@ class EvaluationResult:
     def rmse_velocity(self, before: bool = False) -> torch.Tensor:
         return self._rmse_velocity(self.omega_before if before else self.omega_after, self.tasks.omega)
 
+    def omega_rms(self, before: bool = False) -> torch.Tensor:
+        """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to move."""
+        return ((self.omega_before if before else self.omega_after) ** 2).mean(1).sqrt()
+
+    def target_omega_rms(self) -> torch.Tensor:
+        return (self.tasks.omega**2).mean(1).sqrt()
+
     def rmse_position_cm(self, arm: str = "kinematic", before: bool = False) -> torch.Tensor:
         paths = self.paths_before_m if before else self.paths_m
         return self._rmse_cm(paths[arm], self.tasks.position_m)
@@ -82,8 +89,10 @@ class EvaluationResult:
             "rmse_position_cm_by_arm": {arm: ms(v) for arm, v in pos.items()},
             "before_update": {
                 "rmse_velocity": vel0.mean(0).tolist(),
+                "omega_rms": self.omega_rms(before=True).mean(0).tolist(),
                 "rmse_position_cm_by_arm": {arm: ms(v) for arm, v in pos0.items()},
             },
+            "target_omega_rms": self.target_omega_rms().mean(0).tolist(),
             "devices_reprogrammed": float(self.devices_reprogrammed.float().mean()),
             "devices_reprogrammed_per_trajectory": self.devices_reprogrammed.tolist(),
             **self.extra,
@@ -182,5 +191,8 @@ def format_result(result: EvaluationResult) -> str:
         lines.append(f"  {label}: ω RMSE base {vel[0]:.4f}, shoulder {vel[1]:.4f} rad/s; end effector {arms}")
     sd = s["rmse_velocity_std"]
     lines.append(f"  ω RMSE std over trajectories: {sd[0]:.4f} / {sd[1]:.4f} rad/s")
+    moved, target = s["before_update"]["omega_rms"], s["target_omega_rms"]
+    lines.append(f"  commanded ω RMS before the update: {moved[0]:.3f} / {moved[1]:.3f} rad/s "
+                 f"(targets {target[0]:.3f} / {target[1]:.3f})")
     lines.append(f"  devices re-programmed per update: {s['devices_reprogrammed']:.0f}")
     return "\n".join(lines)

@@ -139,6 +139,13 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
                         f"{_pm(r.rmse_position_cm('physical', before), 2)} | {devices} |")
     for name, (b, s, cm, robot) in STUDY.items():
         rows.append(f"| study: {name} | {b} | {s} | {cm} | {robot} | — |")
+    soft = results[SOFTWARE]
+    moved, target = soft.omega_rms(before=True).mean(0), soft.target_omega_rms().mean(0)
+    rows += ["", (f"How much the arm moves before the update (no prior for the target; the study's "
+                  f"trainee barely moves): the software trainee commands an ω RMS of "
+                  f"{moved[0]:.3f} / {moved[1]:.3f} rad/s (base / shoulder) against the targets' "
+                  f"{target[0]:.3f} / {target[1]:.3f} rad/s, i.e. {moved[0] / target[0]:.0%} / "
+                  f"{moved[1] / target[1]:.0%} of the target's motion.")]
     return rows
 
 
@@ -191,7 +198,9 @@ def write_report(
         "",
         "## The checkpoint",
         "",
-        f"- file: `{shown}`; meta-trained by `{state['command']}`",
+        f"- file: `{shown}`; meta-trained by `{state['command']}`"
+        + "".join(f", then from iteration {c['iteration']:,} by `{c['command']}`"
+                  for c in (state.get("commands") or [])[1:]),
         (f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch {config['batch']} "
         f"({state['iteration'] * config['batch']:,} trajectories), {state['wall_time_s'] / 3600:.2f} h of "
         "training wall time (2-core CPU dev machine shared with other jobs, 1 torch thread)"),

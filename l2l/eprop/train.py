@@ -23,6 +23,7 @@ from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.task import TaskConfig, sample_tasks
 from l2l.training import (
     Checkpointer,
+    GracefulStop,
     all_reduce_mean,
     average_gradients,
     init_distributed,
@@ -57,6 +58,17 @@ def _initial_state(config: TrainConfig) -> dict[str, Any]:
             "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
 
 
+def _command_history(state: dict[str, Any], iteration: int, command: str) -> list[dict[str, Any]]:
+    """The commands that trained this state, each with the iteration it started at (a resume with
+    other settings, e.g. a lower ``--lr``, adds an entry, so the provenance stays complete)."""
+    history = list(state.get("commands") or [])
+    if not history and state.get("command"):
+        history = [{"iteration": 0, "command": state["command"]}]
+    if not history or history[-1]["command"] != command:
+        history.append({"iteration": iteration, "command": command})
+    return history
+
+
 def train(
     config: TrainConfig,
     run_dir: str | os.PathLike[str],
@@ -66,7 +78,8 @@ def train(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Meta-train until ``config.iterations``, resuming from ``run_dir/checkpoint.pt`` if present
-    (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state."""
+    (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state.
+    SIGTERM or Ctrl-C stops after the current iteration and saves (see :class:`GracefulStop`)."""
     dev = torch.device(device)
     ctx = init_distributed(dev)
     checkpointer = Checkpointer(Path(run_dir) / "checkpoint.pt", ctx)
@@ -91,18 +104,19 @@ def train(
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     first_iteration, first_wall = iteration, wall
-    command = state.get("command") or shlex.join(["l2l", *sys.argv[1:]])
+    commands = _command_history(state, iteration, shlex.join(["l2l", *sys.argv[1:]]))
     log.info("training_start", iteration=iteration, source=source, batch=config.batch, world=ctx.world_size)
 
     def snapshot() -> dict[str, Any]:
-        return {"format": FORMAT, "config": config.model_dump(), "command": command,
+        return {"format": FORMAT, "config": config.model_dump(), "command": commands[0]["command"],
+                "commands": commands,
                 "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
                 "optimizer": optimizer.state_dict(), "iteration": iteration, "wall_time_s": wall,
                 "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size}
 
     pending: dict[str, list[float]] = {}
     last_save = time.monotonic()
-    with progress_bar(ctx, enabled=progress) as bar:
+    with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
         task_id = bar.add_task("e-prop meta-training", total=config.iterations, completed=iteration, metrics="")
         while iteration < config.iterations:
             start = time.perf_counter()
@@ -132,6 +146,10 @@ def train(
             if time.monotonic() - last_save > config.checkpoint_every_s:
                 checkpointer.save(snapshot())
                 last_save = time.monotonic()
+            if stop.requested():
+                log.warning("training_stopped", iteration=iteration, signal=stop.signal,
+                            resume="rerun the same command")
+                break
     final = snapshot()
     checkpointer.save(final)
     return final

@@ -49,6 +49,11 @@ def test_arms_and_summary(checkpoint):
     assert set(s["rmse_position_cm_by_arm"]) == {"kinematic", "physical"}
     assert s["devices_reprogrammed"] > 0
     assert result.paths_m["physical"].shape == result.tasks.position_m.shape
+    # the motion measures are RMS of the commanded and the target velocities
+    expected = (result.omega_before[0] ** 2).mean(0).sqrt()
+    torch.testing.assert_close(result.omega_rms(before=True)[0], expected)
+    assert s["before_update"]["omega_rms"] == pytest.approx(result.omega_rms(before=True).mean(0).tolist())
+    assert min(s["target_omega_rms"]) > 0
 
 
 def test_cli_json(checkpoint, capsys):

@@ -92,3 +92,47 @@ def test_two_processes_train_like_one(tmp_path):
     assert two["world_size"] == 2 and two["iteration"] == 1
     a, b = _params(single), _params(two)
     assert (a - b).abs().gt(1e-6).float().mean() < 0.02
+
+
+def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    before = signal.getsignal(signal.SIGTERM)
+
+    def send_once_handled():  # never signal before training installs its handler
+        while signal.getsignal(signal.SIGTERM) is before:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    sender = threading.Thread(target=send_once_handled, daemon=True)
+    sender.start()
+    config = TrainConfig(iterations=10**6, batch=1, checkpoint_every_s=1e9, task=SHORT)
+    state = train(config, tmp_path, progress=False)
+    sender.join(5)
+    assert 0 < state["iteration"] < config.iterations
+    saved = read_checkpoint(tmp_path / "checkpoint.pt")
+    assert saved["iteration"] == state["iteration"]
+    assert torch.equal(_params(saved), _params(state))
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is removed afterwards
+
+
+def test_a_resume_with_other_settings_is_recorded(tmp_path, monkeypatch):
+    import sys
+
+    config = TrainConfig(iterations=1, batch=1, task=SHORT)
+    monkeypatch.setattr(sys, "argv", ["l2l", "eprop", "train", "--iterations", "1"])
+    train(config, tmp_path, progress=False)
+    train(config.model_copy(update={"iterations": 2}), tmp_path, progress=False)  # same command: no entry
+    monkeypatch.setattr(sys, "argv", ["l2l", "eprop", "train", "--iterations", "3", "--lr", "1e-4"])
+    state = train(config.model_copy(update={"iterations": 3, "lr": 1e-4}), tmp_path, progress=False)
+    assert state["command"] == "l2l eprop train --iterations 1"
+    assert state["commands"] == [
+        {"iteration": 0, "command": "l2l eprop train --iterations 1"},
+        {"iteration": 2, "command": "l2l eprop train --iterations 3 --lr 1e-4"},
+    ]
+    path = bundle(state, tmp_path / "b.pt")
+    assert read_checkpoint(path)["commands"] == state["commands"]
