@@ -11,12 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from l2l.maml.evaluate import (
-    bundled_checkpoint,
-    evaluate_on_backend,
-    load_meta_trained,
-    omniglot_test_tasks,
-)
+from l2l.maml.evaluate import bundled_checkpoint, evaluate_checkpoint, load_meta_trained
 from nmhw import available_backends
 
 
@@ -27,20 +22,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    meta = load_meta_trained(bundled_checkpoint(args.bits))
-    tasks, calibration = omniglot_test_tasks(args.tasks, seed=args.seed)
+    checkpoint = bundled_checkpoint(args.bits)
+    meta = load_meta_trained(checkpoint)
     print(f"{args.bits}-bit model, {meta.iteration} meta-iterations, {args.tasks} test tasks")
     for backend in [b for b in ("ideal", "quantized", "pcm") if b in available_backends()]:
-        result = evaluate_on_backend(
-            meta.model,
-            tasks,
-            backend=backend,
-            bits=meta.config["bits"],
-            inner_steps=meta.config["inner_steps"],
-            inner_lr=meta.config["inner_lr"],
-            seed=args.seed,
-            calibration=calibration,
-        )
+        # the same test tasks on every backend (seeded); the checkpoint's inner-loop settings
+        result = evaluate_checkpoint(checkpoint, backend=backend, tasks=args.tasks, seed=args.seed)
         steps = "  ".join(f"{100 * a:5.1f}" for a in result.accuracy)
         print(
             f"{backend:10s} accuracy after 0..4 updates: {steps}   devices/update {result.public()['devices_per_update']}"

@@ -141,11 +141,13 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
         rows.append(f"| study: {name} | {b} | {s} | {cm} | {robot} | — |")
     soft = results[SOFTWARE]
     moved, target = soft.omega_rms(before=True).mean(0), soft.target_omega_rms().mean(0)
-    rows += ["", (f"How much the arm moves before the update (no prior for the target; the study's "
-                  f"trainee barely moves): the software trainee commands an ω RMS of "
-                  f"{moved[0]:.3f} / {moved[1]:.3f} rad/s (base / shoulder) against the targets' "
-                  f"{target[0]:.3f} / {target[1]:.3f} rad/s, i.e. {moved[0] / target[0]:.0%} / "
-                  f"{moved[1] / target[1]:.0%} of the target's motion.")]
+    before = soft.rmse_velocity(before=True).mean(0)
+    rows += ["", (f"Before the update (no prior for the target; in the study the arm barely moves and "
+                  f"its RMSE is ≈ 0.6 rad/s): the software trainee's RMSE is {before[0]:.3f} / "
+                  f"{before[1]:.3f} rad/s (base / shoulder), against {target[0]:.3f} / {target[1]:.3f} "
+                  f"rad/s for an arm that does not move at all (the targets' RMS); it commands an ω RMS "
+                  f"of {moved[0]:.3f} / {moved[1]:.3f} rad/s, {moved[0] / target[0]:.0%} / "
+                  f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target (the trainee sees only the clock).")]
     return rows
 
 
