@@ -10,12 +10,14 @@ processes on a shared machine hits all of them alike; medians over rounds are re
 the load average. FLOPs counted: the body's conv multiply-adds (×2) — forward, weight
 gradient, and input gradient for every conv but the first (whose input needs none); the head
 and the elementwise ops (ReLU, batch norm, pooling) are left out, so the fraction is a lower
-bound on arithmetic done, and an honest measure of useful work.
+bound on arithmetic done, and an honest measure of useful work. The convs alone, on the same
+batches, show the ceiling those memory-bound elementwise ops leave room under.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import time
@@ -64,6 +66,26 @@ def per_task_loop(
             w = w - lr * g
         total = total + F.cross_entropy(h_q @ w.T, batch.query_y[t])
     return total / batch.tasks
+
+
+def convs_alone(model: OmniglotCNN, tasks: int, chunk: int) -> Callable[[], None]:
+    """Forward and backward of the body's convs only (no ReLU, batch norm or pooling), in
+    ``channels_last`` on the image batches the batched path gives them (50 per task)."""
+    convs = copy.deepcopy([m for m in model.features if isinstance(m, torch.nn.Conv2d)])
+    inputs = [
+        torch.rand(50 * min(chunk, tasks - start), 1, 28, 28).clone(
+            memory_format=torch.channels_last
+        )
+        for start in range(0, tasks, chunk)
+    ]
+
+    def run() -> None:
+        for h in inputs:
+            for conv in convs:
+                h = conv(h)
+            h.backward(torch.ones_like(h))
+
+    return run
 
 
 def matmul_probe(n: int = 2048) -> tuple[Callable[[], None], float]:
@@ -120,6 +142,10 @@ def main() -> None:
         runs[f"batched, task_chunk={chunk or 'all'}"] = step(lambda m=maml: m.meta_loss(batch)[0])
     loop = "per-task loop (baseline)"
     runs[loop] = step(lambda: per_task_loop(model, batch))
+    for chunk in args.chunks:
+        runs[f"convs alone, task_chunk={chunk or 'all'}"] = convs_alone(
+            model, args.meta_batch, chunk or args.meta_batch
+        )
     probe, probe_flops = matmul_probe()
     runs["matmul"] = probe
     load_before = os.getloadavg()[0]
@@ -139,10 +165,11 @@ def main() -> None:
         "MFLOP per image, forward + backward)"
     )
     for name, (t, cpu) in timings.items():
+        versus_loop = "" if name.startswith("convs") else f"  {timings[loop][0] / t:5.2f}× the loop"
         print(
             f"{name:28s} {t:7.3f} s/iteration (CPU {cpu:6.3f} s)  "
             f"{1e3 * t / args.meta_batch:6.1f} ms/task  {100 * work / t / rate:5.1f} % of matmul "
-            f"rate  {timings[loop][0] / t:5.2f}× the loop"
+            f"rate{versus_loop}"
         )
 
 

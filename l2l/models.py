@@ -50,55 +50,66 @@ class OmniglotCNN(nn.Module):
         ``contiguous`` would keep NCHW strides)."""
         groups, n = x.shape[:2]
         h = x.flatten(0, 1).clone(memory_format=torch.channels_last)
-        for m in self.features:
-            if isinstance(m, nn.BatchNorm2d):
-                h = group_batch_norm(h, groups, m.eps)
-            elif isinstance(m, nn.ReLU):
-                h = h.relu_()  # on the conv's fresh output, which nothing else keeps
-            else:
-                h = m(h)
+        convs = [m for m in self.features if isinstance(m, nn.Conv2d)]
+        norms = [m for m in self.features if isinstance(m, nn.BatchNorm2d)]
+        for conv, norm in zip(convs, norms, strict=True):
+            h = group_relu_batch_norm(conv(h), groups, norm.eps)
         return self.pool(h).view(groups, n, -1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.embed(x))
 
 
-def group_batch_norm(h: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
-    """Batch norm without affine parameters on ``groups`` consecutive equal batches of ``h``
-    (N, C, H, W), each normalised with its own (biased) batch statistics, as ``nn.BatchNorm2d``
-    in training mode does for one batch. Works on the NHWC view, so a ``channels_last`` input
-    needs no copy and the output keeps that layout. (PyTorch's own channels-last batch-norm
-    kernel is faster but accumulates carelessly: its features are ~10× further from a float64
-    reference than the NCHW kernel's, too far from the per-task loop's gradients.)"""
-    n, c, height, width = h.shape
-    y = _GroupBatchNorm.apply(h.permute(0, 2, 3, 1).reshape(groups, -1, c), eps)
-    return y.view(n, height, width, c).permute(0, 3, 1, 2)
+def group_relu_batch_norm(h: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+    """ReLU, then batch norm without affine parameters, on ``groups`` consecutive equal batches
+    of ``h`` (N, C, H, W), each normalised with its own (biased) batch statistics, as
+    ``nn.ReLU`` followed by ``nn.BatchNorm2d`` in training mode does for one batch. Works on the
+    NHWC view, so a ``channels_last`` input needs no copy and the output keeps that layout.
+    (PyTorch's own channels-last batch-norm kernel is faster but accumulates carelessly: its
+    features are ~10× further from a float64 reference than the NCHW kernel's, too far from the
+    per-task loop's gradients.)"""
+    return _GroupReluBatchNorm.apply(h, groups, eps)
 
 
-class _GroupBatchNorm(torch.autograd.Function):
-    """Normalise (groups, L, C) over L with two-pass statistics (mean, then the centred sum of
-    squares; float32 accumulation: features within ~2× the NCHW kernel's rounding error, which
-    accumulates in float64 at 15× the cost). The hand-written backward — the standard
-    dx = (dy − mean(dy) − ŷ·mean(dy·ŷ)) / σ — makes about five passes over the activations,
-    where autograd of the formula makes a dozen (outside the convs the body is memory bound). Differentiable once: when only the head adapts the body is never
-    differentiated twice; full-network MAML takes the generic path with ``nn.BatchNorm2d``."""
+def _groups_view(t: torch.Tensor, groups: int) -> torch.Tensor:
+    """(N, C, H, W) → (groups, N / groups · H · W, C): a view of a ``channels_last`` tensor
+    (of any other, a copy)."""
+    return t.permute(0, 2, 3, 1).reshape(groups, -1, t.shape[1])
+
+
+class _GroupReluBatchNorm(torch.autograd.Function):
+    """ReLU and batch norm as one autograd node (outside the convs the body is bound by memory
+    traffic). Statistics of the (groups, L, C) view in two passes (mean, then the centred sum
+    of squares; float32 accumulation: features within ~2× the NCHW kernel's rounding error,
+    which accumulates in float64 at 15× the cost). The hand-written backward — the standard
+    dx = (dy − mean(dy) − ŷ·mean(dy·ŷ)) / σ, masked where the saved conv output is ≤ 0 —
+    computes in one fresh tensor, in place, where separate ReLU and batch-norm nodes allocated
+    three. Differentiable once: when only the head adapts the body is never differentiated
+    twice; full-network MAML takes the generic path with ``nn.BatchNorm2d``."""
 
     @staticmethod
-    def forward(ctx, v: torch.Tensor, eps: float) -> torch.Tensor:
-        y = v - v.mean(dim=1, keepdim=True)
-        scale = torch.rsqrt(torch.linalg.vecdot(y, y, dim=1).unsqueeze(1) / v.shape[1] + eps)
-        y.mul_(scale)
-        ctx.save_for_backward(y, scale)
+    def forward(ctx, h: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
+        y = h.relu().contiguous(memory_format=torch.channels_last)  # so that v is a view
+        v = _groups_view(y, groups)
+        v.sub_(v.mean(dim=1, keepdim=True))
+        scale = torch.rsqrt(torch.linalg.vecdot(v, v, dim=1).unsqueeze(1) / v.shape[1] + eps)
+        v.mul_(scale)
+        ctx.groups = groups
+        ctx.save_for_backward(h, y, scale)
         return y
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, dy: torch.Tensor) -> tuple[torch.Tensor, None]:
-        y, scale = ctx.saved_tensors
-        mean_dy = dy.mean(dim=1, keepdim=True)
-        mean_dy_y = torch.linalg.vecdot(dy, y, dim=1).unsqueeze(1) / y.shape[1]
-        dv = torch.addcmul(-mean_dy * scale, y, -mean_dy_y * scale)
-        return dv.addcmul_(dy, scale), None
+    def backward(ctx, dy: torch.Tensor) -> tuple[torch.Tensor, None, None]:
+        h, y, scale = ctx.saved_tensors
+        dy_v, y_v = _groups_view(dy, ctx.groups), _groups_view(y, ctx.groups)
+        dx = torch.mul(dy, y, out=torch.empty_like(y))  # dy·ŷ, then overwritten by dx
+        dx_v = _groups_view(dx, ctx.groups)
+        mean_dy_y = dx_v.mean(dim=1, keepdim=True)
+        mean_dy = dy_v.mean(dim=1, keepdim=True)
+        torch.addcmul(-mean_dy * scale, y_v, -mean_dy_y * scale, out=dx_v)
+        dx_v.addcmul_(dy_v, scale)
+        return torch.ops.aten.threshold_backward.grad_input(dx, h, 0, grad_input=dx), None, None
 
 
 def omniglot_cnn(ways: int = 5) -> OmniglotCNN:

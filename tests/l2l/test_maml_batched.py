@@ -11,7 +11,7 @@ from torch import nn
 from l2l.maml.algorithm import MAML
 from l2l.maml.evaluate import bundled_checkpoint, load_meta_trained
 from l2l.maml.train import StochasticQuantizer
-from l2l.models import OmniglotCNN, group_batch_norm
+from l2l.models import OmniglotCNN, group_relu_batch_norm
 from l2l.omniglot.tasks import TaskBatch
 
 
@@ -150,16 +150,26 @@ def test_embed_groups_equals_embed_per_group():
         torch.testing.assert_close(g, w, atol=1e-10, rtol=1e-9)
 
 
-def test_group_batch_norm_is_batch_norm_per_group():
-    h = torch.randn(12, 7, 5, 5, dtype=torch.float64).relu().mul(3).add(0.5)
+def test_group_relu_batch_norm_is_relu_and_batch_norm_per_group():
+    gen = torch.Generator().manual_seed(0)  # no entry within gradcheck's step of the ReLU kink
+    h = torch.randn(12, 7, 5, 5, dtype=torch.float64, generator=gen).mul(3).add(0.5)
     h = h.clone(memory_format=torch.channels_last).requires_grad_()
-    y = group_batch_norm(h, 3, 1e-5)
+    y = group_relu_batch_norm(h, 3, 1e-5)
     bn = nn.BatchNorm2d(7, affine=False, track_running_stats=False).double()
-    torch.testing.assert_close(y, torch.cat([bn(part) for part in h.chunk(3)]), atol=1e-12, rtol=0)
+    want = torch.cat([bn(part.relu()) for part in h.chunk(3)])
+    torch.testing.assert_close(y, want, atol=1e-12, rtol=0)
     assert y.is_contiguous(memory_format=torch.channels_last)
-    assert torch.autograd.gradcheck(lambda t: group_batch_norm(t, 3, 1e-5), (h,))
+    assert torch.autograd.gradcheck(lambda t: group_relu_batch_norm(t, 3, 1e-5), (h,))
+    # any layout in, any gradient layout back: the same numbers
+    weights = torch.randn(want.shape, dtype=torch.float64, generator=gen)
+    (g_want,) = torch.autograd.grad((want * weights).sum(), h)
+    flat = h.detach().contiguous().requires_grad_()
+    out = group_relu_batch_norm(flat, 3, 1e-5)
+    (g_flat,) = torch.autograd.grad((out * weights.contiguous()).sum(), flat)
+    torch.testing.assert_close(out, want, atol=1e-12, rtol=0)
+    torch.testing.assert_close(g_flat, g_want, atol=1e-12, rtol=0)
     # differentiable once only: a second derivative raises instead of being silently wrong
-    (g,) = torch.autograd.grad(group_batch_norm(h, 3, 1e-5).pow(3).sum(), h, create_graph=True)
+    (g,) = torch.autograd.grad(group_relu_batch_norm(h, 3, 1e-5).pow(3).sum(), h, create_graph=True)
     with pytest.raises(RuntimeError):
         g.sum().backward()
 
