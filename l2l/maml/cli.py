@@ -16,6 +16,10 @@ from nmhw.logs import get_logger
 
 log = get_logger(__name__)
 
+CPU_TASK_CHUNK = 4
+"""Tasks per conv-body call on CPU: the fastest in ``benchmarks/bench_maml.py`` on the dev machine
+(one call for the whole meta-batch overflows the cache; results are the same either way)."""
+
 TRAIN_FIELDS = (
     "bits", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps", "inner_lr",
     "meta_lr", "first_order", "adapt", "split", "seed", "val_every", "val_tasks",
@@ -52,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--task-chunk",
         type=int,
-        help="tasks per conv-body call (default: all; 4 was fastest on the 2-core dev machine)",
+        help="tasks per conv-body call (default: 4 on CPU, where it measured fastest "
+        "(benchmarks/bench_maml.py); all at once on CUDA)",
     )
     t.add_argument("--data-dir", type=Path, help="folder with the Omniglot zips or folders")
     t.add_argument("--no-progress", action="store_true")
@@ -138,7 +143,7 @@ def run_train(args: argparse.Namespace) -> int:
         command=shlex.join(["l2l", "maml", *sys.argv[sys.argv.index("train") :]])
         if "train" in sys.argv
         else "l2l maml train",
-        task_chunk=args.task_chunk,
+        task_chunk=args.task_chunk or (None if device.type == "cuda" else CPU_TASK_CHUNK),
     )
     if state is not None:
         trainer.load_state_dict(state)

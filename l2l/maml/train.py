@@ -25,6 +25,7 @@ from l2l.omniglot.tasks import TaskSampler
 from l2l.training import (
     Checkpointer,
     DistributedContext,
+    GracefulStop,
     all_reduce_mean,
     average_gradients,
     progress_bar,
@@ -232,10 +233,12 @@ class MetaTrainer:
         on_iteration: Callable[[MetaTrainer], None] | None = None,
     ) -> None:
         """Train until ``config.iterations``, checkpointing every ``checkpoint_every_s`` seconds
-        and at the end. ``on_iteration`` runs after each step (tests use it to simulate a kill)."""
+        and at the end; SIGTERM or Ctrl-C stops after the current step and saves
+        (:class:`~l2l.training.GracefulStop`). ``on_iteration`` runs after each step (tests use it
+        to simulate a kill)."""
         cfg = self.config
         last_save = time.monotonic()
-        with progress_bar(self.ctx, enabled=progress) as bar:
+        with progress_bar(self.ctx, enabled=progress) as bar, GracefulStop(self.ctx) as stop:
             task = bar.add_task(
                 f"maml {cfg.bits}-bit", total=cfg.iterations, completed=self.iteration, metrics=""
             )
@@ -260,4 +263,8 @@ class MetaTrainer:
                 if time.monotonic() - last_save >= checkpoint_every_s:
                     self.save()
                     last_save = time.monotonic()
+                if stop.requested():
+                    log.warning("training_stopped", iteration=self.iteration, signal=stop.signal,
+                                resume="rerun the same command")
+                    break
         self.save()

@@ -59,6 +59,22 @@ def test_killed_run_resumes_exactly(tmp_path, bits):
     assert ckpt.load()["iteration"] == 3
 
 
+def test_sigterm_stops_after_the_step_with_a_checkpoint(tmp_path):
+    import os
+    import signal
+
+    def terminate_at_2(trainer: MetaTrainer) -> None:
+        if trainer.iteration == 2:
+            os.kill(os.getpid(), signal.SIGTERM)  # handled: the run finishes this step and saves
+
+    before = signal.getsignal(signal.SIGTERM)
+    ckpt = Checkpointer(tmp_path / "checkpoint.pt")
+    trainer = MetaTrainer(_tiny(iterations=10), _images(), checkpointer=ckpt)
+    trainer.run(progress=False, checkpoint_every_s=1e9, on_iteration=terminate_at_2)
+    assert trainer.iteration == 2 and ckpt.load()["iteration"] == 2
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 def test_resume_refuses_other_settings(tmp_path):
     trainer = MetaTrainer(_tiny(iterations=1), _images())
     trainer.run(progress=False)
