@@ -6,9 +6,10 @@ Starts ``nmhw serve --backend ideal --cores 2`` in a subprocess (127.0.0.1, ephe
 then
 
 1. *overhead*: one client, ``matvec`` at ``--batch`` on a 256 × 256 core; local ``ideal``, remote,
-   remote without the network (both ends' code in this process, no sockets) and a bare ZeroMQ
-   echo of the same bytes (the transport alone, a floor for remote) timed alternately, so
-   machine load hits all alike; medians and their ratios to local;
+   remote without the network (both ends' code in this process, no sockets), a bare ZeroMQ
+   echo of the same bytes (the transport alone) and the same round trip to a process that
+   does nothing but ``x @ W`` (a floor for remote) timed alternately, so machine load hits all
+   alike; medians and their ratios to local;
 2. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
    ``--requests`` matvecs of distinct random inputs, stopping at ``--max-seconds`` at the latest;
    every reply is checked bit for bit against ``x @ W`` computed here, so a lost, failed or
@@ -56,28 +57,36 @@ def start_server(token_file: Path, threads: int, cores: int) -> tuple[subprocess
 
 
 ECHO_SERVER = """
-import zmq
+import sys
+import numpy as np, torch, zmq
+torch.set_num_threads(1)
 sock = zmq.Context().socket(zmq.ROUTER)
 print(sock.bind_to_random_port("tcp://127.0.0.1"), flush=True)
+w = torch.rand(256, 256)
 while True:
-    sock.send_multipart(sock.recv_multipart(copy=False), copy=False)
+    frames = sock.recv_multipart(copy=False)
+    if sys.argv[1] == "matvec":  # the header goes back as it came, the batch times w
+        frames[2] = (torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(-1, 256)) @ w).numpy()
+    sock.send_multipart(frames, copy=False)
 """
 
 
 class Echo:
     """A bare ZeroMQ round trip of a matvec request's frames, sent back as they came (the reply
     of a matvec has the same size): the transport's share of a remote call, with no code at
-    either end."""
+    either end. With ``matvec=True`` the far end also multiplies the batch by a weight matrix,
+    with nothing else: the floor for any server that computes the product in another process."""
 
-    def __init__(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER], stdout=subprocess.PIPE, text=True)
+    def __init__(self, matvec: bool = False) -> None:
+        mode = "matvec" if matvec else "echo"
+        self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, mode], stdout=subprocess.PIPE, text=True)
         self.sock = zmq.Context.instance().socket(zmq.DEALER)
         self.sock.linger = 0
         self.sock.connect(f"tcp://127.0.0.1:{int(self.proc.stdout.readline())}")
 
     def matvec(self, x: torch.Tensor) -> None:
         header = {"v": PROTOCOL_VERSION, "id": 0, "op": "matvec", "token": "x" * 43, "core": 0}
-        self.sock.send_multipart(pack(header, arrays=(x,), args={"rows": [0, 256], "cols": [0, 256]}))
+        self.sock.send_multipart(pack(header, arrays=(x,), args={"rows": None, "cols": None}))
         self.sock.recv_multipart(copy=False)
 
     def close(self) -> None:
@@ -97,9 +106,6 @@ class InProcessSocket:
     def send_multipart(self, frames, **_):
         self.reply = self.server.handle(frames)
 
-    def poll(self, *_):
-        return True
-
     def recv_multipart(self, **_):
         return self.reply
 
@@ -117,7 +123,7 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
     in_process = CoreServer(HostedCores([nmhw.create_core("ideal") for _ in range(2)]), token=token)
     no_network = nmhw.create_core("remote", url=url, token_file=token_file, core=1)
     no_network.connection._socket = InProcessSocket(in_process)
-    echo = Echo()
+    echo, bare = Echo(), Echo(matvec=True)
     cores = {"local": local, "remote": remote, "remote, no network": no_network}
     for core in cores.values():
         core.program(w)
@@ -126,7 +132,7 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
     # Local runs right after the CPU-bound in-process call, as before the echo was added: a call
     # right after one that waited on a socket finds its caches cold, which would slow local down.
     calls = {"local": local.matvec, "remote": remote.matvec, "ZeroMQ echo, same bytes": echo.matvec,
-             "remote, no network": no_network.matvec}
+             "ZeroMQ + bare x @ W": bare.matvec, "remote, no network": no_network.matvec}
     times: dict[str, list[float]] = {name: [] for name in calls}
     for _ in range(repeats):
         for name, call in calls.items():
@@ -140,6 +146,7 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
     print("  (goal: remote <= 3 x local)")
     remote.close()
     echo.close()
+    bare.close()
 
 
 def load(url: str, token_file: Path, clients: int, requests: int, batch: int, max_seconds: float,

@@ -25,11 +25,13 @@ from nmhw.remote.protocol import (
     IDEMPOTENT_OPS,
     PROTOCOL_VERSION,
     Reply,
+    check_frames,
     decode_arrays,
     decode_tree,
     error_from_wire,
     pack,
-    unpack,
+    parse_header,
+    read_header,
     validate,
 )
 
@@ -65,11 +67,12 @@ class Connection:
         sock.linger = 0
         sock.copy_threshold = COPY_BELOW_BYTES
         sock.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
-        if "[" in self.url:
+        if self.url.startswith("tcp://["):
             sock.ipv6 = True
         if self._server_public_key is not None:
             sock.curve_serverkey = self._server_public_key
             sock.curve_publickey, sock.curve_secretkey = zmq.curve_keypair()
+        sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
         sock.connect(self.url)
         return sock
 
@@ -106,23 +109,36 @@ class Connection:
 
     def _exchange(self, frames: list[Any], rid: int) -> tuple[Reply, list[Any]] | None:
         """Send ``frames`` and wait for the reply to ``rid``; None on timeout."""
-        assert self._socket is not None
+        sock = self._socket
+        assert sock is not None
         deadline = time.monotonic() + self.timeout_s
         try:
-            self._socket.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
+            sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
         except zmq.Again:
             time.sleep(min(self.timeout_s, 0.1))
             return None
-        while (remaining := deadline - time.monotonic()) > 0:
-            if not self._socket.poll(max(1, int(remaining * 1000))):
-                break
-            header, raw = unpack(self._socket.recv_multipart(copy=False), self.max_message_bytes)
-            reply = validate(Reply, header, "reply header from the server")
-            if reply.id not in (rid, None):
+        # A blocking receive bounded by RCVTIMEO (timeout_s, set when the socket is made) costs
+        # less per call than a poll before each receive; only a stale reply shortens it.
+        shortened = False
+        try:
+            while True:
+                try:
+                    views = check_frames(sock.recv_multipart(copy=False), self.max_message_bytes)
+                except zmq.Again:
+                    return None
+                reply = parse_header(Reply, views[0]) or validate(
+                    Reply, read_header(views[0]), "reply header from the server"
+                )
+                if reply.id in (rid, None):
+                    return reply, decode_arrays(reply.arrays, views[1:])
                 log.debug("stale_reply_dropped", url=self.url, id=reply.id)
-                continue
-            return reply, decode_arrays(reply.arrays, raw)
-        return None
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                sock.rcvtimeo, shortened = max(1, int(remaining * 1000)), True
+        finally:
+            if shortened:
+                sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
 
     def _timeout_message(self, op: str, attempts: int) -> str:
         hint = "check that `nmhw serve` runs there and is reachable"

@@ -155,13 +155,13 @@ class RemoteCore(MVMCore):
         return self._matvec(x, rs, self._region(cols, self.config.cols, "cols"))
 
     def _read(self, rows: slice, cols: slice) -> torch.Tensor:
-        return self._call("read", _span_args(rows, cols))
+        return self._call("read", _span_args(rows, cols, self.shape))
 
     def _matvec(self, x: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
         """One request per batch; a batch larger than the server's message limit goes in chunks."""
         per_vector = 4 * max(x.shape[1], cols.stop - cols.start)
         chunk = max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
-        args = _span_args(rows, cols)
+        args = _span_args(rows, cols, self.shape)
         if x.shape[0] <= chunk:
             return self._call("matvec", args, (x,))
         return torch.cat([self._call("matvec", args, (x[i : i + chunk],)) for i in range(0, x.shape[0], chunk)])
@@ -190,8 +190,12 @@ class RemoteCore(MVMCore):
         return f"<RemoteCore core {self.config.core} at {self.config.url}: {d.backend} {d.rows}x{d.cols}>"
 
 
-def _span_args(rows: slice, cols: slice) -> dict[str, list[int]]:
-    return {"rows": [rows.start, rows.stop], "cols": [cols.start, cols.stop]}
+def _span_args(rows: slice, cols: slice, shape: tuple[int, int]) -> dict[str, list[int] | None]:
+    """The protocol's regions; a whole axis goes as null, which both ends handle with less work."""
+    return {
+        "rows": None if rows == slice(0, shape[0]) else [rows.start, rows.stop],
+        "cols": None if cols == slice(0, shape[1]) else [cols.start, cols.stop],
+    }
 
 
 # Hosted cores in use by this process's remote cores, per URL (a multiset: explicit indices may

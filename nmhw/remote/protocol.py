@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -77,8 +77,14 @@ class ArraySpec(_Strict):
     shape: Annotated[list[NonNegativeInt], Field(max_length=MAX_NDIM)]
 
 
-class Request(_Strict):
+class _Header(_Strict):
     v: int
+
+
+HeaderT = TypeVar("HeaderT", bound=_Header)
+
+
+class Request(_Header):
     id: int
     op: Op
     token: str | None = None
@@ -92,8 +98,7 @@ class ErrorInfo(_Strict):
     message: str
 
 
-class Reply(_Strict):
-    v: int
+class Reply(_Header):
     id: int | None
     ok: bool
     result: Any = None
@@ -246,28 +251,40 @@ def pack(header: dict[str, Any], *, arrays: Sequence[Any] = (), **trees: Any) ->
     out: list[np.ndarray] = []
     for a in arrays:
         encode_tree(a, out)
-    body = {**header, **{key: encode_tree(tree, out) for key, tree in trees.items()}}
-    body["arrays"] = [{"dtype": DTYPE_NAMES[a.dtype], "shape": list(a.shape)} for a in out]
+    body = dict(header)
+    for key, tree in trees.items():  # plain loops: a comprehension is one more call per message
+        body[key] = encode_tree(tree, out)
+    specs = body["arrays"] = []
+    for a in out:
+        specs.append({"dtype": DTYPE_NAMES[a.dtype], "shape": list(a.shape)})
     # NaN is written as Python's json writes it (the core refuses it); arrays go as their buffers.
     return [to_json(body, inf_nan_mode="constants"), *out]
 
 
-def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any], list[memoryview]]:
-    """The JSON header (version checked) and the raw array frames of a message, sizes bounded."""
+def check_frames(frames: Sequence[Any], max_message_bytes: int) -> list[memoryview]:
+    """Views of a message's frames, after its frame count and sizes are checked."""
     if not frames:
         raise ProtocolError("empty message")
     if len(frames) > MAX_ARRAYS + 1:
         raise ProtocolError(f"{len(frames)} frames; a message has a header and at most {MAX_ARRAYS} arrays")
-    views = [memoryview(f) for f in frames]
-    total = sum(v.nbytes for v in views)
+    views = []
+    total = 0
+    for f in frames:
+        views.append(v := memoryview(f))
+        total += v.nbytes
     if total > max_message_bytes:
         raise ProtocolError(
             f"message of {total} bytes exceeds the limit of {max_message_bytes}; send smaller blocks"
         )
     if views[0].nbytes > MAX_HEADER_BYTES:
         raise ProtocolError(f"header of {views[0].nbytes} bytes exceeds {MAX_HEADER_BYTES}")
+    return views
+
+
+def read_header(view: memoryview) -> dict[str, Any]:
+    """The JSON object in a header frame, its protocol version checked."""
     try:
-        header = from_json(views[0].tobytes())
+        header = from_json(view.tobytes())
     except ValueError:
         raise ProtocolError("frame 0 is not a UTF-8 JSON header; is this an nmhw client/server?") from None
     if not isinstance(header, dict):
@@ -277,7 +294,25 @@ def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any
             f"protocol version {header.get('v')!r} received, this side speaks {PROTOCOL_VERSION}; "
             "install matching nmhw versions on client and server"
         )
-    return header, views[1:]
+    return header
+
+
+def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any], list[memoryview]]:
+    """The JSON header (version checked) and the raw array frames of a message, sizes bounded."""
+    views = check_frames(frames, max_message_bytes)
+    return read_header(views[0]), views[1:]
+
+
+def parse_header(model: type[HeaderT], view: memoryview) -> HeaderT | None:
+    """``view`` parsed and validated as ``model`` in one pass (pydantic-core reads the JSON
+    straight into the model), or None if it is not a valid header of this protocol version:
+    the caller then takes the step-by-step path (:func:`read_header`, :func:`validate`), whose
+    errors say what is wrong. Both paths accept exactly the same headers."""
+    try:
+        header = model.model_validate_json(view.tobytes())
+    except ValidationError:
+        return None
+    return header if header.v == PROTOCOL_VERSION else None
 
 
 def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> list[torch.Tensor]:
@@ -296,8 +331,11 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
                 f"array {i} ({spec.dtype}, shape {spec.shape}) needs {expected} bytes, its frame has "
                 f"{frame.nbytes} (truncated or padded)"
             )
-        # A bool frame may hold any byte; normalise to 0/1 rather than trust it.
-        arr = np.frombuffer(frame, np.uint8) != 0 if spec.dtype == "bool" else np.frombuffer(frame, dtype)
-        arr = arr.reshape(spec.shape)
-        tensors.append(torch.from_numpy(arr if arr.flags.writeable else arr.copy()))
+        if spec.dtype == "bool":  # a bool frame may hold any byte; normalise to 0/1 rather than trust it
+            arr = np.frombuffer(frame, np.uint8) != 0
+        else:
+            arr = np.frombuffer(frame, dtype)
+            if frame.readonly:
+                arr = arr.copy()
+        tensors.append(torch.from_numpy(arr.reshape(spec.shape)))
     return tensors

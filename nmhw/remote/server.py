@@ -2,7 +2,8 @@
 
 Clients talk to a ROUTER socket owned by one thread, which checks each request in order: size
 and frame limits, the JSON header and protocol version, the bearer token, the header's schema,
-each array's bytes against its declared dtype and shape. A request that leaves its core unchanged
+each array's bytes against its declared dtype and shape (a well-formed header is parsed and
+validated in one pass, then its token checked; errors come in the order above). A request that leaves its core unchanged
 (``matvec``, ``read``, ...) it then runs itself when the core's lock is free, so the common round
 trip crosses no thread inside the server. A request that changes a core (and writes its state to
 disk) or finds its core busy goes to a pool of worker threads; a worker's reply comes back to the
@@ -37,10 +38,12 @@ from nmhw.remote.protocol import (
     PROTOCOL_VERSION,
     Hello,
     Request,
+    check_frames,
     decode_arrays,
     error_code,
     pack,
-    unpack,
+    parse_header,
+    read_header,
     validate,
 )
 
@@ -214,15 +217,24 @@ class CoreServer:
         rid = None
         op = None
         try:
-            header, raw = unpack(frames, self.max_message_bytes)
-            rid = header.get("id") if type(header.get("id")) is int else None
-            if not token_matches(header.get("token"), self._token):
+            views = check_frames(frames, self.max_message_bytes)
+            # A well-formed header is parsed and validated in one pass; any other is taken apart
+            # step by step, its token checked before its schema: a stranger learns nothing more.
+            request = parse_header(Request, views[0])
+            if request is None:
+                header = read_header(views[0])
+                rid = header.get("id") if type(header.get("id")) is int else None
+                token = header.get("token")
+            else:
+                rid, token = request.id, request.token
+            if not token_matches(token, self._token):
                 raise AuthenticationError(
                     "missing or wrong bearer token; pass the token the server was started with"
                 )
-            request = validate(Request, header, "request header")
+            if request is None:
+                request = validate(Request, header, "request header")
             op = request.op
-            tensors = decode_arrays(request.arrays, raw)
+            tensors = decode_arrays(request.arrays, views[1:])
             if op == "hello":
                 validate(OP_ARGS[op], request.args, "hello arguments")
                 result = self.hello()

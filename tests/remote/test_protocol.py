@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from pydantic_core import to_json
 
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.protocol import (
@@ -17,6 +18,8 @@ from nmhw.remote.protocol import (
     decode_arrays,
     decode_tree,
     pack,
+    parse_header,
+    read_header,
     unpack,
     validate,
 )
@@ -98,19 +101,40 @@ def test_malformed_messages_are_refused(frames, match):
         unpack(frames, LIMIT)
 
 
-@pytest.mark.parametrize(
-    "header",
-    [
-        {"v": 1, "id": "7", "op": "read"},
-        {"v": 1, "id": True, "op": "read"},
-        {"v": 1, "id": 7, "op": "__import__"},
-        {"v": 1, "id": 7, "op": "read", "extra": 1},
-        {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "object", "shape": [1]}]},
-        {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "float32", "shape": [-1]}]},
-        {"v": 1, "id": 7, "op": "read", "core": -1},
-    ],
-    ids=["str-id", "bool-id", "unknown-op", "extra-field", "bad-dtype", "negative-shape", "negative-core"],
-)
+BAD_REQUEST_HEADERS = {
+    "str-id": {"v": 1, "id": "7", "op": "read"},
+    "bool-id": {"v": 1, "id": True, "op": "read"},
+    "float-id": {"v": 1, "id": 7.0, "op": "read"},
+    "unknown-op": {"v": 1, "id": 7, "op": "__import__"},
+    "extra-field": {"v": 1, "id": 7, "op": "read", "extra": 1},
+    "bad-dtype": {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "object", "shape": [1]}]},
+    "negative-shape": {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "float32", "shape": [-1]}]},
+    "negative-core": {"v": 1, "id": 7, "op": "read", "core": -1},
+}
+
+
+@pytest.mark.parametrize("header", BAD_REQUEST_HEADERS.values(), ids=BAD_REQUEST_HEADERS.keys())
 def test_request_headers_are_validated_strictly(header):
     with pytest.raises(ProtocolError, match="invalid request"):
         validate(Request, header, "request header")
+
+
+GOOD_REQUEST_HEADERS = [
+    {"v": 1, "id": 7, "op": "hello"},
+    {"v": 1, "id": 7, "op": "matvec", "token": "t", "core": 0, "args": {"rows": None, "cols": [0, 5]},
+     "arrays": [{"dtype": "float32", "shape": [2, 5]}]},
+    {"v": 1, "id": 2**40, "op": "advance_time", "core": 1, "args": {"seconds": float("nan")}},
+]
+
+
+@pytest.mark.parametrize("header", [*GOOD_REQUEST_HEADERS, *BAD_REQUEST_HEADERS.values(), {"v": 2, "id": 7, "op": "hello"}])
+def test_the_one_pass_header_parse_accepts_exactly_what_the_step_by_step_path_does(header):
+    frame = memoryview(to_json(header, inf_nan_mode="constants"))
+    try:
+        expected = validate(Request, read_header(frame), "request header")
+    except ProtocolError:
+        expected = None
+    got = parse_header(Request, frame)
+    assert (got is None) == (expected is None)
+    if expected is not None:  # equal field by field (NaN compared as NaN)
+        assert repr(got) == repr(expected)

@@ -13,6 +13,7 @@ import zmq
 import zmq.auth
 
 import nmhw
+from backends.remote.connection import Connection
 from nmhw.errors import ConfigError, CoreInputError, StateError
 from nmhw.remote import AuthenticationError, HostedCores, ProtocolError, RemoteTimeoutError
 from nmhw.remote.hosting import BUSY
@@ -218,6 +219,41 @@ def test_no_server_means_a_bounded_timeout():
     with pytest.raises(RemoteTimeoutError, match="no reply"):
         nmhw.create_core("remote", url=f"127.0.0.1:{port}", token=TOKEN, timeout_s=0.3, retries=2)
     assert time.monotonic() - start < 5
+
+
+def test_stale_replies_are_dropped_and_the_deadline_still_holds():
+    """A reply to an earlier request is skipped; a peer that sends only such replies cannot keep
+    the client waiting past its timeout."""
+    router = zmq.Context.instance().socket(zmq.ROUTER)
+    router.linger = 0
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+
+    def reply(peer: bytes, rid: int, result: str) -> None:
+        router.send_multipart([peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)])
+
+    def serve() -> None:
+        peer, header = router.recv_multipart()
+        rid = json.loads(header)["id"]
+        reply(peer, rid - 1, "stale")
+        reply(peer, rid, "fresh")
+        peer, header = router.recv_multipart()
+        for _ in range(4):  # stale replies only, 0.3 s apart
+            reply(peer, json.loads(header)["id"] - 1, "stale")
+            time.sleep(0.3)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
+    try:
+        assert connection.call("status", core=0) == "fresh"
+        start = time.monotonic()
+        with pytest.raises(RemoteTimeoutError, match="no reply"):
+            connection.call("status", core=0)
+        assert 0.9 < time.monotonic() - start < 1.6
+    finally:
+        connection.close()
+        thread.join(timeout=10)
+        router.close()
 
 
 def test_client_reconnects_after_a_server_restart(tmp_path):
