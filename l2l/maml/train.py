@@ -40,6 +40,9 @@ CHECKPOINT_FORMAT = "l2l.maml/1"
 VALIDATION_SEED = 10_000
 RUNTIME_FIELDS = {"iterations", "val_every", "val_tasks"}
 """Settings that may change on resume: they do not alter the training trajectory."""
+SCHEDULE_FIELDS = {"meta_lr"}
+"""Settings a resume may change on purpose (a learning-rate step, say): the trajectory changes
+from that iteration on, which the checkpoint's command history records."""
 
 
 class TrainConfig(BaseModel):
@@ -165,8 +168,9 @@ class MetaTrainer:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("format") != CHECKPOINT_FORMAT:
             raise StateError(f"not a MAML checkpoint (format {state.get('format')!r})")
-        saved = {k: v for k, v in state["config"].items() if k not in RUNTIME_FIELDS}
-        mine = {k: v for k, v in self.config.model_dump().items() if k not in RUNTIME_FIELDS}
+        free = RUNTIME_FIELDS | SCHEDULE_FIELDS
+        saved = {k: v for k, v in state["config"].items() if k not in free}
+        mine = {k: v for k, v in self.config.model_dump().items() if k not in free}
         if saved != mine:
             diff = {k: (saved.get(k), mine.get(k)) for k in mine if saved.get(k) != mine.get(k)}
             raise ConfigError(
@@ -174,6 +178,11 @@ class MetaTrainer:
             )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
+        for group in self.optimizer.param_groups:  # the saved state carries the old rate
+            group["lr"] = self.config.meta_lr
+        if state["config"]["meta_lr"] != self.config.meta_lr:
+            log.warning("meta_lr_changed", iteration=int(state["iteration"]),
+                        saved=state["config"]["meta_lr"], now=self.config.meta_lr)
         self.sampler.set_state(state["sampler"])
         if self.quantizer is not None:
             self.quantizer.generator.set_state(state["quantizer"])

@@ -86,6 +86,20 @@ def test_resume_refuses_other_settings(tmp_path):
     assert longer.iteration == 1
 
 
+def test_resume_may_step_the_meta_learning_rate():
+    trainer = MetaTrainer(_tiny(iterations=1), _images())
+    trainer.run(progress=False)
+    same, lower = MetaTrainer(_tiny(iterations=2), _images()), MetaTrainer(_tiny(iterations=2, meta_lr=1e-4), _images())
+    for t in (same, lower):
+        t.load_state_dict(trainer.state_dict())
+        t.run(progress=False)
+    assert [g["lr"] for g in lower.optimizer.param_groups] == [1e-4]
+    assert lower.state_dict()["config"]["meta_lr"] == 1e-4
+    step = {n: (a - b).abs().sum() for (n, a), b in zip(same.model.named_parameters(), trainer.model.parameters())}
+    small = {n: (a - b).abs().sum() for (n, a), b in zip(lower.model.named_parameters(), trainer.model.parameters())}
+    assert all(small[n] < step[n] for n in step)  # Adam's step scales with the rate
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
