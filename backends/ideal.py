@@ -20,7 +20,6 @@ class IdealCore(MVMCore):
     def _program(self, weights, rows, cols, mask):
         block = self.weights[rows, cols]
         block[mask] = weights[mask]
-        return None
 
     def _read(self, rows, cols):
         return self.weights[rows, cols].clone()

@@ -41,7 +41,6 @@ class QuantizedCore(MVMCore):
         self.levels[rows, cols] = torch.where(mask, k, self.levels[rows, cols])
         step_full = step.expand_as(weights)
         self.step[rows, cols] = torch.where(mask, step_full, self.step[rows, cols])
-        return None
 
     def _read(self, rows, cols):
         return self.levels[rows, cols].to(torch.float32) * self.step[rows, cols]

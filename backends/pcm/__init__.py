@@ -5,10 +5,9 @@ Device statistics come from published fits (``preset="hermes"`` or ``"pcmlike"``
 ``docs/pcm.md`` for the model, the constants with their sources and the conventions.
 """
 
-from nmhw import hookimpl
-
 from backends.pcm.config import HERMES, PCMLIKE, PRESETS, DevicePreset, PCMConfig
 from backends.pcm.core import PCMCore
+from nmhw import hookimpl
 
 __all__ = ["HERMES", "PCMLIKE", "PRESETS", "DevicePreset", "PCMConfig", "PCMCore", "nmhw_register_backends"]
 

@@ -19,13 +19,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
 
-from backends.pcm.config import PRESETS  # noqa: E402
-from nmhw import create_core  # noqa: E402
-from nmhw.metrics import relative_error  # noqa: E402
+from backends.pcm.config import PRESETS
+from nmhw import create_core
+from nmhw.metrics import relative_error
 
 YEAR_S = 365 * 86400.0
 AIHWKIT_ANCHOR = {"fresh": 0.063, "day": 0.348, "day_compensated": 0.113}

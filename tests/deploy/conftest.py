@@ -6,7 +6,6 @@ import pytest
 import torch
 
 
-
 @pytest.fixture(autouse=True)
 def _one_thread():
     """The machine is shared: keep each test to one intra-op thread."""
