@@ -2,8 +2,9 @@
 
 The study's "4 bit" abstraction of a PCM cell without the device physics. Each programmed
 block has, per column, a step ``s = max|w| / (2^(b-1) - 1)``; a weight becomes ``k·s`` with
-integer ``k ∈ [-2^(b-1), 2^(b-1) - 1]`` chosen as ``floor(w/s + u)``, ``u ~ U[0, 1)``, so
-``E[k·s] = w`` (unbiased) and a column holds at most ``2^b`` levels. Inputs and outputs are exact.
+integer ``k ∈ [-(2^(b-1) - 1), 2^(b-1) - 1]`` chosen as ``floor(w/s + u)``, ``u ~ U[0, 1)``, so
+``E[k·s] = w`` (unbiased) and a column holds at most ``2^b - 1`` levels, symmetric about 0 (the
+grid's extra negative code would never be reached). Inputs and outputs are exact.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class QuantizedCore(MVMCore):
         step = weights.abs().amax(dim=0, keepdim=True) / top
         step = torch.where(step > 0, step, torch.ones_like(step))
         noise = torch.rand(weights.shape, generator=self.generator, device=self.device)
-        k = torch.floor(weights / step + noise).clamp(-top - 1, top).to(torch.int16)
+        k = torch.floor(weights / step + noise).clamp(-top, top).to(torch.int16)
         # Each cell keeps the step it was written with: cells outside the mask stay untouched.
         self.levels[rows, cols] = torch.where(mask, k, self.levels[rows, cols])
         step_full = step.expand_as(weights)

@@ -16,7 +16,7 @@ import os
 import signal
 import threading
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -35,6 +35,7 @@ T = TypeVar("T")
 class DistributedContext:
     rank: int = 0
     world_size: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))  # collectives run on it
 
     @property
     def is_main(self) -> bool:
@@ -45,15 +46,21 @@ class DistributedContext:
         return self.world_size > 1
 
 
-def init_distributed(device: torch.device) -> DistributedContext:
+def init_distributed(device: str | torch.device) -> DistributedContext:
     """Join the process group that ``torchrun`` describes in the environment (gloo on CPU, NCCL
-    on CUDA); a plain single-process run gets a context of one."""
+    on CUDA); a plain single-process run gets a context of one. A bare ``cuda`` becomes this
+    rank's GPU (``cuda:LOCAL_RANK``), so the ranks of one machine do not share a GPU."""
+    device = torch.device(device)
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:
-        return DistributedContext()
+        return DistributedContext(device=device)
     if not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return DistributedContext(rank=dist.get_rank(), world_size=dist.get_world_size())
+    rank = dist.get_rank()
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
+        torch.cuda.set_device(device)
+    return DistributedContext(rank=rank, world_size=dist.get_world_size(), device=device)
 
 
 def shard(items: Sequence[T], ctx: DistributedContext) -> Sequence[T]:
@@ -85,9 +92,25 @@ def all_reduce_mean(value: float, ctx: DistributedContext) -> float:
     """The mean of a scalar metric over ranks."""
     if not ctx.enabled:
         return value
-    t = torch.tensor([value], dtype=torch.float64)
+    t = torch.tensor([value], dtype=torch.float64, device=ctx.device)  # NCCL reduces only on GPUs
     dist.all_reduce(t, op=dist.ReduceOp.SUM)
     return float(t) / ctx.world_size
+
+
+def command_history(previous: Sequence[Any], iteration: int, command: str) -> list[dict[str, Any]]:
+    """The commands that trained a state, each with the iteration it started at; a resume with
+    other settings (a lower learning rate, say) adds an entry, so the provenance stays complete.
+    Entries of older checkpoints (bare strings) are kept with an unknown start."""
+    history = [c if isinstance(c, dict) else {"iteration": None, "command": str(c)} for c in previous]
+    if command and (not history or history[-1]["command"] != command):
+        history.append({"iteration": iteration, "command": command})
+    return history
+
+
+def format_command(entry: dict[str, Any]) -> str:
+    """One history entry as Markdown: the command, and where it took over."""
+    start = "" if entry["iteration"] in (None, 0) else f" (from iteration {entry['iteration']:,})"
+    return f"`{entry['command']}`{start}"
 
 
 class Checkpointer:
@@ -140,7 +163,7 @@ class GracefulStop:
         flag = self.signal is not None
         if not self.ctx.enabled:
             return flag
-        t = torch.tensor([float(flag)])
+        t = torch.tensor([float(flag)], device=self.ctx.device)
         dist.all_reduce(t, op=dist.ReduceOp.MAX)
         return bool(t.item())
 

@@ -222,7 +222,10 @@ class PCMCore(MVMCore):
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
         full = slice(0, self.config.rows), slice(0, self.config.cols)
-        raw = self._adc_codes(self._dac(x)[0], *full, self._array_dtype(n)) * self._effective().lsb
+        q, in_scale = self._dac(x)
+        raw = self._adc_codes(q, *full, self._array_dtype(n)) * self._effective().lsb
+        if in_scale is not None:  # dynamic input ranges: back to the units of x, as in _matvec
+            raw *= in_scale
         ideal = x @ self.target
         ideal_c, raw_c = ideal - ideal.mean(0), raw - raw.mean(0)
         var = ideal_c.square().mean(0)

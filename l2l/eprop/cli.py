@@ -14,13 +14,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     train = commands.add_parser("train", help="meta-train the LSG and the trainee (resumable)")
     train.add_argument("--run-dir", default="runs/eprop", help="checkpoint directory (resumes from it)")
-    train.add_argument("--iterations", type=int, default=100_000, help="total outer iterations")
-    train.add_argument("--batch", type=int, default=90, help="trajectories per iteration")
-    train.add_argument("--lr", type=float, default=1.5e-3)
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--encoding", choices=["onehot", "binary"], default="onehot",
-                       help="target position code for the LSG")
-    train.add_argument("--checkpoint-every-s", type=float, default=180.0)
+    # Unset options come from the run's checkpoint when it resumes, else from TrainConfig (SPEC §4).
+    train.add_argument("--iterations", type=int, help="total outer iterations (100,000)")
+    train.add_argument("--batch", type=int, help="trajectories per iteration (90)")
+    train.add_argument("--lr", type=float, help="Adam learning rate before its decay (1.5e-3)")
+    train.add_argument("--seed", type=int, help="(0)")
+    train.add_argument("--encoding", choices=["onehot", "binary"], help="target position code for the LSG (onehot)")
+    train.add_argument("--checkpoint-every-s", type=float, help="(180)")
     train.add_argument("--init-from", help="start from this checkpoint or bundle (when run-dir has none)")
     train.add_argument("--bundle", help="also write the shippable bundle here at the end")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -33,7 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pack.set_defaults(func=_bundle)
 
     evaluate = commands.add_parser("evaluate", help="one-shot learning of held-out targets on a backend")
-    evaluate.add_argument("--backend", default="ideal", help="a registered nmhw backend, or 'software'")
+    evaluate.add_argument("--backend", default="ideal",
+                          help="'software', or a registered backend: NAME or NAME:KEY=VALUE,... (backend options)")
     evaluate.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
     evaluate.add_argument("--trajectories", type=int, default=16)
     evaluate.add_argument("--seed", type=int, default=1234, help="seeds the test targets and the cores")
@@ -43,7 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     report = commands.add_parser("report", help="write docs/results-eprop.md and its figures")
     report.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
-    report.add_argument("--backends", nargs="+", default=None, help="backends to compare (default: all registered)")
+    report.add_argument("--backends", nargs="+", default=None,
+                        help="backends to compare, NAME or NAME:KEY=VALUE,... (default: all registered)")
     report.add_argument("--trajectories", type=int, default=16)
     report.add_argument("--seed", type=int, default=1234)
     report.add_argument("--output", default="docs/results-eprop.md")
@@ -63,17 +65,21 @@ def _threads(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from l2l.eprop.checkpoint import bundle
-    from l2l.eprop.task import TaskConfig
+    from pathlib import Path
+
+    from l2l.eprop.checkpoint import bundle, read_checkpoint
     from l2l.eprop.train import TrainConfig, train
 
     _threads(args)
-    config = TrainConfig(
-        iterations=args.iterations, batch=args.batch, lr=args.lr, seed=args.seed,
-        task=TaskConfig(encoding=args.encoding), checkpoint_every_s=args.checkpoint_every_s,
-    )
+    resume = Path(args.run_dir) / "checkpoint.pt"
+    base = read_checkpoint(resume)["config"] if resume.is_file() else {}
+    given = {k: getattr(args, k) for k in ("iterations", "batch", "lr", "seed", "checkpoint_every_s")
+             if getattr(args, k) is not None}
+    if args.encoding is not None:
+        given["task"] = {**base.get("task", {}), "encoding": args.encoding}
+    config = TrainConfig(**{**base, **given})
     state = train(config, args.run_dir, device=args.device, init_from=args.init_from,
-                  progress=not args.no_progress)
+                  progress=not args.no_progress, command=args.command_line)
     if args.bundle and state["iteration"] >= config.iterations:
         bundle(state, args.bundle)
     return 0

@@ -25,6 +25,7 @@ from l2l.eprop.networks import Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
+from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -116,19 +117,22 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
         return simulate(group, [x[t].expand(batch, -1) for t in range(steps)],
                         lambda d, z: layer(torch.cat([d, z], -1)))
 
-    first = run(n_traj)
-    delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
-    theta1 = apply_update(theta, delta)
-    weights_before = chip.read_weights(LAYER).T.clone()
-    z2, devices = [], []
-    for i in range(n_traj):
-        report = chip.program_weights(LAYER, theta1[i].T)
-        devices.append(int(report.devices_programmed))
-        if i == 0:
-            weights_after = chip.read_weights(LAYER).T.clone()
-        z2.append(run(1).z)
-        chip.program_weights(LAYER, theta.T)  # restore θ for the next trajectory
-    log.info("hardware_episode", backend=backend, trajectories=n_traj, stats=chip.stats())
+    try:
+        first = run(n_traj)
+        delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
+        theta1 = apply_update(theta, delta)
+        weights_before = chip.read_weights(LAYER).T.clone()
+        z2, devices = [], []
+        for i in range(n_traj):
+            report = chip.program_weights(LAYER, theta1[i].T)
+            devices.append(int(report.devices_programmed))
+            if i == 0:
+                weights_after = chip.read_weights(LAYER).T.clone()
+            z2.append(run(1).z)
+            chip.program_weights(LAYER, theta.T)  # restore θ for the next trajectory
+        log.info("hardware_episode", backend=backend, trajectories=n_traj, stats=chip.stats())
+    finally:
+        chip.close()
     return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after
 
 
@@ -143,7 +147,8 @@ def evaluate(
     arms: Mapping[str, Robot] | None = None,
     progress: bool = False,
 ) -> EvaluationResult:
-    """One-shot learning of ``trajectories`` held-out targets (drawn with ``seed``) on ``backend``.
+    """One-shot learning of ``trajectories`` held-out targets (drawn with ``seed``) on ``backend``
+    (a backend name or spec such as ``"pcm:preset=pcmlike"``; ``backend_config`` adds options).
 
     ``arms`` execute the commands (default: the kinematic and the simulated physical arm; pass
     a real arm's :class:`~l2l.robot.Robot` driver to move it). The summary's headline
@@ -163,9 +168,10 @@ def evaluate(
             devices = torch.zeros(trajectories, dtype=torch.long)
             w0, w1 = ep.theta.cpu(), ep.theta_updated[0].cpu()
         else:
+            name, options = backend_spec(backend)
             learning_signal, _ = lsg(tasks.lsg_input)
-            z1, z2, devices, w0, w1 = _hardware_episode(trainee, learning_signal, backend, seed,
-                                                        backend_config, progress)
+            z1, z2, devices, w0, w1 = _hardware_episode(trainee, learning_signal, name, seed,
+                                                        {**options, **(backend_config or {})}, progress)
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(

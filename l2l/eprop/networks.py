@@ -18,13 +18,12 @@ from torch import nn
 from l2l.eprop.eligibility import leaky_filter
 from l2l.eprop.neurons import READOUT_TAU_MS, NeuronGroup, decay, no_autapses
 from l2l.eprop.recurrent import spike_readout, spiking_run
-from l2l.eprop.task import CLOCK_NEURONS
+from l2l.eprop.task import CLOCK_NEURONS, LSG_INPUTS
 
 TRAINEE_NEURONS = 250
 TRAINEE_OUTPUTS = 2
 LSG_NEURONS = 800
 LSG_ADAPTIVE = 240
-LSG_INPUTS = 53
 TRAINEE_GROUP = NeuronGroup(TRAINEE_NEURONS, v_th=0.6)
 LSG_GROUP = NeuronGroup(LSG_NEURONS, v_th=1.3, n_adaptive=LSG_ADAPTIVE)
 KAPPA = decay(READOUT_TAU_MS)

@@ -25,6 +25,8 @@ CLOCK_NEURONS = 5
 CLOCK_PERIOD_STEPS = 10
 """Clock and one-hot position neurons fire at 100 Hz: every 10th 1 ms step."""
 POSITION_NEURONS_PER_AXIS = 16
+LSG_INPUTS = CLOCK_NEURONS + 3 * POSITION_NEURONS_PER_AXIS
+"""The LSG's input neurons: the clock and the target position's code on each of 3 axes."""
 
 
 class TaskConfig(BaseModel):
@@ -40,9 +42,6 @@ class TaskConfig(BaseModel):
     )
     resample_unsafe: bool = Field(True, description="redraw targets that leave the joint limits")
 
-    @property
-    def lsg_inputs(self) -> int:
-        return CLOCK_NEURONS + 3 * POSITION_NEURONS_PER_AXIS
 
 
 @dataclass(frozen=True)

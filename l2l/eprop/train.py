@@ -8,8 +8,6 @@ task RNG); ``torchrun`` splits each mini-batch over processes and averages gradi
 from __future__ import annotations
 
 import os
-import shlex
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,6 +24,7 @@ from l2l.training import (
     GracefulStop,
     all_reduce_mean,
     average_gradients,
+    command_history,
     init_distributed,
     progress_bar,
     shard,
@@ -58,17 +57,6 @@ def _initial_state(config: TrainConfig) -> dict[str, Any]:
             "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
 
 
-def _command_history(state: dict[str, Any], iteration: int, command: str) -> list[dict[str, Any]]:
-    """The commands that trained this state, each with the iteration it started at (a resume with
-    other settings, e.g. a lower ``--lr``, adds an entry, so the provenance stays complete)."""
-    history = list(state.get("commands") or [])
-    if not history and state.get("command"):
-        history = [{"iteration": 0, "command": state["command"]}]
-    if not history or history[-1]["command"] != command:
-        history.append({"iteration": iteration, "command": command})
-    return history
-
-
 def train(
     config: TrainConfig,
     run_dir: str | os.PathLike[str],
@@ -76,12 +64,14 @@ def train(
     device: str = "cpu",
     init_from: str | os.PathLike[str] | None = None,
     progress: bool = True,
+    command: str = "",
 ) -> dict[str, Any]:
     """Meta-train until ``config.iterations``, resuming from ``run_dir/checkpoint.pt`` if present
     (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state.
+    ``command`` (the command line) goes into the checkpoint's command history.
     SIGTERM or Ctrl-C stops after the current iteration and saves (see :class:`GracefulStop`)."""
-    dev = torch.device(device)
-    ctx = init_distributed(dev)
+    ctx = init_distributed(device)
+    dev = ctx.device
     checkpointer = Checkpointer(Path(run_dir) / "checkpoint.pt", ctx)
     if checkpointer.exists():
         state, source = read_checkpoint(checkpointer.path), str(checkpointer.path)
@@ -104,11 +94,13 @@ def train(
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     first_iteration, first_wall = iteration, wall
-    commands = _command_history(state, iteration, shlex.join(["l2l", *sys.argv[1:]]))
+    legacy = [state["command"]] if state.get("command") and not state.get("commands") else []
+    commands = command_history(state.get("commands") or legacy, iteration, command)
     log.info("training_start", iteration=iteration, source=source, batch=config.batch, world=ctx.world_size)
 
     def snapshot() -> dict[str, Any]:
-        return {"format": FORMAT, "config": config.model_dump(), "command": commands[0]["command"],
+        return {"format": FORMAT, "config": config.model_dump(),
+                "command": commands[0]["command"] if commands else "",
                 "commands": commands,
                 "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
                 "optimizer": optimizer.state_dict(), "iteration": iteration, "wall_time_s": wall,

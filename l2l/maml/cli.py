@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shlex
-import sys
 from pathlib import Path
 
 import torch
@@ -126,12 +123,8 @@ def run_train(args: argparse.Namespace) -> int:
     state = load_state(resume) if resume.is_file() else None
     base = state["config"] if state is not None else {}
     config = TrainConfig(**{**base, **given})
-    device = torch.device(args.device)
-    ctx = init_distributed(device)
-    if device.type == "cuda" and device.index is None:
-        device = torch.device(
-            "cuda", int(os.environ.get("LOCAL_RANK", ctx.rank)) % torch.cuda.device_count()
-        )
+    ctx = init_distributed(args.device)
+    device = ctx.device
     train_images, test_images = split_classes(load_omniglot(args.data_dir), config.split)
     trainer = MetaTrainer(
         config,
@@ -140,9 +133,7 @@ def run_train(args: argparse.Namespace) -> int:
         device=device,
         ctx=ctx,
         checkpointer=Checkpointer(out / "checkpoint.pt", ctx),
-        command=shlex.join(["l2l", "maml", *sys.argv[sys.argv.index("train") :]])
-        if "train" in sys.argv
-        else "l2l maml train",
+        command=args.command_line,
         task_chunk=args.task_chunk or (None if device.type == "cuda" else CPU_TASK_CHUNK),
     )
     if state is not None:

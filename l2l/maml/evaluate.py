@@ -28,6 +28,7 @@ from torch import nn
 
 from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import stochastic_round_4bit
+from l2l.maml.train import CHECKPOINT_FORMAT
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
@@ -63,7 +64,7 @@ def load_meta_trained(path: str | os.PathLike[str] | None = None) -> MetaTrained
     """The network and training settings stored in a ``l2l maml train`` checkpoint."""
     path = Path(path) if path is not None else bundled_checkpoint()
     state = load_state(path)
-    if not isinstance(state, dict) or state.get("format") != "l2l.maml/1":
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise StateError(f"{path}: not a MAML checkpoint written by `l2l maml train`")
     config = state["config"]
     model = OmniglotCNN(ways=config["ways"])

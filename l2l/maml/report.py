@@ -15,6 +15,7 @@ import torch
 
 from l2l.maml.evaluate import EvaluationResult, bundled_checkpoint, evaluate_checkpoint
 from l2l.reporting import quoted_benchmark
+from l2l.training import command_history, format_command
 from nmhw.cli.options import backend_spec
 from nmhw.io import atomic_write_bytes, load_state
 from nmhw.registry import available_backends
@@ -265,7 +266,7 @@ def write_report(
             else "–"
         )
         last_val = f"{100 * float(val[-1, 2]):.1f} % @ {int(val[-1, 0])}" if len(val) else "–"
-        cmds = "<br>".join(f"`{c}`" for c in state["commands"])
+        cmds = "<br>".join(format_command(c) for c in command_history(state["commands"], 0, ""))
         lines.append(
             f"| {label} | {state['iteration']:,} | {cfg['meta_batch']} | {cfg['seed']} | "
             f"{state['elapsed_s'] / 60:.0f} min | {final} | {last_val} | {cmds} |"

@@ -28,6 +28,7 @@ from l2l.training import (
     GracefulStop,
     all_reduce_mean,
     average_gradients,
+    command_history,
     progress_bar,
     shard,
 )
@@ -133,7 +134,8 @@ class MetaTrainer:
         task_chunk: int | None = None,
     ) -> None:
         self.config, self.ctx, self.checkpointer = config, ctx or DistributedContext(), checkpointer
-        self.commands = [command] if command else []
+        self.command = command
+        self.commands = command_history([], 0, command)
         self.device = torch.device(device)
         self.maml, self.quantizer = build_maml(config, self.device, task_chunk)
         self.model = self.maml.model
@@ -186,7 +188,7 @@ class MetaTrainer:
         self.sampler.set_state(state["sampler"])
         if self.quantizer is not None:
             self.quantizer.generator.set_state(state["quantizer"])
-        self.commands = list(state["commands"]) + self.commands
+        self.commands = command_history(state["commands"], int(state["iteration"]), self.command)
         self.iteration = int(state["iteration"])
         self.elapsed_s = float(state["elapsed_s"])
         self.history = [tuple(r) for r in state["history"].tolist()]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -40,6 +41,7 @@ def run(
 ) -> int:
     """Parse, configure logging, run the chosen subcommand; expected errors become exit code 1."""
     args = parser.parse_args(argv)
+    args.command_line = shlex.join([parser.prog, *(sys.argv[1:] if argv is None else argv)])  # for provenance
     level = args.log_level or ("info" if getattr(args, "no_progress", False) else "warning")
     configure_logging(level, json=args.log_json)
     try:

@@ -64,6 +64,15 @@ def test_cli_json(checkpoint, capsys):
     assert out["backend"] == "ideal" and out["trajectories"] == 2 and len(out["rmse_velocity"]) == 2
 
 
+def test_backend_spec_carries_options(checkpoint):
+    plain = evaluate("pcm", checkpoint=checkpoint, trajectories=1)
+    spec = evaluate("pcm:preset=pcmlike", checkpoint=checkpoint, trajectories=1)
+    assert spec.backend == "pcm:preset=pcmlike"
+    assert not torch.equal(spec.omega_after, plain.omega_after)  # another device model ran
+    same = evaluate("pcm", checkpoint=checkpoint, trajectories=1, backend_config={"preset": "pcmlike"})
+    torch.testing.assert_close(same.omega_after, spec.omega_after)
+
+
 def test_unknown_backend_is_a_clear_error(checkpoint):
     with pytest.raises(NmhwError, match="nope"):
         evaluate("nope", checkpoint=checkpoint, trajectories=1)

@@ -28,7 +28,8 @@ def test_resumed_run_continues_exactly(tmp_path):
 
 
 def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path):
-    state = train(TrainConfig(iterations=1, batch=2, task=SHORT), tmp_path / "run", progress=False)
+    state = train(TrainConfig(iterations=1, batch=2, task=SHORT), tmp_path / "run", progress=False,
+                  command="l2l eprop train --iterations 1 --batch 2")
     trainee, lsg = networks_from(state)
     rec = trainee.synapses.weight[:, 5:]
     assert torch.count_nonzero(torch.diagonal(rec)) == 0
@@ -37,7 +38,7 @@ def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path
     assert path.stat().st_size < 5e6
     meta = read_checkpoint(path)
     assert meta["iteration"] == 1 and meta["config"]["seed"] == 0 and meta["wall_time_s"] > 0
-    assert meta["command"]
+    assert meta["command"] == "l2l eprop train --iterations 1 --batch 2"
     cont = train(TrainConfig(iterations=2, batch=2, task=SHORT), tmp_path / "cont", init_from=path, progress=False)
     assert cont["iteration"] == 2
 
@@ -120,19 +121,22 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path):
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is removed afterwards
 
 
-def test_a_resume_with_other_settings_is_recorded(tmp_path, monkeypatch):
-    import sys
-
+def test_a_resume_with_other_settings_is_recorded(tmp_path):
     config = TrainConfig(iterations=1, batch=1, task=SHORT)
-    monkeypatch.setattr(sys, "argv", ["l2l", "eprop", "train", "--iterations", "1"])
-    train(config, tmp_path, progress=False)
-    train(config.model_copy(update={"iterations": 2}), tmp_path, progress=False)  # same command: no entry
-    monkeypatch.setattr(sys, "argv", ["l2l", "eprop", "train", "--iterations", "3", "--lr", "1e-4"])
-    state = train(config.model_copy(update={"iterations": 3, "lr": 1e-4}), tmp_path, progress=False)
-    assert state["command"] == "l2l eprop train --iterations 1"
-    assert state["commands"] == [
-        {"iteration": 0, "command": "l2l eprop train --iterations 1"},
-        {"iteration": 2, "command": "l2l eprop train --iterations 3 --lr 1e-4"},
-    ]
+    first, lower = "l2l eprop train --iterations 1", "l2l eprop train --iterations 3 --lr 1e-4"
+    train(config, tmp_path, progress=False, command=first)
+    train(config.model_copy(update={"iterations": 2}), tmp_path, progress=False, command=first)  # no entry
+    state = train(config.model_copy(update={"iterations": 3, "lr": 1e-4}), tmp_path, progress=False, command=lower)
+    assert state["command"] == first
+    assert state["commands"] == [{"iteration": 0, "command": first}, {"iteration": 2, "command": lower}]
     path = bundle(state, tmp_path / "b.pt")
     assert read_checkpoint(path)["commands"] == state["commands"]
+
+
+def test_cli_resume_keeps_the_run_settings(tmp_path):
+    args = ["eprop", "train", "--run-dir", str(tmp_path), "--no-progress", "--threads", "1"]
+    train(TrainConfig(iterations=1, batch=2, lr=1e-4, task=SHORT), tmp_path, progress=False)
+    assert main([*args, "--iterations", "2"]) == 0  # batch, lr and task settings come from the run
+    config = read_checkpoint(tmp_path / "checkpoint.pt")["config"]
+    assert config["iterations"] == 2 and config["batch"] == 2 and config["lr"] == 1e-4
+    assert config["task"] == SHORT.model_dump()
