@@ -276,14 +276,23 @@ class MVMCore(abc.ABC):
             raise StateError(
                 f"state belongs to backend {state.get('backend')!r}, this core is {self.name!r}"
             )
+        # Everything is read and checked before anything is assigned: a damaged state leaves the
+        # core as it was.
         try:
             config = self.Config.model_validate({**state["config"], "device": self.config.device})
             tensors = {n: state["tensors"][n] for n in self.state_tensors}
             target, programmed = state["target"], state["programmed"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise StateError(f"corrupt {self.name} core state: {exc}") from exc
+            seed, time_s, stats = int(state["seed"]), float(state["time_s"]), dict(state["stats"])
+            generator = torch.Generator(self.generator.device)
+            generator.set_state(state["generator"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise StateError(
+                f"damaged {self.name} core state, or one from another nmhw version "
+                f"({type(exc).__name__}: {exc})"
+            ) from None
         shape = (config.rows, config.cols)
-        if tuple(target.shape) != shape or tuple(programmed.shape) != shape:
+        arrays = (target, programmed)
+        if not all(isinstance(t, torch.Tensor) and tuple(t.shape) == shape for t in arrays):
             raise StateError(f"state arrays do not match the configured shape {shape}")
         if config != self.config:
             raise StateError(
@@ -294,10 +303,8 @@ class MVMCore(abc.ABC):
             current = getattr(self, n)
             if not isinstance(t, torch.Tensor) or t.shape != current.shape or t.dtype != current.dtype:
                 raise StateError(f"state tensor {n!r} has the wrong shape or dtype")
-        self.seed = int(state["seed"])
-        self._time_s = float(state["time_s"])
-        self._stats = dict(state["stats"])
-        self.generator.set_state(state["generator"])
+        self.seed, self._time_s, self._stats = seed, time_s, stats
+        self.generator.set_state(generator.get_state())
         self.target = target.to(self.device).clone()
         self.programmed = programmed.to(self.device).clone()
         for n, t in tensors.items():

@@ -18,6 +18,11 @@ import torch
 
 from nmhw.errors import StateError
 
+# The umask is read once, at import: reading it means setting it, which would race with other
+# threads creating files (the remote server saves core states from several worker threads).
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` so that readers see either the old or the complete new file."""
@@ -25,7 +30,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would surprise whoever shares the file
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp's 0600 would surprise whoever shares the file
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -40,12 +45,6 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     finally:
         os.close(dir_fd)
     return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def save_state(obj: Any, path: str | os.PathLike[str]) -> Path:

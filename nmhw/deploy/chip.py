@@ -124,8 +124,6 @@ class DeployedChip:
             raise CoreInputError(
                 f"layer {name} needs weights of shape {tuple(hw.layer.weight.shape)}, got {tuple(w.shape)}"
             )
-        matrix = hw.matrix.clone()
-        matrix[: hw.layer.in_rows] = w.reshape(w.shape[0], -1).t()
         if bias is not None:
             if hw.layer.bias is None:
                 raise CoreInputError(f"layer {name} has no bias row to program")
@@ -134,7 +132,9 @@ class DeployedChip:
                 raise CoreInputError(
                     f"layer {name} needs a bias of shape ({hw.layer.cols},), got {tuple(b.shape)}"
                 )
-            matrix[-1] = b
+        else:  # keep the bias the chip holds now (None: the layer has none)
+            b = None if hw.layer.bias is None else hw.matrix[-1]
+        matrix = hw.layer.matrix(w, b)
         if not bool(torch.isfinite(matrix).all()):
             raise CoreInputError(f"weights for layer {name} contain NaN or infinite values")
         hw.matrix = matrix
@@ -193,8 +193,9 @@ class DeployedChip:
         return verify(self.model, self._layers, reference, batch)
 
     def close(self) -> None:
-        """Stop the cores' worker threads (they restart on the next parallel run)."""
+        """Stop the worker threads and close the cores that hold a connection (remote ones)."""
         self._executor.close()
+        _close_cores(self.cores)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
@@ -232,6 +233,14 @@ class DeployedChip:
         return f"<DeployedChip {self.backend!r} {len(self.cores)} cores, layers {self.layer_names}>"
 
 
+def _close_cores(cores: Sequence[MVMCore]) -> None:
+    """Close every core that has a ``close()`` (a remote core's connection); others hold nothing."""
+    for core in cores:
+        close = getattr(core, "close", None)
+        if close is not None:
+            close()
+
+
 def _assemble(
     model: ModelLike,
     backend: str,
@@ -242,7 +251,7 @@ def _assemble(
 ) -> tuple[nn.Module, list[HardwareMVM], list[MVMCore], Mapping, Executor]:
     if not isinstance(n_cores, int) or n_cores < 1:
         raise ConfigError(f"cores must be a positive integer, got {n_cores!r}")
-    cores = [create_core(backend, seed=s, **backend_config) for s in seeds]
+    cores: list[MVMCore] = []
     executor = Executor(n_cores, parallel)
     built: list[HardwareMVM] = []
 
@@ -251,10 +260,15 @@ def _assemble(
         built.append(module)
         return module
 
-    hw_model, layers = convert(model, build)
-    mapping = plan_mapping(
-        [(l.name, l.rows, l.cols) for l in layers], [c.describe() for c in cores]
-    )
+    try:
+        cores.extend(create_core(backend, seed=s, **backend_config) for s in seeds)
+        hw_model, layers = convert(model, build)
+        mapping = plan_mapping(
+            [(l.name, l.rows, l.cols) for l in layers], [c.describe() for c in cores]
+        )
+    except BaseException:
+        _close_cores(cores)
+        raise
     for module in built:
         module.plan = mapping.layer(module.layer.name)
     return hw_model, built, cores, mapping, executor
@@ -294,9 +308,13 @@ def deploy(
         source=source,
         exported=exported,
     )
-    if calibration is not None:
-        calibrate(hw_model, layers, torch.as_tensor(calibration, dtype=torch.float32))
-    reports = chip.program(progress=progress)
+    try:
+        if calibration is not None:
+            calibrate(hw_model, layers, torch.as_tensor(calibration, dtype=torch.float32))
+        reports = chip.program(progress=progress)
+    except BaseException:
+        chip.close()
+        raise
     log.info(
         "deployed",
         backend=backend,
@@ -317,6 +335,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
     state = load_state(path)
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise StateError(f"{path}: not a deployed-chip file (missing or unknown 'format')")
+    cores: list[MVMCore] = []
     try:
         if model is None:
             if state["export_archive"] is None:
@@ -349,10 +368,13 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
             hw.input_scales = (
                 None if scales is None else {int(k): float(v) for k, v in scales.items()}
             )
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise StateError(
-            f"{path}: corrupt deployed-chip file ({type(exc).__name__}: {str(exc)[:200]})"
-        ) from None
+    except BaseException as exc:
+        _close_cores(cores)
+        if isinstance(exc, (KeyError, TypeError, ValueError, RuntimeError)):
+            raise StateError(
+                f"{path}: corrupt deployed-chip file ({type(exc).__name__}: {str(exc)[:200]})"
+            ) from None
+        raise
     return DeployedChip(
         hw_model,
         layers,

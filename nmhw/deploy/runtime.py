@@ -186,16 +186,16 @@ class HardwareMVM(nn.Module):
         for part in x.chunk(chunks):
             inputs, fold = self.layer.inputs(part)
             inputs = inputs.to(torch.float32)
-            pending.append((fold, inputs.shape[0], self._submit(inputs)))
-        ys = [fold(self._combine(n, futures)) for fold, n, futures in pending]
+            pending.append((fold, inputs, self._submit(inputs)))
+        ys = [fold(self._combine(inputs, futures)) for fold, inputs, futures in pending]
         return (ys[0] if len(ys) == 1 else torch.cat(ys)).to(x.dtype)
 
     def _on_host(self, inputs: torch.Tensor) -> torch.Tensor:
         if self.mode == "calibrate" and inputs.numel():
             self.ranges = torch.maximum(self.ranges, inputs.abs().amax(dim=0).cpu())
-        k = self.layer.in_rows
-        y = inputs @ self.matrix[:k]
-        return y + self.matrix[k] if self.layer.bias is not None else y
+        k, matrix = self.layer.in_rows, self.matrix.to(inputs.device)
+        y = inputs @ matrix[:k]
+        return y + matrix[k] if self.layer.bias is not None else y
 
     def _submit(self, inputs: torch.Tensor) -> list[Future[torch.Tensor]]:
         k, has_bias, s_b = self.layer.in_rows, self.layer.bias is not None, self.bias_scale
@@ -211,7 +211,7 @@ class HardwareMVM(nn.Module):
                     s = max(float(x.abs().max()) if x.numel() else 0.0, 1e-30)
                 if has_bias and f.rows[1] == k + 1:
                     s = max(s, s_b)
-                    x = torch.cat([x / s, torch.full((x.shape[0], 1), s_b / s)], dim=1)
+                    x = torch.cat([x / s, x.new_full((x.shape[0], 1), s_b / s)], dim=1)
                 else:  # a contiguous copy made here, on the core's thread
                     x = x / s if s != 1.0 else x.contiguous()
                 y = self.cores[f.core].matvec(x, rows=f.core_rows, cols=f.core_cols)
@@ -221,9 +221,10 @@ class HardwareMVM(nn.Module):
 
         return self.executor.submit([(f.core, job(f)) for f in self.plan.fragments])
 
-    def _combine(self, n: int, futures: list[Future[torch.Tensor]]) -> torch.Tensor:
-        """Sum partial results over row fragments, place them side by side over column fragments."""
-        y = torch.zeros(n, self.plan.cols)
+    def _combine(self, inputs: torch.Tensor, futures: list[Future[torch.Tensor]]) -> torch.Tensor:
+        """Sum partial results over row fragments, place them side by side over column fragments
+        (on the inputs' device: ``core.matvec`` returns its result there)."""
+        y = inputs.new_zeros(inputs.shape[0], self.plan.cols)
         for f, future in zip(self.plan.fragments, futures):
             y[:, f.cols[0] : f.cols[1]] += future.result()
         return y

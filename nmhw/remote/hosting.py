@@ -2,9 +2,11 @@
 
 Each operation runs under its core's lock, so concurrent clients never interleave inside one.
 After every operation that changes a core (``MUTATING_OPS``) its full ``state_dict()`` is written
-atomically to ``state_dir/core-<i>.pt`` while the lock is still held, so the file always matches
-the last acknowledged operation: a server killed at any moment restarts with exactly the weights
-its clients were told were programmed. This module knows nothing about sockets.
+atomically to ``state_dir/core-<i>.pt`` while the lock is still held, so the file's weights, clock
+and config always match the last acknowledged mutating operation: a server killed at any moment
+restarts with exactly the weights its clients were told were programmed. Read-only operations are
+not saved, so the RNG state and the counters in the file may lag behind them. This module knows
+nothing about sockets.
 """
 
 from __future__ import annotations
@@ -79,9 +81,13 @@ class HostedCores:
                         "it was saved with, or use another --state-dir"
                     ) from None
                 restored.append(i)
-        extra = sorted(self.state_dir.glob("core-*.pt"))[len(self.cores) :]
+        extra = sorted(
+            (index, path)
+            for path in self.state_dir.glob("core-*.pt")
+            if (index := _core_index(path)) is not None and index >= len(self.cores)
+        )
         if extra:
-            log.warning("state_files_not_served", files=[str(p) for p in extra])
+            log.warning("state_files_not_served", files=[str(path) for _, path in extra])
         return restored
 
     def describe(self) -> list[dict[str, Any]]:
@@ -157,6 +163,12 @@ class HostedCores:
             if isinstance(exc, StateError):
                 raise
             raise StateError(f"the state does not fit this {core.name} core: {exc}") from None
+
+
+def _core_index(path: Path) -> int | None:
+    """The ``i`` of a ``core-<i>.pt`` file name (None for a name of another form)."""
+    digits = path.stem.removeprefix("core-")
+    return int(digits) if digits.isascii() and digits.isdigit() else None
 
 
 _STATE_TENSOR_DTYPES = {"generator": torch.uint8, "target": torch.float32, "programmed": torch.bool}

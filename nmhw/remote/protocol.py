@@ -297,12 +297,6 @@ def read_header(view: memoryview) -> dict[str, Any]:
     return header
 
 
-def unpack(frames: Sequence[Any], max_message_bytes: int) -> tuple[dict[str, Any], list[memoryview]]:
-    """The JSON header (version checked) and the raw array frames of a message, sizes bounded."""
-    views = check_frames(frames, max_message_bytes)
-    return read_header(views[0]), views[1:]
-
-
 def parse_header(model: type[HeaderT], view: memoryview) -> HeaderT | None:
     """``view`` parsed and validated as ``model`` in one pass (pydantic-core reads the JSON
     straight into the model), or None if it is not a valid header of this protocol version:

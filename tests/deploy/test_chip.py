@@ -73,6 +73,9 @@ def test_read_and_program_weights_round_trip_on_ideal(omniglot, images):
     assert report.fragments == 2 and report.cells_programmed == 505 * 56
     torch.testing.assert_close(chip.read_weights("features.3"), new_w)
     torch.testing.assert_close(chip.read_bias("features.3"), new_b, rtol=1e-6, atol=1e-7)
+    chip.program_weights("features.3", new_w * 2)  # no bias given: the programmed one stays
+    torch.testing.assert_close(chip.read_bias("features.3"), new_b, rtol=1e-6, atol=1e-7)
+    chip.program_weights("features.3", new_w)
     with torch.no_grad():
         conv.weight.copy_(new_w)
         conv.bias.copy_(new_b)
@@ -175,3 +178,57 @@ def test_pcm_plans_like_ideal_and_reports_a_plausible_error(omniglot, images):
         chip.program_weights("head", omniglot.head.weight.detach() + 0.01).devices_programmed
         == 1_120
     )
+
+
+@pytest.fixture
+def closing(monkeypatch):
+    """Deployments whose cores and executors record ``close()`` (as remote cores must be closed)."""
+    from nmhw.deploy import chip as chip_module
+    from nmhw.deploy.runtime import Executor
+
+    closed: list[object] = []
+    ideal = available_backends()["ideal"].core_class
+
+    class ClosingCore(ideal):
+        def close(self) -> None:
+            closed.append(self)
+
+    class ClosingExecutor(Executor):
+        def close(self) -> None:
+            closed.append(self)
+            super().close()
+
+    monkeypatch.setattr(chip_module, "create_core", lambda _name, seed=None: ClosingCore(seed=seed))
+    monkeypatch.setattr(chip_module, "Executor", ClosingExecutor)
+    return closed
+
+
+def test_a_failed_calibration_closes_the_cores_and_the_executor(closing):
+    with pytest.raises(ConfigError, match="calibration batch"):  # inputs of the wrong width
+        deploy(nn.Linear(300, 10), backend="ideal", cores=2, calibration=torch.rand(3, 5))
+    names = sorted(type(c).__name__ for c in closing)
+    assert names == ["ClosingCore", "ClosingCore", "ClosingExecutor"]
+
+
+def test_a_failed_mapping_closes_the_cores(closing):
+    from nmhw.deploy import MappingError
+
+    with pytest.raises(MappingError):
+        deploy(nn.Linear(600, 200), backend="ideal", cores=2)
+    assert [type(c).__name__ for c in closing] == ["ClosingCore", "ClosingCore"]
+
+
+def test_closing_a_chip_closes_its_cores(closing):
+    chip = deploy(nn.Linear(300, 10), backend="ideal", cores=2)
+    assert closing == []
+    chip.close()
+    assert closing[1:] == chip.cores and type(closing[0]).__name__ == "ClosingExecutor"
+
+
+def test_a_failed_load_closes_the_cores(closing, tmp_path):
+    chip = deploy(nn.Linear(300, 10), backend="ideal", cores=2)
+    chip.save(tmp_path / "chip.pt")
+    closing.clear()
+    with pytest.raises(StateError, match="do not match the saved mapping"):
+        load_chip(tmp_path / "chip.pt", model=nn.Linear(300, 20))
+    assert [type(c).__name__ for c in closing] == ["ClosingCore", "ClosingCore"]

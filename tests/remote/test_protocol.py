@@ -15,12 +15,12 @@ from nmhw.remote.protocol import (
     PROTOCOL_VERSION,
     ArraySpec,
     Request,
+    check_frames,
     decode_arrays,
     decode_tree,
     pack,
     parse_header,
     read_header,
-    unpack,
     validate,
 )
 
@@ -29,9 +29,10 @@ LIMIT = 1 << 20
 
 def round_trip(tree):
     frames = [bytes(f) for f in pack({"v": PROTOCOL_VERSION, "id": 1}, result=tree)]
-    header, raw = unpack(frames, LIMIT)
+    views = check_frames(frames, LIMIT)
+    header = read_header(views[0])
     specs = [ArraySpec.model_validate(s) for s in header["arrays"]]
-    return decode_tree(header["result"], decode_arrays(specs, raw))
+    return decode_tree(header["result"], decode_arrays(specs, views[1:]))
 
 
 @pytest.mark.parametrize("dtype", sorted(DTYPES))
@@ -70,14 +71,16 @@ def frames_for(spec_shape, nbytes, dtype="float32"):
 
 @pytest.mark.parametrize("nbytes", [0, 39, 41, 400])
 def test_truncated_or_padded_array_frames_are_refused(nbytes):
-    header, raw = unpack(frames_for([2, 5], nbytes), LIMIT)
+    views = check_frames(frames_for([2, 5], nbytes), LIMIT)
+    specs = [ArraySpec.model_validate(s) for s in read_header(views[0])["arrays"]]
     with pytest.raises(ProtocolError, match="needs 40 bytes"):
-        decode_arrays([ArraySpec.model_validate(s) for s in header["arrays"]], raw)
+        decode_arrays(specs, views[1:])
 
 
 def test_bool_frames_are_normalised_to_zero_and_one():
-    _, raw = unpack([json.dumps({"v": PROTOCOL_VERSION}).encode(), bytes([0, 1, 2, 255])], LIMIT)
-    (t,) = decode_arrays([ArraySpec(dtype="bool", shape=[4])], raw)
+    header = json.dumps({"v": PROTOCOL_VERSION}).encode()
+    views = check_frames([header, bytes([0, 1, 2, 255])], LIMIT)
+    (t,) = decode_arrays([ArraySpec(dtype="bool", shape=[4])], views[1:])
     assert t.tolist() == [False, True, True, True]
     assert t.to(torch.uint8).tolist() == [0, 1, 1, 1]
 
@@ -98,7 +101,7 @@ def test_bool_frames_are_normalised_to_zero_and_one():
 )
 def test_malformed_messages_are_refused(frames, match):
     with pytest.raises(ProtocolError, match=match):
-        unpack(frames, LIMIT)
+        read_header(check_frames(frames, LIMIT)[0])
 
 
 BAD_REQUEST_HEADERS = {

@@ -1,0 +1,65 @@
+"""``MVMCore.load_state_dict`` on a damaged state: a clear StateError, the core left as it was."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import nmhw
+from nmhw.errors import StateError
+
+
+def _without(state: dict, key: str) -> dict:
+    return {k: v for k, v in state.items() if k != key}
+
+
+@pytest.fixture
+def saved():
+    """A programmed core's state, and a second core that has done other things."""
+    source = nmhw.create_core("ideal", seed=1)
+    source.program(torch.rand(8, 8))
+    source.advance_time(5.0)
+    core = nmhw.create_core("ideal", seed=2)
+    core.program(torch.rand(4, 4))
+    torch.rand(3, generator=core.generator)
+    return source.state_dict(), core
+
+
+DAMAGED = "damaged ideal core state, or one from another nmhw version"
+
+
+@pytest.mark.parametrize(
+    ("damage", "match"),
+    [
+        (lambda s: _without(s, "seed"), DAMAGED),
+        (lambda s: _without(s, "time_s"), DAMAGED),
+        (lambda s: _without(s, "stats"), DAMAGED),
+        (lambda s: _without(s, "generator"), DAMAGED),
+        (lambda s: {**s, "generator": torch.zeros(3, dtype=torch.uint8)}, DAMAGED),
+        (lambda s: {**s, "generator": "not a generator state"}, DAMAGED),
+        (lambda s: {**s, "stats": 7}, DAMAGED),
+        (lambda s: {**s, "seed": "x"}, DAMAGED),
+        (lambda s: {**s, "target": None}, "shape"),
+    ],
+    ids=["no-seed", "no-time", "no-stats", "no-generator", "short-generator", "str-generator",
+         "int-stats", "str-seed", "target-not-a-tensor"],
+)
+def test_a_damaged_state_is_a_state_error_and_changes_nothing(saved, damage, match):
+    state, core = saved
+    before = core.state_dict()
+    with pytest.raises(StateError, match=match):
+        core.load_state_dict(damage(state))
+    after = core.state_dict()
+    assert after["seed"] == before["seed"] and after["time_s"] == before["time_s"]
+    assert after["stats"] == before["stats"]
+    assert torch.equal(after["generator"], before["generator"])
+    assert torch.equal(after["target"], before["target"])
+
+
+def test_a_good_state_still_loads_exactly(saved):
+    state, core = saved
+    core.load_state_dict(state)
+    after = core.state_dict()
+    assert after["seed"] == 1 and after["time_s"] == 5.0 and after["stats"] == state["stats"]
+    assert torch.equal(after["generator"], state["generator"])
+    assert torch.equal(after["target"], state["target"])
