@@ -15,7 +15,7 @@ import json
 import torch
 from rich.console import Console
 
-from nmhw.cli.options import backend_options
+from nmhw.cli.options import backend_options, backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
@@ -38,7 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MODEL",
         help="torch.export archive, state_dict file (with --model) or pickled module (with --trust-pickle)",
     )
-    p.add_argument("--backend", required=True, help="registered backend name (see `nmhw backends`)")
+    p.add_argument("--backend", required=True,
+                   help="registered backend (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
     p.add_argument(
         "--backend-option",
         action="append",
@@ -135,13 +136,14 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
     loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
     calibration, check = _batches(args, loaded)
+    backend, options = backend_spec(args.backend)
     chip = deploy(
         loaded.model,
-        backend=args.backend,
+        backend=backend,
         cores=args.cores,
         seed=args.seed,
         calibration=calibration,
-        backend_config=backend_options(args.backend_option),
+        backend_config={**options, **backend_options(args.backend_option)},
         progress=True,
         source=loaded.source,
     )

@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from nmhw.cli.options import backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.errors import ConfigError
 from nmhw.registry import create_core
@@ -29,7 +30,8 @@ DEFAULT_PORT = 5555
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="host cores for remote clients", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backend", required=True, help="registered backend to host (see `nmhw backends`)")
+    p.add_argument("--backend", required=True,
+                   help="registered backend to host (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
     p.add_argument("--cores", type=int, default=DEFAULT_CORES, help="number of cores (default: %(default)s)")
     p.add_argument("--backend-config", default="{}", metavar="JSON",
                    help='the backend\'s config as a JSON object, e.g. \'{"weight_bits": 4}\'')
@@ -64,9 +66,10 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)
-    config = _backend_config(args.backend_config)
+    backend, options = backend_spec(args.backend)
+    config = {**options, **_backend_config(args.backend_config)}
     cores = [
-        create_core(args.backend, seed=None if args.seed is None else args.seed + i, **config)
+        create_core(backend, seed=None if args.seed is None else args.seed + i, **config)
         for i in range(args.cores)
     ]
     hosted = HostedCores(cores, state_dir=args.state_dir)

@@ -150,6 +150,9 @@ def test_bad_options(capsys):
         "--backend-option",
         "x",
     )
+    spec = ["--model", FACTORY, "--input-shape", "1,28,28", "--backend", "ideal:g_max_uS=1"]
+    assert main(["deploy", *spec]) == 1  # a backend spec's options reach the config and are checked
+    assert "invalid configuration for backend 'ideal'" in capsys.readouterr().err
     assert "calibration batch" in run_error(
         capsys, "--model", FACTORY, "--input-shape", "3,28,28", "--backend", "ideal"
     )

@@ -50,6 +50,7 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
         (["--backend", "ideal", "--backend-config", "{"], "not JSON"),
         (["--backend", "ideal", "--backend-config", '{"g_max_uS": 1}'], "invalid configuration"),
         (["--backend", "nonesuch"], "no backend named"),
+        (["--backend", "ideal:g_max_uS=1"], "invalid configuration"),  # a spec's options reach the config
         (["--backend", "ideal", "--cores", "0"], "--cores"),
         (["--backend", "ideal", "--token-file", "/nonexistent/token"], "token file"),
     ],
