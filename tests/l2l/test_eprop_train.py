@@ -77,6 +77,7 @@ def _rank_train(rank: int, world: int, port: int, run_dir: str) -> None:
     torch.set_num_threads(1)
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
     train(TrainConfig(iterations=1, batch=4, task=SHORT), run_dir, progress=False)
+    dist.barrier()  # no rank tears the group down while another still uses it (gloo aborts)
     dist.destroy_process_group()
 
 

@@ -123,6 +123,7 @@ def _rank_step(rank: int, world: int, port: int, out: str) -> None:
     if rank == 0:
         grads = {n: p.grad for n, p in trainer.model.named_parameters()}
         torch.save({"grads": grads, "loss": loss}, out)
+    dist.barrier()  # no rank tears the group down while another still uses it (gloo aborts)
     dist.destroy_process_group()
 
 
