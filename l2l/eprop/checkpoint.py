@@ -30,6 +30,11 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return state
 
 
+def commands_of(state: dict[str, Any]) -> list[Any]:
+    """The state's command history; checkpoints from before it had one kept only ``command``."""
+    return state.get("commands") or ([state["command"]] if state.get("command") else [])
+
+
 def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerator]:
     """The trainee and LSG a checkpoint holds."""
     trainee, lsg = Trainee(), LearningSignalGenerator()

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import torch
 
-from l2l.eprop.checkpoint import BUNDLED, read_checkpoint
+from l2l.eprop.checkpoint import BUNDLED, commands_of, read_checkpoint
 from l2l.eprop.evaluate import SOFTWARE, EvaluationResult, evaluate
 from l2l.reporting import quoted_benchmark
-from l2l.training import format_command
+from l2l.training import command_history, format_command
 from nmhw import available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
@@ -202,7 +202,7 @@ def write_report(
         "## The checkpoint",
         "",
         f"- file: `{shown}`; meta-trained by "
-        + ", then ".join(format_command(c) for c in state.get("commands") or [{"iteration": 0, "command": state["command"]}]),
+        + ", then ".join(format_command(c) for c in command_history(commands_of(state), 0, "")),
         (f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch {config['batch']} "
         f"({state['iteration'] * config['batch']:,} trajectories), {state['wall_time_s'] / 3600:.2f} h of "
         "training wall time (2-core CPU dev machine shared with other jobs, 1 torch thread)"),

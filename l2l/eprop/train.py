@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from l2l.eprop.checkpoint import FORMAT, networks_from, read_checkpoint
+from l2l.eprop.checkpoint import FORMAT, commands_of, networks_from, read_checkpoint
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.task import TaskConfig, sample_tasks
@@ -94,8 +94,7 @@ def train(
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     first_iteration, first_wall = iteration, wall
-    legacy = [state["command"]] if state.get("command") and not state.get("commands") else []
-    commands = command_history(state.get("commands") or legacy, iteration, command)
+    commands = command_history(commands_of(state), iteration, command)
     log.info("training_start", iteration=iteration, source=source, batch=config.batch, world=ctx.world_size)
 
     def snapshot() -> dict[str, Any]:
