@@ -2,9 +2,10 @@
 
     python benchmarks/bench_pcm.py [--threads 2] [--repeats 30] [--preset hermes]
 
-Prints median matvec times of ``ideal`` and ``pcm`` at batch 1, 100 and 4096 (the two are timed
-interleaved, so machine load hits both alike) and their ratio (goal: ≤ 3× at batch ≥ 100), and
-the median time to program a full array with program-and-verify (goal: < 1 s).
+Prints median matvec times of ``ideal`` and ``pcm`` at batch 1, 100 and 4096 (timed in alternating
+blocks, so machine load hits all alike) and their ratio (goal: ≤ 3× at batch ≥ 100), the same for a
+``pcm`` core that draws fresh read noise (``read_noise_draws="fresh"``), and the median time to
+program a full array with program-and-verify (goal: < 1 s).
 """
 
 from __future__ import annotations
@@ -14,23 +15,9 @@ import statistics
 import time
 
 import torch
+from timing import block_medians
 
 from nmhw import create_core
-
-
-def _median_pair(f, g, repeats: int) -> tuple[float, float]:
-    for _ in range(3):
-        f(), g()
-    tf, tg = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        t1 = time.perf_counter()
-        g()
-        t2 = time.perf_counter()
-        tf.append(t1 - t0)
-        tg.append(t2 - t1)
-    return statistics.median(tf), statistics.median(tg)
 
 
 def main() -> None:
@@ -44,20 +31,25 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     w = torch.rand(256, 256, generator=gen) * 2 - 1
     ideal = create_core("ideal", seed=0)
-    pcm = create_core("pcm", seed=0, preset=args.preset, mvm_phases=args.phases)
-    ideal.program(w)
-    pcm.program(w)
+    options = {"preset": args.preset, "mvm_phases": args.phases}
+    pcm = create_core("pcm", seed=0, **options)
+    fresh = create_core("pcm", seed=0, read_noise_draws="fresh", **options)
+    for core in (ideal, pcm, fresh):
+        core.program(w)
     pcm.advance_time(3600.0)
+    fresh.advance_time(3600.0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, preset {args.preset}, "
-          f"{args.phases}-phase, median of {args.repeats}")
-    print("| batch | ideal matvec | pcm matvec | ratio | of which: read-noise draws alone |")
-    print("|---:|---:|---:|---:|---:|")
+          f"{args.phases}-phase, median of {args.repeats}; pcm draws its read noise "
+          f"{pcm.config.read_noise_draws!r} (a table window on CPU), the last column fresh")
+    print("| batch | ideal matvec | pcm matvec | ratio | pcm, fresh draws | ratio |")
+    print("|---:|---:|---:|---:|---:|---:|")
     for batch in (1, 100, 4096):
         x = torch.rand(batch, 256, generator=gen) * 2 - 1
-        t_ideal, t_pcm = _median_pair(lambda: ideal.matvec(x), lambda: pcm.matvec(x), args.repeats)
-        t_draw, _ = _median_pair(lambda: torch.randn((batch, 256), generator=gen), lambda: None, args.repeats)
+        t_ideal, t_pcm, t_fresh = block_medians(
+            [lambda c=core, x=x: c.matvec(x) for core in (ideal, pcm, fresh)], args.repeats
+        )
         print(f"| {batch} | {t_ideal * 1e6:.0f} µs | {t_pcm * 1e6:.0f} µs | {t_pcm / t_ideal:.2f}× "
-              f"| {t_draw * 1e6:.0f} µs ({t_draw / t_ideal:.2f}× ideal) |")
+              f"| {t_fresh * 1e6:.0f} µs | {t_fresh / t_ideal:.2f}× |")
     times = []
     for seed in range(max(3, args.repeats // 6)):
         core = create_core("pcm", seed=seed, preset=args.preset)

@@ -8,8 +8,8 @@ then
 1. *overhead*: one client, ``matvec`` at ``--batch`` on a 256 × 256 core; local ``ideal``, remote,
    remote without the network (both ends' code in this process, no sockets), a bare ZeroMQ
    echo of the same bytes (the transport alone) and the same round trip to a process that
-   does nothing but ``x @ W`` (a floor for remote) timed alternately, so machine load hits all
-   alike; medians and their ratios to local;
+   does nothing but ``x @ W`` (a floor for remote), timed in alternating blocks
+   (``benchmarks/timing.py``) so machine load hits all alike; medians and their ratios to local;
 2. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
    ``--requests`` matvecs of distinct random inputs, stopping at ``--max-seconds`` at the latest;
    every reply is checked bit for bit against ``x @ W`` computed here, so a lost, failed or
@@ -25,7 +25,6 @@ import argparse
 import os
 import platform
 import re
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import zmq
+from timing import BLOCK, block_medians
 
 import nmhw
 from nmhw.remote import CoreServer, HostedCores
@@ -129,18 +129,10 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
         core.program(w)
     for name, core in cores.items():
         assert torch.equal(core.matvec(x), local.matvec(x)), f"{name} and local results differ"
-    # Local runs right after the CPU-bound in-process call, as before the echo was added: a call
-    # right after one that waited on a socket finds its caches cold, which would slow local down.
     calls = {"local": local.matvec, "remote": remote.matvec, "ZeroMQ echo, same bytes": echo.matvec,
              "ZeroMQ + bare x @ W": bare.matvec, "remote, no network": no_network.matvec}
-    times: dict[str, list[float]] = {name: [] for name in calls}
-    for _ in range(repeats):
-        for name, call in calls.items():
-            t = time.perf_counter()
-            call(x)
-            times[name].append(time.perf_counter() - t)
-    med = {k: statistics.median(v) for k, v in times.items()}
-    print(f"overhead at batch {batch}, {repeats} alternating repeats (medians):")
+    med = dict(zip(calls, block_medians([lambda f=f: f(x) for f in calls.values()], repeats)))
+    print(f"overhead at batch {batch}, medians of {repeats} calls each, in alternating blocks of {BLOCK}:")
     for name in calls:
         print(f"  {name:24s} {med[name] * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
     print("  (goal: remote <= 3 x local)")

@@ -4,27 +4,32 @@ Loads the bundled meta-trained checkpoint, draws unseen 5-way 5-shot test tasks,
 network on each registered backend through ``nmhw.deploy`` and adapts the dense head on-chip
 with 4 delta-rule updates, printing query accuracy after each update.
 
-    python examples/maml_omniglot.py [--tasks 20] [--bits 32|4]
+    python examples/maml_omniglot.py [--tasks 20] [--model 32bit-noise|32bit|4bit]
 """
 
 from __future__ import annotations
 
 import argparse
 
-from l2l.maml.evaluate import bundled_checkpoint, evaluate_checkpoint, load_meta_trained
+from l2l.maml.evaluate import (
+    BUNDLED_MODELS,
+    bundled_checkpoint,
+    evaluate_checkpoint,
+    load_meta_trained,
+)
 from nmhw import available_backends
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=20)
-    parser.add_argument("--bits", type=int, choices=[32, 4], default=32)
+    parser.add_argument("--model", choices=BUNDLED_MODELS, default=BUNDLED_MODELS[0])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    checkpoint = bundled_checkpoint(args.bits)
+    checkpoint = bundled_checkpoint(args.model)
     meta = load_meta_trained(checkpoint)
-    print(f"{args.bits}-bit model, {meta.iteration} meta-iterations, {args.tasks} test tasks")
+    print(f"model {args.model}, {meta.iteration} meta-iterations, {args.tasks} test tasks")
     for backend in [b for b in ("ideal", "quantized", "pcm") if b in available_backends()]:
         # the same test tasks on every backend (seeded); the checkpoint's inner-loop settings
         result = evaluate_checkpoint(checkpoint, backend=backend, tasks=args.tasks, seed=args.seed)

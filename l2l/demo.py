@@ -72,7 +72,8 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
     for backend, r in rows.items():
         cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
         table.add_row(backend, *cells, f"{r['devices_per_update']:,}")
-    table.caption = (f"{next(iter(rows.values()))['tasks']} unseen tasks, 32-bit bundled model; "
+    first = next(iter(rows.values()))
+    table.caption = (f"{first['tasks']} unseen tasks, bundled {first.get('model', '32-bit')} model; "
                      f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
     return table
 

@@ -122,6 +122,11 @@ class PCMConfig(CoreConfig):
         "auto", description="precision of the array products (see backends/pcm/core.py): auto = "
         "bfloat16 where native and the batch is large, else float32",
     )
+    read_noise_draws: Literal["auto", "table", "fresh"] = Field(
+        "auto", description="table: each MVM takes its normal draws from a window at a random "
+        "offset of a per-core table (see backends/pcm/core.py); fresh: new torch.randn draws; "
+        "auto: table on CPU, where torch's serial normal generator would dominate an MVM, else fresh",
+    )
     adc_headroom: float = Field(
         4.0, gt=0.0, description="ADC full scale of a column = this × the column's target 2-norm"
     )

@@ -17,6 +17,14 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    variance ``Σ_i q_i² Σ_dev σ_dev,ij²``, so it is added at the output with exactly that variance
    (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per vector;
    both products run as one batched matmul).
+   The standard normal draws that scale it (``read_noise_draws``): torch's CPU generator is serial
+   (≈ 2.7 ns a draw here, as long as the whole ideal matvec at batch 100), so on CPU each MVM
+   takes its batch × columns draws as one contiguous window, at an offset drawn uniformly from
+   the core's generator, of a table of ``NOISE_TABLE_SIZE`` standard normals drawn once per core
+   (from its seed, so a restored core draws the same). Within an MVM the draws are independent;
+   two MVMs share a value at the same output only if their offsets coincide (about 1 in 4
+   million); overlapping windows reuse values at shifted positions, which a test of noise
+   per output cannot see. ``"fresh"`` draws new ones instead (exact independence, slower on CPU).
    Precision of that arithmetic (``array_dtype``): DAC codes are integers ≤ 127, exact in
    bfloat16, and bfloat16 holds each effective weight to 0.4 % (8 significant bits), far below
    the 3–10 % programming noise of the devices, so ``"auto"`` multiplies in bfloat16 (float32
@@ -47,6 +55,9 @@ DAC_MAX = 2 ** (DAC_BITS - 1) - 1
 ADC_MAX = 2 ** (ADC_BITS - 1) - 1
 MVM_CHUNK = 1024
 """Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in cache."""
+NOISE_TABLE_SIZE = 1 << 22
+"""Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk takes."""
+_NOISE_TABLE_SALT = 0x5EED_7AB1E
 BF16_MIN_BATCH = 16
 """Below this many vectors per call a bfloat16 matmul costs more than it saves (oneDNN setup)."""
 
@@ -104,6 +115,9 @@ class PCMCore(MVMCore):
         self.col_offset = torch.zeros(self.config.cols, dtype=torch.float32, **kw)
         self._version = 0
         self._cache: _Effective | None = None
+        self._noise_table: torch.Tensor | None = None
+        draws = self.config.read_noise_draws
+        self._table_noise = draws == "table" or (draws == "auto" and torch.device(self.device).type == "cpu")
 
     # ------------------------------------------------------------------ programming
     def _program(self, weights, rows, cols, mask):
@@ -169,15 +183,38 @@ class PCMCore(MVMCore):
 
     def _read(self, rows, cols):
         eff = self._effective()
-        noise = torch.randn((rows.stop - rows.start, cols.stop - cols.start), generator=self.generator, device=self.device)
+        noise = self._standard_normal((rows.stop - rows.start, cols.stop - cols.start))
         return eff.weights[rows, cols] + eff.variance[rows, cols].sqrt() * noise
 
+    def _standard_normal(self, shape: tuple[int, int]) -> torch.Tensor:
+        """Read-noise draws: fresh, or a window of the noise table (see the module docstring)."""
+        if not self._table_noise:
+            return torch.randn(shape, generator=self.generator, device=self.device)
+        if self._noise_table is None:
+            table_gen = torch.Generator(device=self.device).manual_seed(self.seed ^ _NOISE_TABLE_SALT)
+            self._noise_table = torch.randn(NOISE_TABLE_SIZE, generator=table_gen, device=self.device)
+        n = shape[0] * shape[1]
+        if n > NOISE_TABLE_SIZE:  # a read() of more cells than the table holds
+            return torch.randn(shape, generator=self.generator, device=self.device)
+        offset = int(torch.randint(NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device))
+        return self._noise_table[offset : offset + n].view(shape)
+
     # ------------------------------------------------------------------ MVM
-    def _dac(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _dac(self, x: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """DAC codes of ``x`` in the array's dtype, stacked with their squares when read noise is
+        on (the two rows of the batched array product), and the dynamic input scale if any."""
+        scale = None
         if self.config.input_scaling == "dynamic":
             scale = x.abs().amax(dim=1, keepdim=True).clamp_min(1e-30)
-            return (x * (DAC_MAX / scale)).round_(), scale
-        return x.clamp(-1.0, 1.0).mul_(DAC_MAX).round_(), None
+            q = (x * (DAC_MAX / scale)).round_()
+        else:
+            q = x.clamp(-1.0, 1.0).mul_(DAC_MAX).round_()
+        if self.config.read_noise_scale == 0:
+            return q.to(dtype).unsqueeze(0), scale
+        qq = torch.empty((2, *x.shape), dtype=dtype, device=self.device)
+        qq[0] = q  # integers ≤ 127: exact in bfloat16
+        torch.mul(q, q, out=qq[1])  # q² ≤ 127² is exact in float32, rounded once in bfloat16
+        return qq, scale
 
     def _array_dtype(self, batch: int) -> torch.dtype:
         choice = self.config.array_dtype
@@ -186,32 +223,26 @@ class PCMCore(MVMCore):
             return torch.bfloat16 if fast else torch.float32
         return getattr(torch, choice)
 
-    def _adc_codes(self, q: torch.Tensor, rows: slice, cols: slice, dtype: torch.dtype) -> torch.Tensor:
-        """Integer ADC codes per column for DAC codes ``q`` (noise drawn fresh)."""
+    def _adc_codes(self, qq: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
+        """Integer ADC codes per column for the DAC codes of :meth:`_dac` (fresh read noise)."""
         eff, cfg = self._effective(), self.config
-        noisy = cfg.read_noise_scale > 0
-        codes = eff.block(rows, cols, dtype, 2 if noisy else 1)
-        qq = torch.empty((codes.shape[0], *q.shape), dtype=dtype, device=self.device)
-        qq[0] = q
-        if noisy:
-            torch.mul(qq[0], qq[0], out=qq[1])  # q² ≤ 127² is exact in float32, rounded once in bfloat16
-        out = torch.bmm(qq, codes)
+        out = torch.bmm(qq, eff.block(rows, cols, qq.dtype, qq.shape[0]))
         y = out[0].float()
         if eff.pos_codes is not None:  # 1-phase: reversed-polarity products conduct less
-            a = cfg.one_phase_asymmetry
+            a, q = cfg.one_phase_asymmetry, qq[0].float()
             y += a * (q.clamp_min(0.0) @ eff.neg_codes[rows, cols] + (-q).clamp_min(0.0) @ eff.pos_codes[rows, cols])
-        if noisy:
-            noise = torch.randn(y.shape, generator=self.generator, device=self.device)
-            y.addcmul_(out[1].sqrt_(), noise)
+        if qq.shape[0] == 2:
+            y.addcmul_(out[1].sqrt_(), self._standard_normal(tuple(y.shape)))
         return y.clamp_(-ADC_MAX, ADC_MAX).round_()
 
     def _matvec(self, x, rows, cols):
         eff, dtype = self._effective(), self._array_dtype(x.shape[0])
         y = torch.empty((x.shape[0], cols.stop - cols.start), device=self.device)
+        offset, gain = eff.out_offset[cols], eff.out_gain[cols]
         for start in range(0, x.shape[0], MVM_CHUNK):  # chunks keep the intermediates in cache
-            q, in_scale = self._dac(x[start : start + MVM_CHUNK])
-            out = y[start : start + q.shape[0]]
-            torch.addcmul(eff.out_offset[cols], self._adc_codes(q, rows, cols, dtype), eff.out_gain[cols], out=out)
+            qq, in_scale = self._dac(x[start : start + MVM_CHUNK], dtype)
+            out = y[start : start + qq.shape[1]]
+            torch.addcmul(offset, self._adc_codes(qq, rows, cols), gain, out=out)
             if in_scale is not None:
                 out.mul_(in_scale)
         self._count(**cost.mvm_counters(self.config.mvm_phases, x.shape[1], y.shape[1], x.shape[0]))
@@ -222,8 +253,8 @@ class PCMCore(MVMCore):
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
         full = slice(0, self.config.rows), slice(0, self.config.cols)
-        q, in_scale = self._dac(x)
-        raw = self._adc_codes(q, *full, self._array_dtype(n)) * self._effective().lsb
+        qq, in_scale = self._dac(x, self._array_dtype(n))
+        raw = self._adc_codes(qq, *full) * self._effective().lsb
         if in_scale is not None:  # dynamic input ranges: back to the units of x, as in _matvec
             raw *= in_scale
         ideal = x @ self.target
@@ -242,3 +273,4 @@ class PCMCore(MVMCore):
     def load_state_dict(self, state):
         super().load_state_dict(state)
         self._version += 1
+        self._noise_table = None  # the seed may have changed

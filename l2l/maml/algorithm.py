@@ -29,7 +29,8 @@ from torch.func import functional_call, vmap
 from l2l.omniglot.tasks import TaskBatch
 from nmhw.errors import ConfigError
 
-WeightTransform = Callable[[torch.Tensor], torch.Tensor]
+WeightTransform = Callable[[str, torch.Tensor], torch.Tensor]
+"""(parameter name, tensor) → what the forward pass uses; adapted tensors carry a leading tasks axis."""
 
 
 class _Method(nn.Module):
@@ -63,7 +64,8 @@ class MAML:
     ``adapt``: the parameters of the inner loop — a submodule name (``"head"``, the default),
     a list of parameter-name prefixes, or ``"all"`` for full-network MAML.
     ``weight_transform``: applied to every parameter in each forward pass (the body once per
-    meta-batch, adapted weights after every inner update), e.g. 4-bit stochastic rounding.
+    meta-batch, adapted weights after every inner update), e.g. 4-bit stochastic rounding or
+    weight noise; it gets each parameter's name.
     ``embed``: the model's method mapping (groups, n, …) inputs to the head's input
     (groups, n, features), each group normalised on its own (see ``OmniglotCNN.embed_groups``);
     None, or a head that is not an ``nn.Linear``, selects the generic path.
@@ -90,7 +92,7 @@ class MAML:
         self.inner_lr = inner_lr
         self.first_order = first_order
         self.weight_transform = weight_transform
-        self.transform = weight_transform or (lambda w: w)
+        self.transform = weight_transform or (lambda _name, w: w)
         self.task_chunk = task_chunk
         names = [n for n, _ in model.named_parameters()]
         if adapt == "all":
@@ -181,7 +183,7 @@ class MAML:
         if params is None:
             params = dict(self.model.named_parameters())
         tasks = batch.tasks
-        shared = {n: self.transform(params[n]) for n in self.shared}
+        shared = {n: self.transform(n, params[n]) for n in self.shared}
         fast = {n: params[n].unsqueeze(0).expand(tasks, *params[n].shape) for n in self.adapted}
         if self.head is not None:
             inputs_s, inputs_q = self._features(shared, batch)
@@ -199,7 +201,7 @@ class MAML:
                 n: t if t.requires_grad else t.clone().requires_grad_() for n, t in fast.items()
             }
             for _ in range(self.inner_steps):
-                weights = {n: self.transform(t) for n, t in fast.items()}
+                weights = {n: self.transform(n, t) for n, t in fast.items()}
                 if all_steps:
                     outputs.append(logits(weights, inputs_q))
                 if self.head is None:
@@ -219,7 +221,7 @@ class MAML:
                             create_graph=create_graph,
                         )
                 fast = {n: t - self.inner_lr * g for (n, t), g in zip(fast.items(), grads)}
-            outputs.append(logits({n: self.transform(t) for n, t in fast.items()}, inputs_q))
+            outputs.append(logits({n: self.transform(n, t) for n, t in fast.items()}, inputs_q))
         return outputs
 
     def meta_loss(self, batch: TaskBatch) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,7 +18,7 @@ CPU_TASK_CHUNK = 4
 (one call for the whole meta-batch overflows the cache; results are the same either way)."""
 
 TRAIN_FIELDS = (
-    "bits", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps", "inner_lr",
+    "bits", "weight_noise", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps", "inner_lr",
     "meta_lr", "first_order", "adapt", "split", "seed", "val_every", "val_tasks",
 )  # fmt: skip
 
@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--resume", type=Path, help="start from this checkpoint instead of OUT/checkpoint.pt"
     )
     t.add_argument("--bits", type=int, choices=[32, 4])
+    t.add_argument(
+        "--weight-noise",
+        type=float,
+        help="hardware-aware training: σ of forward-pass weight noise relative to each output "
+        "channel's max|w| (0 = off; a resume may change it, e.g. to fine-tune for pcm)",
+    )
     t.add_argument("--iterations", type=int, help="train until this many meta-iterations (30,000)")
     t.add_argument("--meta-batch", type=int, help="tasks per meta-iteration (40)")
     t.add_argument("--ways", type=int)

@@ -28,14 +28,14 @@ from torch import nn
 
 from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import stochastic_round_4bit
-from l2l.maml.train import CHECKPOINT_FORMAT
+from l2l.maml.train import CHECKPOINT_FORMAT, model_label
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
 from nmhw.cli.options import format_backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy
-from nmhw.errors import StateError
+from nmhw.errors import ConfigError, StateError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
 
@@ -47,9 +47,17 @@ HISTOGRAM_EDGES = torch.linspace(-1, 1, 6)
 CALIBRATION_SEED = 20_000
 
 
-def bundled_checkpoint(bits: int = 32) -> Path:
-    """The meta-trained checkpoint shipped in ``l2l/checkpoints``."""
-    return Path(str(resources.files("l2l") / "checkpoints" / f"maml_{bits}bit.pt"))
+BUNDLED_MODELS = ("32bit-noise", "32bit", "4bit")
+"""The meta-trained models shipped in ``l2l/checkpoints`` as ``maml_<name>.pt``. The first, the
+default, is the 32-bit model fine-tuned with weight noise (``l2l maml train --weight-noise``):
+the one that holds up best on ``pcm``."""
+
+
+def bundled_checkpoint(model: str = BUNDLED_MODELS[0]) -> Path:
+    """The checkpoint of one of the :data:`BUNDLED_MODELS`."""
+    if model not in BUNDLED_MODELS:
+        raise ConfigError(f"no bundled MAML model {model!r}; choose one of {', '.join(BUNDLED_MODELS)}")
+    return Path(str(resources.files("l2l") / "checkpoints" / f"maml_{model}.pt"))
 
 
 @dataclass(frozen=True)
@@ -244,6 +252,7 @@ def evaluate_checkpoint(
         calibration=calibration,
     )
     result.checkpoint = str(meta.path)
+    result.extra["model"] = model_label(meta.config)
     result.extra["meta_iterations"] = meta.iteration
     if backend_config:
         result.extra["backend_config"] = dict(backend_config)
@@ -251,9 +260,8 @@ def evaluate_checkpoint(
 
 
 def format_result(result: EvaluationResult) -> str:
-    lines = [
-        f"{result.label}, {result.bits}-bit model, {result.tasks} tasks ({result.checkpoint})"
-    ]
+    model = result.extra.get("model", f"{result.bits}-bit")
+    lines = [f"{result.label}, {model} model, {result.tasks} tasks ({result.checkpoint})"]
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")
     lines.append(f"  devices re-programmed per update: {result.public()['devices_per_update']}")

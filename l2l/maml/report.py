@@ -13,7 +13,13 @@ from pathlib import Path
 
 import torch
 
-from l2l.maml.evaluate import EvaluationResult, bundled_checkpoint, evaluate_checkpoint
+from l2l.maml.evaluate import (
+    BUNDLED_MODELS,
+    EvaluationResult,
+    bundled_checkpoint,
+    evaluate_checkpoint,
+)
+from l2l.maml.train import model_label
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
 from nmhw.cli.options import backend_spec
@@ -37,7 +43,12 @@ PROTOCOL = """## Protocol
   and the head's inner loop runs in closed form as batched matmuls (tested equal to running
   each task alone, second order exact). "4 bit": every weight stochastically rounded
   to k/8, k = −8…7, in each forward pass (body once per meta-iteration, head after each inner
-  update), straight-through gradient.
+  update), straight-through gradient. "+ noise σ" (`--weight-noise σ`, hardware-aware
+  training): in the same places every weight matrix gets Gaussian noise of σ × its output
+  channel's max|w|, the scale a core maps to g_max, gradients passing straight through; the
+  bundled "32-bit + noise 0.06" model is the 32-bit run continued with σ = 0.06 (its commands
+  say from which iteration), about the HERMES fit's programming plus read noise at mid-range
+  conductances (`docs/pcm.md`).
 - **On-chip evaluation** (`l2l maml evaluate`): deploy via `nmhw.deploy.deploy` on 2 cores
   (calibration: 100 training-split images); per task, program the meta-learned head, then 4
   delta-rule updates Δθ = α/B (Y − F)ᵀ H from the hardware's features and softmax outputs on the
@@ -192,14 +203,14 @@ def write_report(
     figures = out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     if checkpoints is None:
-        checkpoints = [p for p in (bundled_checkpoint(32), bundled_checkpoint(4)) if p.is_file()]
+        checkpoints = [p for p in map(bundled_checkpoint, BUNDLED_MODELS) if p.is_file()]
     registered = available_backends()
     backends = backends or [b for b in DEFAULT_BACKENDS if b in registered]
     specs = {spec: backend_spec(spec) for spec in [*backends, *more_backends]}
     states = {}
     for path in checkpoints:
         state = load_state(path)
-        states[f"{state['config']['bits']}-bit"] = state | {"path": str(path)}
+        states[model_label(state["config"])] = state | {"path": str(path)}
     results: dict[str, list[EvaluationResult]] = {label: [] for label in states}
     for label, state in states.items():
         for spec in backends:

@@ -3,10 +3,10 @@
 Every rank draws the same meta-batch from the same seeded sampler and keeps its contiguous
 share of the tasks; gradients are averaged over ranks, so P processes apply exactly the update
 one process would. A checkpoint holds everything the trajectory depends on (weights, Adam
-moments, sampler and quantiser RNG states, iteration, history), so a run killed at any moment
-continues from its last checkpoint as if never stopped. (With 4-bit weights every rank draws the
-same rounding noise for the shared body; the head's per-task noise is drawn per rank, so a
-data-parallel 4-bit run is statistically, not bitwise, the same as one process.)
+moments, sampler and weight-transform RNG states, iteration, history), so a run killed at any
+moment continues from its last checkpoint as if never stopped. (With 4-bit weights or weight
+noise every rank draws the same draws for the shared body; the head's per-task draws are per
+rank, so such a data-parallel run is statistically, not bitwise, the same as one process.)
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ CHECKPOINT_FORMAT = "l2l.maml/1"
 VALIDATION_SEED = 10_000
 RUNTIME_FIELDS = {"iterations", "val_every", "val_tasks"}
 """Settings that may change on resume: they do not alter the training trajectory."""
-SCHEDULE_FIELDS = {"meta_lr"}
+SCHEDULE_FIELDS = {"meta_lr", "weight_noise"}
 """Settings a resume may change on purpose (a learning-rate step, say): the trajectory changes
 from that iteration on, which the checkpoint's command history records."""
 
@@ -52,6 +52,10 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     bits: Literal[32, 4] = Field(32, description="32: float weights; 4: stochastic 4-bit forward")
+    weight_noise: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="σ of forward-pass weight noise, relative to each output channel's max|w| (0: off)",
+    )
     iterations: int = Field(30_000, ge=0)
     meta_batch: int = Field(40, ge=1)
     ways: int = Field(5, ge=2)
@@ -66,6 +70,12 @@ class TrainConfig(BaseModel):
     seed: int = 0
     val_every: int = Field(250, ge=0, description="iterations between validations (0: never)")
     val_tasks: int = Field(100, ge=1)
+
+
+def model_label(config: dict[str, Any]) -> str:
+    """How reports name a meta-trained model: bit width, and the weight noise it trained with."""
+    noise = config.get("weight_noise", 0.0)
+    return f"{config['bits']}-bit" + (f" + noise {noise:g}" if noise else "")
 
 
 def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:
@@ -90,32 +100,52 @@ def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-class StochasticQuantizer:
-    """4-bit straight-through rounding with its own generator (so its draws can be resumed)."""
+class ForwardWeights:
+    """What meta-training's forward passes see of the parameters: the study's 4-bit stochastic
+    rounding (``bits=4``) and/or Gaussian noise on every weight matrix with σ = ``noise`` × its
+    output channel's max|w|, the scale a core maps to g_max, so it stands in for programming
+    and read noise (hardware-aware training; gradients pass straight through). Draws come from
+    its own generator, so a resumed run draws the same."""
 
-    def __init__(self, seed: int, device: torch.device) -> None:
+    def __init__(
+        self, model: torch.nn.Module, *, bits: int, noise: float, seed: int, device: torch.device
+    ) -> None:
+        self.bits, self.noise = bits, noise
         self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.matrix_dims = {n: p.dim() for n, p in model.named_parameters() if p.dim() >= 2}
 
-    def __call__(self, w: torch.Tensor) -> torch.Tensor:
-        return quantize_ste(w, self.generator)
+    def __call__(self, name: str, w: torch.Tensor) -> torch.Tensor:
+        if self.bits == 4:
+            w = quantize_ste(w, self.generator)
+        dims = self.matrix_dims.get(name)
+        if self.noise and dims:
+            per_channel = tuple(range(w.dim() - dims + 1, w.dim()))  # all but (tasks,) out
+            scale = w.detach().abs().amax(dim=per_channel, keepdim=True)
+            draw = torch.randn(w.shape, generator=self.generator, device=w.device, dtype=w.dtype)
+            w = w + self.noise * scale * draw
+        return w
 
 
 def build_maml(
     config: TrainConfig, device: torch.device, task_chunk: int | None = None
-) -> tuple[MAML, StochasticQuantizer | None]:
+) -> tuple[MAML, ForwardWeights | None]:
     torch.manual_seed(config.seed)
     model = OmniglotCNN(ways=config.ways).to(device)
-    quantizer = StochasticQuantizer(config.seed + 1, device) if config.bits == 4 else None
+    forward = None
+    if config.bits == 4 or config.weight_noise:
+        forward = ForwardWeights(
+            model, bits=config.bits, noise=config.weight_noise, seed=config.seed + 1, device=device
+        )
     maml = MAML(
         model,
         adapt=config.adapt,
         inner_steps=config.inner_steps,
         inner_lr=config.inner_lr,
         first_order=config.first_order,
-        weight_transform=quantizer,
+        weight_transform=forward,
         task_chunk=task_chunk,
     )
-    return maml, quantizer
+    return maml, forward
 
 
 class MetaTrainer:
@@ -137,7 +167,7 @@ class MetaTrainer:
         self.command = command
         self.commands = command_history([], 0, command)
         self.device = torch.device(device)
-        self.maml, self.quantizer = build_maml(config, self.device, task_chunk)
+        self.maml, self.forward_weights = build_maml(config, self.device, task_chunk)
         self.model = self.maml.model
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.meta_lr)
         task_shape = {"ways": config.ways, "shots": config.shots, "queries": config.queries}
@@ -162,7 +192,7 @@ class MetaTrainer:
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "sampler": self.sampler.state(),
-            "quantizer": self.quantizer.generator.get_state() if self.quantizer else None,
+            "weight_rng": self.forward_weights.generator.get_state() if self.forward_weights else None,
             "history": torch.tensor(self.history, dtype=torch.float64).reshape(-1, 3),
             "validation": torch.tensor(self.validation, dtype=torch.float64).reshape(-1, 3),
         }
@@ -182,12 +212,15 @@ class MetaTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         for group in self.optimizer.param_groups:  # the saved state carries the old rate
             group["lr"] = self.config.meta_lr
-        if state["config"]["meta_lr"] != self.config.meta_lr:
-            log.warning("meta_lr_changed", iteration=int(state["iteration"]),
-                        saved=state["config"]["meta_lr"], now=self.config.meta_lr)
+        for name in sorted(SCHEDULE_FIELDS):
+            before, now = state["config"].get(name, 0.0), getattr(self.config, name)
+            if before != now:
+                log.warning("schedule_changed", setting=name, iteration=int(state["iteration"]),
+                            saved=before, now=now)
         self.sampler.set_state(state["sampler"])
-        if self.quantizer is not None:
-            self.quantizer.generator.set_state(state["quantizer"])
+        saved_rng = state.get("weight_rng", state.get("quantizer"))  # "quantizer": before noise existed
+        if self.forward_weights is not None and saved_rng is not None:
+            self.forward_weights.generator.set_state(saved_rng)
         self.commands = command_history(state["commands"], int(state["iteration"]), self.command)
         self.iteration = int(state["iteration"])
         self.elapsed_s = float(state["elapsed_s"])
@@ -223,7 +256,7 @@ class MetaTrainer:
             raise ConfigError("no validation images were given")
         sampler = TaskSampler(self.val_images, seed=VALIDATION_SEED, **self.task_shape)
         batch = sampler.sample(self.config.val_tasks).to(self.device)
-        saved = self.quantizer.generator.get_state() if self.quantizer else None
+        saved = self.forward_weights.generator.get_state() if self.forward_weights else None
         params = {n: p.detach() for n, p in self.model.named_parameters()}
         with torch.no_grad():
             logits = self.maml.query_logits(batch, params=params)[-1]
@@ -231,8 +264,8 @@ class MetaTrainer:
                 torch.nn.functional.cross_entropy(logits.flatten(0, 1), batch.query_y.flatten())
             )
             acc = float((logits.argmax(-1) == batch.query_y).float().mean())
-        if self.quantizer is not None:
-            self.quantizer.generator.set_state(saved)
+        if self.forward_weights is not None:
+            self.forward_weights.generator.set_state(saved)
         self.validation.append((float(self.iteration), loss, acc))
         return loss, acc
 

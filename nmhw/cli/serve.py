@@ -22,7 +22,7 @@ from nmhw.registry import create_core
 from nmhw.remote.hosting import HostedCores
 from nmhw.remote.keys import new_token, read_token_file
 from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
-from nmhw.remote.server import CoreServer, is_loopback
+from nmhw.remote.server import DEFAULT_BUSY_POLL_US, CoreServer, is_loopback
 
 DEFAULT_PORT = 5555
 
@@ -43,6 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--curve-secret-key-file", metavar="FILE",
                    help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)")
     p.add_argument("--workers", type=int, default=4, help="request-handling threads")
+    p.add_argument("--busy-poll-us", type=float, default=DEFAULT_BUSY_POLL_US, metavar="US",
+                   help="keep polling this long after each request before sleeping: saves the "
+                   "thread wake-up on every round trip of a busy client (0: always sleep; "
+                   "default: %(default)s)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads per operation (default 1: concurrent requests already use the cores)")
     p.add_argument("--max-message-mib", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
@@ -83,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         max_message_bytes=int(args.max_message_mib * 2**20),
         curve_secret_key_file=args.curve_secret_key_file,
+        busy_poll_us=args.busy_poll_us,
     )
     url = server.start()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import ipaddress
 import itertools
+import math
 import os
 import queue
 import threading
+import time
 from typing import Any
 
 import zmq
@@ -61,6 +63,12 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+DEFAULT_BUSY_POLL_US = 2000.0
+"""How long the socket thread keeps polling after a message before it sleeps. Waking a sleeping
+thread costs ~100 µs per round trip on the 2-core dev VM (``benchmarks/bench_remote.py``), as
+long as a matvec; a client in a loop sends again well within 2 ms, and an idle server sleeps."""
+
+
 class CoreServer:
     """Serve ``hosted`` cores at ``tcp://host:port`` (``port=0``: an ephemeral port)."""
 
@@ -74,11 +82,13 @@ class CoreServer:
         workers: int = 4,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         curve_secret_key_file: str | os.PathLike[str] | None = None,
+        busy_poll_us: float = DEFAULT_BUSY_POLL_US,
     ) -> None:
         if not token:
             raise ConfigError("the server needs a non-empty bearer token")
-        if workers < 1 or max_message_bytes < 1024:
-            raise ConfigError("need workers >= 1 and max_message_bytes >= 1024")
+        if workers < 1 or max_message_bytes < 1024 or not 0 <= busy_poll_us <= 1e6:
+            raise ConfigError("need workers >= 1, max_message_bytes >= 1024, 0 <= busy_poll_us <= 1e6")
+        self.busy_poll_s = busy_poll_us * 1e-6
         self.hosted = hosted
         self.host, self.port = host, int(port)
         self.workers = workers
@@ -171,13 +181,19 @@ class CoreServer:
 
     # ------------------------------------------------------------------ threads
     def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket) -> None:
-        """The socket's thread: answers what it can at once, queues the rest for the workers."""
+        """The socket's thread: answers what it can at once, queues the rest for the workers.
+        For ``busy_poll_s`` after each message it polls without sleeping: a client that sends
+        its next request within that time does not wait for this thread to be woken."""
         poller = zmq.Poller()
         for sock in (frontend, replies, control):
             poller.register(sock, zmq.POLLIN)
+        last = -math.inf
         try:
             while True:
-                ready = dict(poller.poll())
+                spinning = time.perf_counter() - last < self.busy_poll_s
+                ready = dict(poller.poll(0 if spinning else None))
+                if not ready:
+                    continue
                 if control in ready:
                     return
                 if replies in ready:
@@ -189,6 +205,7 @@ class CoreServer:
                         self._jobs.put(frames)
                     else:
                         frontend.send_multipart([frames[0], *reply], copy=False)
+                last = time.perf_counter()
         finally:
             for sock in (frontend, replies, control):
                 sock.close()

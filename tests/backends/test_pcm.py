@@ -81,6 +81,30 @@ def test_mvm_error_fresh_after_a_day_and_corrected(preset):
     assert corrected - fresh < 0.5 * (day - fresh)  # most of the drift error is recovered
 
 
+@pytest.mark.parametrize("draws", ["table", "fresh"])
+def test_read_noise_is_fresh_on_every_mvm(draws):
+    """Repeating one MVM on the same devices: the outputs scatter with the same variance whether
+    the normals come from the noise table or from new draws, and the scatter is uncorrelated
+    from one MVM to the next and between neighbouring columns (n ≈ 100,000 pairs: s.e. 0.003)."""
+    w, x = uniform((256, 256), 1), uniform((4, 256), 2)
+    spread = {}
+    for mode in ("fresh", draws):
+        core = nmhw.create_core("pcm", seed=5, read_noise_draws=mode)
+        core.program(w)
+        core.advance_time(DAY_S)
+        y = torch.stack([core.matvec(x) for _ in range(100)])
+        spread[mode] = y - y.mean(0)
+    resid = spread[draws]
+    ratio = float(resid.square().mean() / spread["fresh"].square().mean())
+    assert ratio == pytest.approx(1.0, abs=0.05)
+
+    def corr(a, b):
+        return float(torch.corrcoef(torch.stack([a.flatten(), b.flatten()]))[0, 1])
+
+    assert abs(corr(resid[1:], resid[:-1])) < 0.015  # MVM after MVM
+    assert abs(corr(resid[..., 1:], resid[..., :-1])) < 0.015  # column next to column
+
+
 def test_bfloat16_array_products_match_float32():
     """The bfloat16 arithmetic of ``array_dtype`` changes the device model by far less than its
     noise: same devices, same drift, the error against x@W agrees within 0.2 points, with and

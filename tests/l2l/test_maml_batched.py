@@ -9,8 +9,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from l2l.maml.algorithm import MAML
-from l2l.maml.evaluate import bundled_checkpoint, load_meta_trained
-from l2l.maml.train import StochasticQuantizer
+from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, load_meta_trained
+from l2l.maml.train import ForwardWeights
 from l2l.models import OmniglotCNN, group_relu_batch_norm
 from l2l.omniglot.tasks import TaskBatch
 
@@ -107,7 +107,7 @@ def test_4bit_transform_matches_generic_autograd_path(first_order):
             model,
             inner_steps=2,
             first_order=first_order,
-            weight_transform=StochasticQuantizer(7, torch.device("cpu")),
+            weight_transform=ForwardWeights(model, bits=4, noise=0.0, seed=7, device=torch.device("cpu")),
             embed=embed,
         )
         loss, _ = maml.meta_loss(batch)
@@ -183,9 +183,9 @@ def test_heads_that_are_not_linear_take_the_generic_path():
     assert torch.isfinite(loss)
 
 
-@pytest.mark.parametrize("bits", [32, 4])
-def test_bundled_checkpoints_load_into_the_model(bits):
-    model = load_meta_trained(bundled_checkpoint(bits)).model
+@pytest.mark.parametrize("name", BUNDLED_MODELS)
+def test_bundled_checkpoints_load_into_the_model(name):
+    model = load_meta_trained(bundled_checkpoint(name)).model
     x = torch.rand(2, 25, 1, 28, 28)
     with torch.no_grad():
         torch.testing.assert_close(

@@ -15,7 +15,13 @@ import zmq.auth
 import nmhw
 from backends.remote.connection import Connection
 from nmhw.errors import ConfigError, CoreInputError, StateError
-from nmhw.remote import AuthenticationError, HostedCores, ProtocolError, RemoteTimeoutError
+from nmhw.remote import (
+    AuthenticationError,
+    CoreServer,
+    HostedCores,
+    ProtocolError,
+    RemoteTimeoutError,
+)
 from nmhw.remote.hosting import BUSY
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
 
@@ -361,3 +367,22 @@ def test_curve_encrypted_link(tmp_path):
             remote(server, timeout_s=0.5, retries=0)
     with pytest.raises(ConfigError, match="only a public key"), thread_server(curve_secret_key_file=public):
         pass
+
+
+@pytest.mark.parametrize("busy_poll_us", [0.0, 50.0])
+def test_serves_whether_or_not_it_busy_polls(busy_poll_us):
+    """The socket thread sleeps at once (0) or after a short busy poll; either way it answers
+    requests that arrive while it sleeps, long after the last one."""
+    w = torch.rand(256, 256)
+    with thread_server(busy_poll_us=busy_poll_us) as server:
+        core = remote(server)
+        core.program(w)
+        for _ in range(3):
+            time.sleep(0.01)  # past the busy poll: the thread is asleep when the request comes
+            assert torch.equal(core.matvec(w[:4]), w[:4] @ core.read())
+        core.close()
+
+
+def test_busy_poll_out_of_range_is_refused():
+    with pytest.raises(ConfigError, match="busy_poll_us"):
+        CoreServer(HostedCores([nmhw.create_core("ideal")]), token=TOKEN, busy_poll_us=-1)
