@@ -1,6 +1,6 @@
 """Speed of the ``pcm`` core against ``ideal`` on one 256 × 256 array, measured side by side.
 
-    python benchmarks/bench_pcm.py [--threads 2] [--repeats 30] [--preset hermes]
+    python benchmarks/bench_pcm.py [--threads 2] [--repeats 30] [--preset hermes] [--batches 1 100 4096]
 
 Prints median matvec times of ``ideal`` and ``pcm`` at batch 1, 100 and 4096 (timed in alternating
 blocks, so machine load hits all alike) and their ratio (goal: ≤ 3× at batch ≥ 100), the same for a
@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--preset", default="hermes", choices=["hermes", "pcmlike"])
     ap.add_argument("--phases", type=int, default=4, choices=[1, 4])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 100, 4096], help="batch sizes to time")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(0)
@@ -43,7 +44,7 @@ def main() -> None:
           f"{pcm.config.read_noise_draws!r} (a table window on CPU), the last column fresh")
     print("| batch | ideal matvec | pcm matvec | ratio | pcm, fresh draws | ratio |")
     print("|---:|---:|---:|---:|---:|---:|")
-    for batch in (1, 100, 4096):
+    for batch in args.batches:
         x = torch.rand(batch, 256, generator=gen) * 2 - 1
         t_ideal, t_pcm, t_fresh = block_medians(
             [lambda c=core, x=x: c.matvec(x) for core in (ideal, pcm, fresh)], args.repeats

@@ -62,8 +62,9 @@ PROTOCOL = """## Protocol
   (data-parallel: `torchrun --nproc-per-node N -m l2l.cli maml train ...`). The runs above are
   scaled down to what this machine allowed (see the table); resume them with the same command.
 - **Held-out accuracy** in the training table: 100 fixed unrotated tasks (seed 10,000) of the
-  evaluation alphabets, software, for monitoring only — no checkpoint is selected by it; the
-  bundled checkpoints are simply the last ones written.
+  evaluation alphabets, in software with the model's own forward transform (4-bit rounding,
+  weight noise), for monitoring only — no checkpoint is selected by it; the bundled checkpoints
+  are simply the last ones written.
 - **Devices per update**: only cells whose value changes are re-programmed. Every delta-rule
   update changes all 280 head weights of a 32-bit model (1,120 devices); a 4-bit model programs
   its re-drawn 4-bit rounding, and only the weights whose level changed are rewritten.

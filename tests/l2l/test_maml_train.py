@@ -8,7 +8,8 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from l2l.maml.train import MetaTrainer, TrainConfig
+from l2l.maml.train import ForwardWeights, MetaTrainer, TrainConfig
+from l2l.models import OmniglotCNN
 from l2l.training import Checkpointer, DistributedContext
 from nmhw.errors import ConfigError
 
@@ -37,9 +38,9 @@ def _kill_at(iteration: int):
     return hook
 
 
-@pytest.mark.parametrize("bits", [32, 4])
-def test_killed_run_resumes_exactly(tmp_path, bits):
-    config = _tiny(bits=bits, iterations=3)
+@pytest.mark.parametrize(("bits", "noise"), [(32, 0.0), (4, 0.0), (32, 0.06)])
+def test_killed_run_resumes_exactly(tmp_path, bits, noise):
+    config = _tiny(bits=bits, weight_noise=noise, iterations=3)
     full = MetaTrainer(config, _images(), _images(6))
     full.run(progress=False)
 
@@ -98,6 +99,35 @@ def test_resume_may_step_the_meta_learning_rate():
     step = {n: (a - b).abs().sum() for (n, a), b in zip(same.model.named_parameters(), trainer.model.parameters())}
     small = {n: (a - b).abs().sum() for (n, a), b in zip(lower.model.named_parameters(), trainer.model.parameters())}
     assert all(small[n] < step[n] for n in step)  # Adam's step scales with the rate
+
+
+def test_weight_noise_scales_with_each_output_channel_and_spares_vectors():
+    """σ = noise × the channel's max|w| for conv and (per-task) head weights; biases untouched;
+    the gradient passes straight through."""
+    model = OmniglotCNN()
+    forward = ForwardWeights(model, bits=32, noise=0.1, seed=0, device=torch.device("cpu"))
+    conv = torch.ones(56, 56, 3, 3) * torch.linspace(0.5, 2.0, 56).view(56, 1, 1, 1)
+    draws = torch.stack([forward("features.3.weight", conv) - conv for _ in range(200)])
+    measured = draws.std(dim=(0, 2, 3, 4))
+    torch.testing.assert_close(measured, 0.1 * torch.linspace(0.5, 2.0, 56), rtol=0.03, atol=0)
+    head = torch.full((3, 5, 56), 2.0, requires_grad=True)  # (tasks, out, in)
+    noisy = forward("head.weight", head)
+    assert 0.15 < float((noisy - head).detach().std()) < 0.25
+    noisy.sum().backward()
+    assert torch.equal(head.grad, torch.ones_like(head))
+    bias = torch.ones(56)
+    assert torch.equal(forward("features.3.bias", bias), bias)
+
+
+def test_resume_may_add_weight_noise_and_records_it():
+    trainer = MetaTrainer(_tiny(iterations=1), _images(), command="l2l maml train")
+    trainer.run(progress=False)
+    noisy = MetaTrainer(_tiny(iterations=2, weight_noise=0.05), _images(), command="l2l maml train --weight-noise 0.05")
+    noisy.load_state_dict(trainer.state_dict())
+    noisy.run(progress=False)
+    state = noisy.state_dict()
+    assert state["config"]["weight_noise"] == 0.05 and state["weight_rng"] is not None
+    assert state["commands"][-1] == {"iteration": 1, "command": "l2l maml train --weight-noise 0.05"}
 
 
 def _free_port() -> int:
