@@ -41,13 +41,15 @@ import nmhw
 from nmhw.remote import CoreServer, HostedCores
 from nmhw.remote.keys import new_token
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
+from nmhw.remote.server import DEFAULT_BUSY_POLL_US
 
 URL_LINE = re.compile(r"at (tcp://127\.0\.0\.1:\d+)")
 
 
-def start_server(token_file: Path, threads: int, cores: int) -> tuple[subprocess.Popen, str]:
+def start_server(token_file: Path, threads: int, cores: int, busy_poll_us: float) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-c", "import sys; from nmhw.cli import main; sys.exit(main())", "serve",
-           "--backend", "ideal", "--cores", str(cores), "--port", "0", "--token-file", str(token_file)]
+           "--backend", "ideal", "--cores", str(cores), "--port", "0", "--token-file", str(token_file),
+           "--busy-poll-us", str(busy_poll_us)]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     for line in proc.stdout:  # the server prints its URL once it listens
@@ -205,14 +207,17 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--max-seconds", type=float, default=120.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--busy-poll-us", type=float, default=DEFAULT_BUSY_POLL_US,
+                   help="the server's busy poll after each request (nmhw serve --busy-poll-us)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
-          f"load average {os.getloadavg()[0]:.2f}, seed {args.seed}, threads {args.threads}")
+          f"load average {os.getloadavg()[0]:.2f}, seed {args.seed}, threads {args.threads}, "
+          f"server busy poll {args.busy_poll_us:g} µs")
     with tempfile.TemporaryDirectory() as tmp:
         token_file = Path(tmp) / "token"
         token_file.write_text(new_token())
-        proc, url = start_server(token_file, args.threads, args.cores)
+        proc, url = start_server(token_file, args.threads, args.cores, args.busy_poll_us)
         try:
             overhead(url, token_file, args.batch, args.repeats, args.seed)
             load(url, token_file, args.clients, args.requests, args.batch, args.max_seconds, args.cores, args.seed)
