@@ -73,7 +73,7 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
         cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
         table.add_row(backend, *cells, f"{r['devices_per_update']:,}")
     first = next(iter(rows.values()))
-    table.caption = (f"{first['tasks']} unseen tasks, bundled {first.get('model', '32-bit')} model; "
+    table.caption = (f"{first['tasks']} unseen tasks, bundled {first['model']} model; "
                      f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
     return table
 

@@ -68,7 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     e = cmds.add_parser("evaluate", help="few-shot adaptation on a backend, through the deploy API")
     e.add_argument("--backend", default="ideal", help="NAME or NAME:KEY=VALUE,... (backend options)")
-    e.add_argument("--checkpoint", type=Path, help="default: the bundled 32-bit checkpoint")
+    e.add_argument("--checkpoint", type=Path, help="default: the bundled 32bit-noise model")
     e.add_argument("--tasks", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cores", type=int, help="cores to deploy onto (default: the deploy default)")
@@ -84,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "info", help="what a checkpoint holds: settings, iterations, wall time, commands"
     )
     i.add_argument(
-        "checkpoint", type=Path, nargs="?", help="default: the bundled 32-bit checkpoint"
+        "checkpoint", type=Path, nargs="?", help="default: the bundled 32bit-noise model"
     )
     i.set_defaults(func=run_info)
 

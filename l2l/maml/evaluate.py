@@ -234,7 +234,7 @@ def evaluate_checkpoint(
     backend_config: dict[str, Any] | None = None,
     data_dir: str | os.PathLike[str] | None = None,
 ) -> EvaluationResult:
-    """``l2l maml evaluate``: a checkpoint (default: the bundled 32-bit one) on ``backend``."""
+    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``."""
     meta = load_meta_trained(checkpoint)
     batch, calibration = omniglot_test_tasks(
         tasks, seed=seed, split=meta.config["split"], data_dir=data_dir

@@ -64,9 +64,9 @@ def is_loopback(host: str) -> bool:
 
 
 DEFAULT_BUSY_POLL_US = 2000.0
-"""How long the socket thread keeps polling after a message before it sleeps. Waking a sleeping
-thread costs ~100 µs per round trip on the 2-core dev VM (``benchmarks/bench_remote.py``), as
-long as a matvec; a client in a loop sends again well within 2 ms, and an idle server sleeps."""
+"""How long the socket thread keeps polling after a message before it sleeps. On a small VM
+waking a sleeping thread is one of the dearest steps of a loopback round trip (``docs/remote.md``);
+a client in a loop sends again well within 2 ms, and an idle server still sleeps."""
 
 
 class CoreServer:
