@@ -188,14 +188,12 @@ class PCMCore(MVMCore):
 
     def _standard_normal(self, shape: tuple[int, int]) -> torch.Tensor:
         """Read-noise draws: fresh, or a window of the noise table (see the module docstring)."""
-        if not self._table_noise:
+        n = shape[0] * shape[1]
+        if not self._table_noise or n > NOISE_TABLE_SIZE:  # (a read() of more cells than it holds)
             return torch.randn(shape, generator=self.generator, device=self.device)
         if self._noise_table is None:
             table_gen = torch.Generator(device=self.device).manual_seed(self.seed ^ _NOISE_TABLE_SALT)
             self._noise_table = torch.randn(NOISE_TABLE_SIZE, generator=table_gen, device=self.device)
-        n = shape[0] * shape[1]
-        if n > NOISE_TABLE_SIZE:  # a read() of more cells than the table holds
-            return torch.randn(shape, generator=self.generator, device=self.device)
         offset = int(torch.randint(NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device))
         return self._noise_table[offset : offset + n].view(shape)
 
