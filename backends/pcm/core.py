@@ -29,11 +29,16 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    bfloat16, and bfloat16 holds each effective weight to 0.4 % (8 significant bits), far below
    the 3–10 % programming noise of the devices, so ``"auto"`` multiplies in bfloat16 (float32
    accumulation) wherever that is native — CUDA, or a CPU with AMX/AVX512-BF16 — for batches of
-   at least ``BF16_MIN_BATCH`` vectors, and in float32 otherwise.
+   at least ``BF16_MIN_BATCH`` vectors, and in float32 otherwise. The products come back in
+   bfloat16 too, which rounds each column sum to 8 significant bits: at most ¼ ADC code at full
+   scale, below the ADC's own rounding.
 3. ADC: 8-bit signed, full scale ``adc_headroom·‖target[:, j]‖₂`` per column, clip and round; we
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
    levels), re-estimated by ``drift_correct()`` from calibration MVMs against ``self.target``.
+
+On CPU steps 1, 3 and 4 run as fused numba kernels (``kernels.py``), one pass each; the torch
+ops here do the same arithmetic on CUDA and for the 1-phase asymmetry.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from backends.pcm import cost, device
+from backends.pcm import cost, device, kernels
 from backends.pcm.config import PCMConfig
 from nmhw import MVMCore
 from nmhw.constants import ADC_BITS, DAC_BITS
@@ -117,7 +122,10 @@ class PCMCore(MVMCore):
         self._cache: _Effective | None = None
         self._noise_table: torch.Tensor | None = None
         draws = self.config.read_noise_draws
-        self._table_noise = draws == "table" or (draws == "auto" and torch.device(self.device).type == "cpu")
+        on_cpu = torch.device(self.device).type == "cpu"
+        self._table_noise = draws == "table" or (draws == "auto" and on_cpu)
+        asymmetric = self.config.mvm_phases == 1 and self.config.one_phase_asymmetry > 0
+        self._fused = on_cpu and not asymmetric  # DAC and ADC in one pass each (kernels.py)
 
     # ------------------------------------------------------------------ programming
     def _program(self, weights, rows, cols, mask):
@@ -201,13 +209,16 @@ class PCMCore(MVMCore):
     def _dac(self, x: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
         """DAC codes of ``x`` in the array's dtype, stacked with their squares when read noise is
         on (the two rows of the batched array product), and the dynamic input scale if any."""
+        dynamic, noisy = self.config.input_scaling == "dynamic", self.config.read_noise_scale != 0
+        if self._fused:
+            return kernels.dac(x, dtype, dynamic=dynamic, squares=noisy)
         scale = None
-        if self.config.input_scaling == "dynamic":
+        if dynamic:
             scale = x.abs().amax(dim=1, keepdim=True).clamp_min(1e-30)
             q = (x * (DAC_MAX / scale)).round_()
         else:
             q = x.clamp(-1.0, 1.0).mul_(DAC_MAX).round_()
-        if self.config.read_noise_scale == 0:
+        if not noisy:
             return q.to(dtype).unsqueeze(0), scale
         qq = torch.empty((2, *x.shape), dtype=dtype, device=self.device)
         qq[0] = q  # integers ≤ 127: exact in bfloat16
@@ -221,17 +232,23 @@ class PCMCore(MVMCore):
             return torch.bfloat16 if fast else torch.float32
         return getattr(torch, choice)
 
-    def _adc_codes(self, qq: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
-        """Integer ADC codes per column for the DAC codes of :meth:`_dac` (fresh read noise)."""
-        eff, cfg = self._effective(), self.config
-        out = torch.bmm(qq, eff.block(rows, cols, qq.dtype, qq.shape[0]))
-        y = out[0].float()
+    def _readout(self, qq, rows, cols, gain, offset, in_scale, out):
+        """Into ``out``: the array product of :meth:`_dac`'s codes with fresh read noise, the
+        ADC's integer codes, then ``(code · gain + offset) · in_scale`` per column."""
+        eff = self._effective()
+        products = torch.bmm(qq, eff.block(rows, cols, qq.dtype, qq.shape[0]))
+        noise = self._standard_normal(tuple(products.shape[1:])) if qq.shape[0] == 2 else None
+        if self._fused:
+            return kernels.readout(products, noise, gain, offset, in_scale, out=out)
+        products = products.float()
+        y = products[0]
         if eff.pos_codes is not None:  # 1-phase: reversed-polarity products conduct less
-            a, q = cfg.one_phase_asymmetry, qq[0].float()
+            a, q = self.config.one_phase_asymmetry, qq[0].float()
             y += a * (q.clamp_min(0.0) @ eff.neg_codes[rows, cols] + (-q).clamp_min(0.0) @ eff.pos_codes[rows, cols])
-        if qq.shape[0] == 2:
-            y.addcmul_(out[1].sqrt_(), self._standard_normal(tuple(y.shape)))
-        return y.clamp_(-ADC_MAX, ADC_MAX).round_()
+        if noise is not None:
+            y.addcmul_(products[1].sqrt_(), noise)
+        torch.addcmul(offset, y.clamp_(-ADC_MAX, ADC_MAX).round_(), gain, out=out)
+        return out if in_scale is None else out.mul_(in_scale)
 
     def _matvec(self, x, rows, cols):
         eff, dtype = self._effective(), self._array_dtype(x.shape[0])
@@ -239,10 +256,7 @@ class PCMCore(MVMCore):
         offset, gain = eff.out_offset[cols], eff.out_gain[cols]
         for start in range(0, x.shape[0], MVM_CHUNK):  # chunks keep the intermediates in cache
             qq, in_scale = self._dac(x[start : start + MVM_CHUNK], dtype)
-            out = y[start : start + qq.shape[1]]
-            torch.addcmul(offset, self._adc_codes(qq, rows, cols), gain, out=out)
-            if in_scale is not None:
-                out.mul_(in_scale)
+            self._readout(qq, rows, cols, gain, offset, in_scale, y[start : start + qq.shape[1]])
         self._count(**cost.mvm_counters(self.config.mvm_phases, x.shape[1], y.shape[1], x.shape[0]))
         return y
 
@@ -252,9 +266,9 @@ class PCMCore(MVMCore):
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
         full = slice(0, self.config.rows), slice(0, self.config.cols)
         qq, in_scale = self._dac(x, self._array_dtype(n))
-        raw = self._adc_codes(qq, *full) * self._effective().lsb
-        if in_scale is not None:  # dynamic input ranges: back to the units of x, as in _matvec
-            raw *= in_scale
+        lsb = self._effective().lsb  # raw ADC output in weight units, in those of x if scaled
+        raw = torch.empty((n, lsb.numel()), device=self.device)
+        self._readout(qq, *full, lsb, torch.zeros_like(lsb), in_scale, raw)
         ideal = x @ self.target
         ideal_c, raw_c = ideal - ideal.mean(0), raw - raw.mean(0)
         var = ideal_c.square().mean(0)

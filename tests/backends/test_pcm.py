@@ -122,6 +122,29 @@ def test_bfloat16_array_products_match_float32():
             assert errors[dtype] == pytest.approx(errors["float32"], abs=0.002), (read_noise, errors)
 
 
+@pytest.mark.parametrize("input_scaling", ["fixed", "dynamic"])
+@pytest.mark.parametrize("array_dtype", ["float32", "bfloat16"])
+def test_fused_cpu_kernels_compute_what_the_torch_path_does(input_scaling, array_dtype):
+    """The numba DAC/ADC kernels (CPU) and the torch ops (CUDA, 1-phase asymmetry) give the same
+    outputs up to float32 rounding order: at most one output in a thousand moves, by one ADC
+    code at most (a rounding tie), after drift correction, with and without read noise."""
+    w, x = uniform((256, 256), 1), uniform((3000, 256), 2)
+    for read_noise in (0.0, 1.0):
+        outputs = []
+        for fused in (True, False):
+            core = nmhw.create_core(
+                "pcm", seed=0, input_scaling=input_scaling, array_dtype=array_dtype, read_noise_scale=read_noise
+            )
+            core._fused = fused
+            core.program(w)
+            core.advance_time(DAY_S)
+            core.drift_correct()
+            outputs.append(torch.cat([core.matvec(x[:8]), core.matvec(x)]) / core._effective().out_gain)
+        codes_apart = (outputs[0] - outputs[1]).abs()
+        assert float(codes_apart.max()) < 1.001, read_noise
+        assert float((codes_apart > 1e-3).float().mean()) < 1e-3, read_noise
+
+
 def test_drift_uses_each_devices_own_age():
     core = nmhw.create_core("pcm", seed=0, preset="pcmlike", read_noise_scale=0.0, prog_noise_scale=0.0)
     w = uniform((128, 256), 5).abs() + 0.1
