@@ -3,15 +3,16 @@
 Why: at batch 100 on a 256 × 256 array the torch path spends more time in its dozen small
 elementwise passes (clip, scale, round, casts, square root, noise, clip, round, affine), each
 a few microseconds and single-threaded below torch's grain size, than in the array product
-itself. Here each side is one pass over the batch, rows split across threads. The arithmetic is
-the torch path's, in the same float32 operations (``core.py`` keeps that path for CUDA and for
-the 1-phase asymmetry); arrays in bfloat16 travel as their raw 16-bit patterns, since numpy has
-no bfloat16.
+itself. Here each side is one pass over the batch. The arithmetic is the torch path's, in the
+same float32 operations (``core.py`` keeps that path for CUDA and for the 1-phase asymmetry);
+arrays in bfloat16 travel as their raw 16-bit patterns, since numpy has no bfloat16.
+
+Serial on purpose: numba's parallel pool is a second OpenMP runtime beside torch's, and on a
+loaded machine their spinning threads starve each other (torch's products slowed by more than
+an order of magnitude once the pool had started; see docs/pcm.md).
 """
 
 from __future__ import annotations
-
-import os
 
 import numba
 import numpy as np
@@ -25,9 +26,6 @@ DAC_MAX = np.float32(2 ** (DAC_BITS - 1) - 1)
 ADC_MAX = np.float32(2 ** (ADC_BITS - 1) - 1)
 _TINY = np.float32(1e-30)
 _SHIFT = np.uint32(16)
-
-if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:  # numba's workqueue pool: 3× slower here
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 
 def _load(a, k, i, j):
@@ -62,9 +60,9 @@ def _store_impl(a, k, i, j, value):
     return store_float
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
-    for i in numba.prange(x.shape[0]):
+    for i in range(x.shape[0]):
         to_code = DAC_MAX
         if dynamic:
             peak = _TINY
@@ -79,10 +77,10 @@ def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
                 _store(codes, 1, i, j, q * q)
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(cache=True)
 def _readout(products, noise, gain, offset, scale, y):  # pragma: no cover - compiled
     noisy, dynamic = products.shape[0] == 2, scale.shape[0] > 0
-    for i in numba.prange(y.shape[0]):
+    for i in range(y.shape[0]):
         s = scale[i] if dynamic else np.float32(1.0)
         for j in range(y.shape[1]):
             a = _load(products, 0, i, j)
@@ -96,17 +94,11 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return (t.view(torch.uint16) if t.dtype == torch.bfloat16 else t).numpy()
 
 
-def _use_threads() -> None:
-    """numba's pool follows torch's thread setting (``torch.set_num_threads``)."""
-    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
-
-
 def dac(
     x: torch.Tensor, dtype: torch.dtype, *, dynamic: bool, squares: bool
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Signed DAC codes of ``x`` (batch, rows) as ``(1 or 2, batch, rows)`` in ``dtype`` — the
     codes, and their squares if ``squares`` — and the per-vector input scale if ``dynamic``."""
-    _use_threads()
     x = x.contiguous()
     codes = torch.empty((1 + squares, *x.shape), dtype=dtype)
     scale = torch.empty((x.shape[0], 1) if dynamic else (0, 1))
@@ -126,7 +118,6 @@ def readout(
     """ADC and local digital unit into ``out`` (batch, cols), contiguous rows:
     ``(clip(round(p₀ + √p₁ · noise)) · gain + offset) · scale`` for the array products ``p``
     (1 or 2, batch, cols) of :func:`dac`'s codes."""
-    _use_threads()
     noise_np = np.zeros((0, 0), np.float32) if noise is None else noise.contiguous().numpy()
     scale_np = np.zeros(0, np.float32) if scale is None else scale.view(-1).numpy()
     gain_np, offset_np = gain.contiguous().numpy(), offset.contiguous().numpy()
