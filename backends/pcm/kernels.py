@@ -60,7 +60,7 @@ def _store_impl(a, k, i, j, value):
     return store_float
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: two pipelined cores overlap
 def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
     for i in range(x.shape[0]):
         to_code = DAC_MAX
@@ -77,7 +77,7 @@ def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
                 _store(codes, 1, i, j, q * q)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _readout(products, noise, gain, offset, scale, y):  # pragma: no cover - compiled
     noisy, dynamic = products.shape[0] == 2, scale.shape[0] > 0
     for i in range(y.shape[0]):
