@@ -8,7 +8,8 @@ then
 1. *overhead*: one client, ``matvec`` at ``--batch`` on a 256 × 256 core; local ``ideal``, remote,
    remote without the network (both ends' code in this process, no sockets), a bare ZeroMQ
    echo of the same bytes (the transport alone) and the same round trip to a process that
-   does nothing but ``x @ W`` (a floor for remote), timed in alternating blocks
+   does nothing but ``x @ W`` (a floor for remote over ZeroMQ), the same two round trips as raw
+   bytes over a Unix-domain socket (the floor for any same-host transport), timed in alternating blocks
    (``benchmarks/timing.py``) so machine load hits all alike; medians and their ratios to local;
 2. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
    ``--requests`` matvecs of distinct random inputs, stopping at ``--max-seconds`` at the latest;
@@ -97,6 +98,51 @@ class Echo:
         self.proc.wait()
 
 
+UNIX_SERVER = """
+import sys
+import numpy as np, torch
+from multiprocessing.connection import Listener
+torch.set_num_threads(1)
+listener = Listener(sys.argv[2], family="AF_UNIX")
+print("listening", flush=True)
+conn, w, buffer = listener.accept(), torch.rand(256, 256), bytearray(4 << 20)
+while True:
+    try:
+        n = conn.recv_bytes_into(buffer)  # raw bytes only: these calls never unpickle
+    except EOFError:
+        break
+    data = memoryview(buffer)[:n]
+    if sys.argv[1] == "matvec":
+        data = (torch.from_numpy(np.frombuffer(buffer, np.float32, n // 4).reshape(-1, 256)) @ w).numpy()
+    conn.send_bytes(data)
+"""
+
+
+class UnixFloor:
+    """The cheapest same-host round trip: the batch's raw bytes over a Unix-domain socket
+    (``multiprocessing.connection``, no ZeroMQ, no I/O threads, no header), sent back as they
+    came or, with ``matvec=True``, multiplied by a weight matrix — the floor for any transport
+    whose caller waits while another process computes."""
+
+    def __init__(self, folder: Path, matvec: bool = False) -> None:
+        from multiprocessing.connection import Client
+
+        mode = "matvec" if matvec else "echo"
+        path = str(folder / f"floor-{mode}.sock")
+        self.proc = subprocess.Popen([sys.executable, "-c", UNIX_SERVER, mode, path], stdout=subprocess.PIPE, text=True)
+        self.proc.stdout.readline()
+        self.conn = Client(path, family="AF_UNIX")
+        self.buffer = bytearray(4 << 20)
+
+    def matvec(self, x: torch.Tensor) -> None:
+        self.conn.send_bytes(x.numpy())
+        self.conn.recv_bytes_into(self.buffer)
+
+    def close(self) -> None:
+        self.conn.close()
+        self.proc.wait()
+
+
 class InProcessSocket:
     """Stands in for a client's socket: hands the frames straight to a server's ``handle``, so
     the time measured is the CPU work of both ends (validation, encoding, the core) without
@@ -126,21 +172,22 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
     no_network = nmhw.create_core("remote", url=url, token_file=token_file, core=1)
     no_network.connection._socket = InProcessSocket(in_process)
     echo, bare = Echo(), Echo(matvec=True)
+    unix_echo, unix_bare = UnixFloor(token_file.parent), UnixFloor(token_file.parent, matvec=True)
     cores = {"local": local, "remote": remote, "remote, no network": no_network}
     for core in cores.values():
         core.program(w)
     for name, core in cores.items():
         assert torch.equal(core.matvec(x), local.matvec(x)), f"{name} and local results differ"
     calls = {"local": local.matvec, "remote": remote.matvec, "ZeroMQ echo, same bytes": echo.matvec,
-             "ZeroMQ + bare x @ W": bare.matvec, "remote, no network": no_network.matvec}
+             "ZeroMQ + bare x @ W": bare.matvec, "remote, no network": no_network.matvec,
+             "Unix socket echo": unix_echo.matvec, "Unix socket + bare x @ W": unix_bare.matvec}
     med = dict(zip(calls, block_medians([lambda f=f: f(x) for f in calls.values()], repeats)))
     print(f"overhead at batch {batch}, medians of {repeats} calls each, in alternating blocks of {BLOCK}:")
     for name in calls:
         print(f"  {name:24s} {med[name] * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
     print("  (goal: remote <= 3 x local)")
-    remote.close()
-    echo.close()
-    bare.close()
+    for peer in (remote, echo, bare, unix_echo, unix_bare):
+        peer.close()
 
 
 def load(url: str, token_file: Path, clients: int, requests: int, batch: int, max_seconds: float,
