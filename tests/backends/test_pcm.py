@@ -145,6 +145,19 @@ def test_fused_cpu_kernels_compute_what_the_torch_path_does(input_scaling, array
         assert float((codes_apart > 1e-3).float().mean()) < 1e-3, read_noise
 
 
+def test_fused_dac_rounds_to_bfloat16_as_torch_does():
+    """The kernel writes bfloat16 bit patterns itself: codes exact, squares rounded to nearest
+    even, the same bits as torch's own conversion."""
+    from backends.pcm import kernels
+
+    x = uniform((64, 256), 3) * 1.2  # some beyond the full scale, clipped
+    codes, scale = kernels.dac(x, torch.bfloat16, dynamic=False, squares=True)
+    q = (x.clamp(-1, 1) * 127).round()
+    assert scale is None
+    assert torch.equal(codes[0], q.bfloat16())
+    assert torch.equal(codes[1], (q * q).bfloat16())
+
+
 def test_drift_uses_each_devices_own_age():
     core = nmhw.create_core("pcm", seed=0, preset="pcmlike", read_noise_scale=0.0, prog_noise_scale=0.0)
     w = uniform((128, 256), 5).abs() + 0.1
