@@ -8,6 +8,7 @@ from pathlib import Path
 
 import torch
 
+from l2l.maml.quantize import ROUNDINGS
 from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
 
@@ -75,6 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--backend-config", type=json.loads, default={}, help="JSON options for the backend"
     )
+    e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
+                   help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
+                   "as in meta-training (default), or the nearest 4-bit level")
     e.add_argument("--data-dir", type=Path)
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
@@ -164,6 +168,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         cores=args.cores,
         backend_config={**options, **args.backend_config},
         data_dir=args.data_dir,
+        rounding=args.rounding,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0

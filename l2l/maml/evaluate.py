@@ -9,7 +9,8 @@ programmed, then ``n`` on-chip updates follow, each on the whole support set:
     re-program only the head's cells
 
 and query accuracy is measured on the hardware after steps 0 … n. The host keeps the float
-head; a 4-bit-trained model programs its 4-bit stochastic rounding, as during meta-training.
+head; a 4-bit-trained model programs its 4-bit rounding: a fresh stochastic draw, as during
+meta-training, or (``rounding="nearest"``) the nearest level.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import torch
 from torch import nn
 
 from l2l.maml.algorithm import head_residual
-from l2l.maml.quantize import stochastic_round_4bit
+from l2l.maml.quantize import ROUNDINGS, nearest_round_4bit, stochastic_round_4bit
 from l2l.maml.train import CHECKPOINT_FORMAT, model_label
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
@@ -161,13 +162,22 @@ def evaluate_on_backend(
     cores: int | None = None,
     backend_config: dict[str, Any] | None = None,
     calibration: torch.Tensor | None = None,
+    rounding: str = "stochastic",
 ) -> EvaluationResult:
-    """Deploy ``model`` on ``backend`` and adapt its head on every task of ``tasks`` on-chip."""
+    """Deploy ``model`` on ``backend`` and adapt its head on every task of ``tasks`` on-chip.
+
+    A 4-bit model's weights are programmed on the 4-bit grid by ``rounding`` (``ROUNDINGS``):
+    a fresh stochastic draw at every programming, as in meta-training, or the nearest level; the
+    delta rule always updates the unrounded head."""
+    if rounding not in ROUNDINGS:
+        raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
     start = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
 
     def stored(w: torch.Tensor) -> torch.Tensor:
-        return stochastic_round_4bit(w, generator) if bits == 4 else w
+        if bits != 4:
+            return w
+        return stochastic_round_4bit(w, generator) if rounding == "stochastic" else nearest_round_4bit(w)
 
     deployed = copy.deepcopy(model)
     with torch.no_grad():
@@ -204,6 +214,8 @@ def evaluate_on_backend(
     finally:
         chip.close()
     result = EvaluationResult(backend, bits, accuracy, devices, histograms, seed=seed)
+    if bits == 4:
+        result.extra["rounding"] = rounding
     result.wall_s = time.perf_counter() - start
     log.info("maml_evaluated", backend=backend, tasks=tasks.tasks, accuracy=result.accuracy)
     return result
@@ -233,6 +245,7 @@ def evaluate_checkpoint(
     cores: int | None = None,
     backend_config: dict[str, Any] | None = None,
     data_dir: str | os.PathLike[str] | None = None,
+    rounding: str = "stochastic",
 ) -> EvaluationResult:
     """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``."""
     meta = load_meta_trained(checkpoint)
@@ -250,6 +263,7 @@ def evaluate_checkpoint(
         cores=cores,
         backend_config=backend_config,
         calibration=calibration,
+        rounding=rounding,
     )
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)
@@ -261,6 +275,8 @@ def evaluate_checkpoint(
 
 def format_result(result: EvaluationResult) -> str:
     model = result.extra.get("model", f"{result.bits}-bit")
+    if "rounding" in result.extra:
+        model += f", {result.extra['rounding']} rounding"
     lines = [f"{result.label}, {model} model, {result.tasks} tasks ({result.checkpoint})"]
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")

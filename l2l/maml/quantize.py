@@ -12,6 +12,12 @@ import torch
 
 LEVELS_PER_UNIT = 8
 K_MIN, K_MAX = -8, 7
+ROUNDINGS = ("stochastic", "nearest")
+"""How 4-bit weights meet the grid when programmed for evaluation (``l2l maml evaluate --rounding``)."""
+
+
+def _on_grid(scaled: torch.Tensor) -> torch.Tensor:
+    return torch.clamp(torch.round(scaled), K_MIN, K_MAX) / LEVELS_PER_UNIT
 
 
 def stochastic_round_4bit(
@@ -19,7 +25,13 @@ def stochastic_round_4bit(
 ) -> torch.Tensor:
     """``w`` on the 4-bit grid (values only, no gradient)."""
     u = torch.rand(w.shape, generator=generator, device=w.device, dtype=w.dtype) - 0.5
-    return torch.clamp(torch.round(LEVELS_PER_UNIT * w + u), K_MIN, K_MAX) / LEVELS_PER_UNIT
+    return _on_grid(LEVELS_PER_UNIT * w + u)
+
+
+def nearest_round_4bit(w: torch.Tensor) -> torch.Tensor:
+    """``w`` at the nearest level of the 4-bit grid: deterministic, for deployment, where one
+    stochastic draw per programming is noise the chip adds on top of its own."""
+    return _on_grid(LEVELS_PER_UNIT * w)
 
 
 def quantize_ste(w: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -53,7 +53,9 @@ PROTOCOL = """## Protocol
   (calibration: 100 training-split images); per task, program the meta-learned head, then 4
   delta-rule updates Δθ = α/B (Y − F)ᵀ H from the hardware's features and softmax outputs on the
   25 support images, re-programming only the head; accuracy on the 25 queries after each.
-  A 4-bit model programs its 4-bit stochastic rounding (host keeps the float head).
+  A 4-bit model programs its 4-bit stochastic rounding, re-drawn at every programming as in
+  meta-training (host keeps the float head); the rows "4-bit, nearest rounding"
+  (`l2l maml evaluate --rounding nearest`) program the nearest 4-bit levels instead.
 - **Backends**: `pcm` is the backend's default device fit (HERMES, two devices per polarity);
   `pcm:preset=pcmlike` is the PCMLike fit (Joshi et al. 2020), the PCM model of the study's own
   code (SPEC §3a). Both fresh (no drift), 4-phase, 8-bit DAC/ADC; see `docs/pcm.md`.
@@ -66,8 +68,8 @@ PROTOCOL = """## Protocol
   weight noise), for monitoring only — no checkpoint is selected by it; the bundled checkpoints
   are simply the last ones written.
 - **Devices per update**: only cells whose value changes are re-programmed. Every delta-rule
-  update changes all 280 head weights of a 32-bit model (1,120 devices); a 4-bit model programs
-  its re-drawn 4-bit rounding, and only the weights whose level changed are rewritten.
+  update changes all 280 head weights of a 32-bit model (1,120 devices); a 4-bit model
+  rewrites only the weights whose level changed.
 - **Speed**: `python benchmarks/bench_maml.py` prints seconds per meta-iteration at meta-batch
   40 for the batched path (`--task-chunk`) against a per-task loop, and their fraction of the
   machine's matmul FLOP rate, measured side by side.
@@ -212,20 +214,26 @@ def write_report(
     for path in checkpoints:
         state = load_state(path)
         states[model_label(state["config"])] = state | {"path": str(path)}
-    results: dict[str, list[EvaluationResult]] = {label: [] for label in states}
-    for label, state in states.items():
-        for spec in backends:
-            name, config = specs[spec]
-            results[label].append(
-                evaluate_checkpoint(
-                    state["path"],
-                    backend=name,
-                    backend_config=config,
-                    tasks=tasks,
-                    seed=seed,
-                    data_dir=data_dir,
-                )
+    variants = [(label, state["path"], "stochastic") for label, state in states.items()]
+    variants += [  # a 4-bit model also as deployed at its nearest levels
+        (f"{label}, nearest rounding", state["path"], "nearest")
+        for label, state in states.items()
+        if state["config"]["bits"] == 4
+    ]
+    results: dict[str, list[EvaluationResult]] = {}
+    for label, path, rounding in variants:
+        results[label] = [
+            evaluate_checkpoint(
+                path,
+                backend=specs[spec][0],
+                backend_config=specs[spec][1],
+                tasks=tasks,
+                seed=seed,
+                data_dir=data_dir,
+                rounding=rounding,
             )
+            for spec in backends
+        ]
 
     larger = []
     if more_tasks:

@@ -44,6 +44,21 @@ def test_evaluate_json(run_dir, capsys):
     assert result["devices_per_update"] == 1120
 
 
+def test_evaluate_a_4bit_model_at_nearest_levels(omniglot_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("NMHW_DATA_DIR", str(omniglot_dir))
+    out = tmp_path / "run4"
+    train = ["maml", "train", "--bits", "4", "--out", str(out), "--iterations", "1", "--meta-batch", "2",
+             "--val-every", "0", "--no-progress"]  # fmt: skip
+    assert main(train) == 0
+    capsys.readouterr()
+    evaluate = ["maml", "evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--tasks", "2",
+                "--rounding", "nearest", "--json"]  # fmt: skip
+    assert main(evaluate) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["bits"] == 4 and result["rounding"] == "nearest"
+    assert 0 <= result["devices_per_update"] <= 1120
+
+
 @pytest.mark.slow
 def test_resume_info_report(run_dir, tmp_path, capsys):
     ckpt = run_dir / "checkpoint.pt"

@@ -63,6 +63,31 @@ def test_4bit_model_on_a_noisy_backend_programs_only_the_head(backend):
     assert all(d <= 1120 for d in result.devices_per_update) and max(result.devices_per_update) > 0
 
 
+def test_nearest_rounding_programs_the_nearest_levels_every_time():
+    """``rounding="nearest"``: deterministic, so two evaluations agree exactly, and a head whose
+    levels do not move re-programs nothing; stochastic rounding re-draws at every update."""
+    from l2l.maml.quantize import nearest_round_4bit
+
+    torch.manual_seed(0)
+    model, batch = OmniglotCNN(), _tasks(2)
+    runs = [
+        evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="nearest", seed=s)
+        for s in (1, 2)
+    ]
+    assert torch.equal(runs[0].per_task, runs[1].per_task)  # nothing random left
+    assert runs[0].public()["rounding"] == "nearest"
+    levels = nearest_round_4bit(torch.tensor([-1.2, -0.51, -0.0624, 0.0626, 0.43, 0.93, 2.0]))
+    assert levels.tolist() == [-1.0, -0.5, 0.0, 0.125, 0.375, 0.875, 0.875]
+    with torch.no_grad():
+        model.head.weight.fill_(0.0626)  # just past half a level (1/16); tiny updates keep it there
+    kept = evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="nearest", inner_lr=1e-5)
+    assert max(kept.devices_per_update) == 0
+    drawn = evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="stochastic", inner_lr=1e-5)
+    assert min(drawn.devices_per_update) > 0  # about half the cells flip between 0 and 1/8
+    with pytest.raises(ValueError, match="rounding"):
+        evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="up")
+
+
 def test_checkpoint_round_trip(tmp_path):
     from l2l.training import Checkpointer
 
