@@ -63,8 +63,9 @@ MVM_CHUNK = 1024
 NOISE_TABLE_SIZE = 1 << 22
 """Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk takes."""
 _NOISE_TABLE_SALT = 0x5EED_7AB1E
-BF16_MIN_BATCH = 16
-"""Below this many vectors per call a bfloat16 matmul costs more than it saves (oneDNN setup)."""
+BF16_MIN_BATCH = 32
+"""Below this many vectors per call the float32 product is as fast or faster on CPU (oneDNN's
+bfloat16 setup outweighs what it saves)."""
 
 
 @functools.cache
