@@ -165,7 +165,7 @@ class CoreConformance:
         core.program(self.weights(self.block_shape), row=3, col=5)
         core.advance_time(60.0)
         x = self.weights((4, self.block_shape[0]), seed=7)
-        region = dict(rows=(3, 3 + self.block_shape[0]), cols=(5, 5 + self.block_shape[1]))
+        region = {"rows": (3, 3 + self.block_shape[0]), "cols": (5, 5 + self.block_shape[1])}
         return [core.read(**region), core.matvec(x, **region)]
 
     def test_deterministic_under_a_seed(self, make_core):

@@ -52,6 +52,6 @@ def test_usable_through_create_core_and_passes_conformance(installed_example):
     assert out.strip() == "nmhw_example_backend"
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(EXAMPLE / "tests")],
-        env=installed_example, capture_output=True, text=True, cwd=EXAMPLE,
+        env=installed_example, capture_output=True, text=True, cwd=EXAMPLE, check=False,
     )
     assert result.returncode == 0, result.stdout + result.stderr

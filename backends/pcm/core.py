@@ -112,7 +112,7 @@ class PCMCore(MVMCore):
         self.weight_bits, self.input_bits, self.output_bits, self.drifts = 4, DAC_BITS, ADC_BITS, True
         self.preset = self.config.device_preset
         devices = (4, *self.shape)  # [P_a, P_b, N_a, N_b]
-        kw = dict(device=self.device)
+        kw = {"device": self.device}
         self.g_prog_uS = torch.zeros(devices, dtype=torch.float32, **kw)
         self.nu = torch.zeros(devices, dtype=torch.float32, **kw)
         self.programmed_at_s = torch.zeros(devices, dtype=torch.float64, **kw)

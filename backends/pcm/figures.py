@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 from pathlib import Path
 
 import matplotlib
@@ -56,7 +57,7 @@ def programming_error(out: Path, seed: int) -> list[str]:
         ax.plot(grid * p.g_max_uS, -sig, "k-")
         edges = torch.linspace(0, 1, 11)
         centers, measured = [], []
-        for lo, hi in zip(edges[:-1], edges[1:]):
+        for lo, hi in itertools.pairwise(edges):
             sel = (x >= lo) & (x < hi)
             centers.append(float((lo + hi) / 2 * p.g_max_uS))
             measured.append(float(err[sel].std()))

@@ -1,6 +1,8 @@
 """Behaviour of the ``pcm`` backend: published statistics, drift and its correction, I/O, cost."""
 
+import itertools
 import math
+from typing import ClassVar
 
 import pytest
 import torch
@@ -22,12 +24,12 @@ def uniform(shape, seed):
 
 class TestConformancePCMLike(CoreConformance):
     backend = "pcm"
-    core_config = {"preset": "pcmlike"}
+    core_config: ClassVar[dict] = {"preset": "pcmlike"}
 
 
 class TestConformanceOnePhaseDynamic(CoreConformance):
     backend = "pcm"
-    core_config = {"mvm_phases": 1, "input_scaling": "dynamic", "one_phase_asymmetry": 0.02}
+    core_config: ClassVar[dict] = {"mvm_phases": 1, "input_scaling": "dynamic", "one_phase_asymmetry": 0.02}
 
 
 def test_describes_an_8bit_4bit_drifting_core():
@@ -54,7 +56,7 @@ def test_read_error_has_the_published_spread(preset, with_read_noise):
         growth = math.log((p.t0_s + p.t_read_s) / (2 * p.t_read_s))
         expected = expected + (p.read_q(x) * x * p.g_max_uS).square() * growth
     edges = torch.linspace(0.1, 1.0, 9)
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         sel = (x >= lo) & (x < hi)
         n = int(sel.sum())
         measured, predicted = float(err_uS[sel].square().mean()), float(expected[sel].mean())
