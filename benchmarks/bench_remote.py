@@ -31,6 +31,7 @@ import sys
 import tempfile
 import threading
 import time
+from multiprocessing.connection import Client
 from pathlib import Path
 
 import numpy as np
@@ -125,8 +126,6 @@ class UnixFloor:
     whose caller waits while another process computes."""
 
     def __init__(self, folder: Path, matvec: bool = False) -> None:
-        from multiprocessing.connection import Client
-
         mode = "matvec" if matvec else "echo"
         path = str(folder / f"floor-{mode}.sock")
         self.proc = subprocess.Popen([sys.executable, "-c", UNIX_SERVER, mode, path], stdout=subprocess.PIPE, text=True)

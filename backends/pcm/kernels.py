@@ -61,7 +61,7 @@ def _store_impl(a, k, i, j, value):
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: two pipelined cores overlap
-def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
+def _dac(x, dynamic, codes, scale):
     for i in range(x.shape[0]):
         to_code = DAC_MAX
         if dynamic:
@@ -78,7 +78,7 @@ def _dac(x, dynamic, codes, scale):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _readout(products, noise, gain, offset, scale, y):  # pragma: no cover - compiled
+def _readout(products, noise, gain, offset, scale, y):
     noisy, dynamic = products.shape[0] == 2, scale.shape[0] > 0
     for i in range(y.shape[0]):
         s = scale[i] if dynamic else np.float32(1.0)
