@@ -1,6 +1,7 @@
 """The `remote` backend on loopback: overhead against a local core, and a bounded load test.
 
     python benchmarks/bench_remote.py [--clients 4] [--requests 200] [--batch 100] [--repeats 300]
+                                      [--stream 8] [--in-flight 1 2 4 8 16]
 
 Starts ``nmhw serve --backend ideal --cores 2`` in a subprocess (127.0.0.1, ephemeral port),
 then
@@ -11,7 +12,9 @@ then
    does nothing but ``x @ W`` (a floor for remote over ZeroMQ), the same two round trips as raw
    bytes over a Unix-domain socket (the floor for any same-host transport), timed in alternating blocks
    (``benchmarks/timing.py``) so machine load hits all alike; medians and their ratios to local;
-2. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
+2. *streams*: ``matvec_many`` over ``--stream`` independent batches, local and remote with each
+   number of requests in flight (``--in-flight``), per matvec;
+3. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
    ``--requests`` matvecs of distinct random inputs, stopping at ``--max-seconds`` at the latest;
    every reply is checked bit for bit against ``x @ W`` computed here, so a lost, failed or
    mixed-up result is counted. Prints throughput and latency percentiles.
@@ -189,6 +192,31 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
         peer.close()
 
 
+def streamed(url: str, token_file: Path, batch: int, stream: int, depths: list[int], repeats: int, seed: int) -> None:
+    """``matvec_many`` over ``stream`` batches: local, and remote with each number of requests in flight."""
+    g = torch.Generator().manual_seed(seed + 2)
+    w = torch.rand(256, 256, generator=g) * 2 - 1
+    xs = [torch.rand(batch, 256, generator=g) * 2 - 1 for _ in range(stream)]
+    local = nmhw.create_core("ideal")
+    cores = {"local": local}
+    for depth in depths:
+        cores[f"remote, {depth} in flight"] = nmhw.create_core(
+            "remote", url=url, token_file=token_file, core=0, requests_in_flight=depth
+        )
+    for core in cores.values():
+        core.program(w)
+    want = local.matvec_many(xs)
+    for name, core in cores.items():
+        assert all(torch.equal(a, b) for a, b in zip(core.matvec_many(xs), want)), f"{name} and local differ"
+    med = dict(zip(cores, block_medians([lambda c=c: c.matvec_many(xs) for c in cores.values()], repeats)))
+    print(f"matvec_many of {stream} batches of {batch}, per matvec, medians of {repeats} calls each:")
+    for name in cores:
+        print(f"  {name:24s} {med[name] / stream * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
+    for name, core in cores.items():
+        if name != "local":
+            core.close()
+
+
 def load(url: str, token_file: Path, clients: int, requests: int, batch: int, max_seconds: float,
          cores: int, seed: int) -> None:
     g = torch.Generator().manual_seed(seed + 1)
@@ -249,6 +277,9 @@ def main() -> None:
     p.add_argument("--requests", type=int, default=200, help="matvecs per client")
     p.add_argument("--batch", type=int, default=100)
     p.add_argument("--repeats", type=int, default=300, help="timed matvecs per side for the overhead")
+    p.add_argument("--stream", type=int, default=8, help="batches per matvec_many call")
+    p.add_argument("--in-flight", type=int, nargs="+", default=[1, 2, 4, 8, 16],
+                   help="remote requests_in_flight values to time matvec_many with")
     p.add_argument("--cores", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--max-seconds", type=float, default=120.0)
@@ -266,6 +297,7 @@ def main() -> None:
         proc, url = start_server(token_file, args.threads, args.cores, args.busy_poll_us)
         try:
             overhead(url, token_file, args.batch, args.repeats, args.seed)
+            streamed(url, token_file, args.batch, args.stream, args.in_flight, args.repeats // 4, args.seed)
             load(url, token_file, args.clients, args.requests, args.batch, args.max_seconds, args.cores, args.seed)
             print(f"load average at the end {os.getloadavg()[0]:.2f}")
         finally:

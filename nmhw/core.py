@@ -11,14 +11,15 @@ what lies outside, so callers (the deployment stack) scale inputs with a calibra
 
 Public methods live here and do the shared work (validation, stats, logging, the clock, state);
 a backend implements exactly four underscore methods — ``_program``, ``_read``, ``_matvec``,
-``_drift_correct`` — and declares its own frozen config model and the tensors it keeps.
+``_drift_correct`` — and declares its own frozen config model and the tensors it keeps (one
+whose outputs are digitised also honours ``output_gain``, see ``set_output_gain``).
 """
 
 from __future__ import annotations
 
 import abc
 import secrets
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -127,6 +128,7 @@ class MVMCore(abc.ABC):
         shape = (config.rows, config.cols)
         self.target = torch.zeros(shape, dtype=torch.float32, device=self.device)
         self.programmed = torch.zeros(shape, dtype=torch.bool, device=self.device)
+        self.output_gain = torch.ones(config.cols, dtype=torch.float32, device=self.device)
 
     # ------------------------------------------------------------------ the four operations
     @abc.abstractmethod
@@ -221,21 +223,46 @@ class MVMCore(abc.ABC):
         """``x @ W[rows, cols]`` for x of shape (batch, |rows|) or (|rows|,)."""
         rs = self._region(rows, self.config.rows, "rows")
         cs = self._region(cols, self.config.cols, "cols")
-        xt = self._as_tensor(x, "x")
-        squeeze = xt.dim() == 1
-        if squeeze:
-            xt = xt.unsqueeze(0)
-        n_rows = rs.stop - rs.start
-        if xt.dim() != 2 or xt.shape[1] != n_rows:
-            raise CoreInputError(
-                f"x must have shape (batch, {n_rows}) for rows {rs.start}:{rs.stop}, "
-                f"got {tuple(xt.shape)}"
-            )
+        xt, squeeze = self._as_batch(x, rs)
         out_device = xt.device
         y = self._matvec(xt.to(self.device), rs, cs)
         self._count(mvms=xt.shape[0], matvec_calls=1)
         y = y.to(out_device)
         return y[0] if squeeze else y
+
+    def matvec_many(self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None) -> list[torch.Tensor]:
+        """``[matvec(x) for x in xs]`` over one region: independent batches, results in order.
+
+        The same results as calling ``matvec`` in a loop; a backend with latency to hide (a core
+        across the network) overrides it to keep several batches in flight at once."""
+        return [self.matvec(x, rows=rows, cols=cols) for x in xs]
+
+    def set_output_gain(self, gain: Any, *, cols: Region = None) -> None:
+        """Narrow the output converters' range of these columns by ``gain`` (> 1: finer steps
+        that clip sooner; 1: the backend's own range), one value or one per column.
+
+        It is the knob that calibration turns for the most precise products on real data
+        (``nmhw.deploy`` measures it); cores with exact outputs (``output_bits`` None) keep it
+        without effect. It stays through re-programming and is part of the state."""
+        cs = self._region(cols, self.config.cols, "cols")
+        if isinstance(gain, (int, float)) and not isinstance(gain, bool):
+            gain = torch.tensor(float(gain))
+        g = self._as_tensor(gain, "gain")
+        n = cs.stop - cs.start
+        if g.dim() == 0:
+            g = g.expand(n)
+        if tuple(g.shape) != (n,):
+            raise CoreInputError(
+                f"gain must be one number or {n} of them (one per column {cs.start}:{cs.stop}), "
+                f"got shape {tuple(g.shape)}"
+            )
+        if not bool((g > 0).all()):
+            raise CoreInputError("gain must be positive (1 is the backend's own range); got values <= 0")
+        self._set_output_gain(g.to(self.device), cs)
+
+    def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
+        """Store checked gains; a backend that caches what depends on them extends this."""
+        self.output_gain[cols] = gain
 
     def drift_correct(self) -> None:
         """Recalibrate the per-column output correction (a no-op where nothing drifts)."""
@@ -265,6 +292,7 @@ class MVMCore(abc.ABC):
             "generator": self.generator.get_state(),
             "target": self.target.cpu().clone(),
             "programmed": self.programmed.cpu().clone(),
+            "output_gain": self.output_gain.cpu().clone(),
             "tensors": {n: getattr(self, n).cpu().clone() for n in self.state_tensors},
         }
 
@@ -282,6 +310,8 @@ class MVMCore(abc.ABC):
             config = self.Config.model_validate({**state["config"], "device": self.config.device})
             tensors = {n: state["tensors"][n] for n in self.state_tensors}
             target, programmed = state["target"], state["programmed"]
+            # (states saved before output gains existed have none: the backend's own range)
+            output_gain = state.get("output_gain", torch.ones(self.config.cols))
             seed, time_s, stats = int(state["seed"]), float(state["time_s"]), dict(state["stats"])
             generator = torch.Generator(self.generator.device)
             generator.set_state(state["generator"])
@@ -299,6 +329,12 @@ class MVMCore(abc.ABC):
                 f"state was saved with config {state['config']}, this core has "
                 f"{self.config.model_dump(mode='json')}; create the core with the saved config"
             )
+        if not (
+            isinstance(output_gain, torch.Tensor) and output_gain.dtype == torch.float32
+            and tuple(output_gain.shape) == (config.cols,)
+            and bool(((output_gain > 0) & output_gain.isfinite()).all())
+        ):
+            raise StateError(f"state entry 'output_gain' must hold {config.cols} finite positive float32 values")
         for n, t in tensors.items():
             current = getattr(self, n)
             if not isinstance(t, torch.Tensor) or t.shape != current.shape or t.dtype != current.dtype:
@@ -309,6 +345,8 @@ class MVMCore(abc.ABC):
         self.programmed = programmed.to(self.device).clone()
         for n, t in tensors.items():
             setattr(self, n, t.to(self.device).clone())
+        self.output_gain = torch.empty_like(self.output_gain)
+        self._set_output_gain(output_gain.to(self.device), slice(0, config.cols))
 
     # ------------------------------------------------------------------ helpers
     def _count(self, **increments: float) -> None:
@@ -354,6 +392,20 @@ class MVMCore(abc.ABC):
         if not finite:
             raise CoreInputError(f"{what} contains NaN or infinite values; clean the data before sending it to a core")
         return value
+
+    def _as_batch(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
+        """``x`` checked and as a (batch, |rows|) float32 tensor, and whether it was one vector."""
+        xt = self._as_tensor(x, "x")
+        squeeze = xt.dim() == 1
+        if squeeze:
+            xt = xt.unsqueeze(0)
+        n_rows = rows.stop - rows.start
+        if xt.dim() != 2 or xt.shape[1] != n_rows:
+            raise CoreInputError(
+                f"x must have shape (batch, {n_rows}) for rows {rows.start}:{rows.stop}, "
+                f"got {tuple(xt.shape)}"
+            )
+        return xt, squeeze
 
     def _as_matrix(self, value: Any, what: str) -> torch.Tensor:
         t = self._as_tensor(value, what)

@@ -97,6 +97,44 @@ class CoreConformance:
         y1 = core.matvec(x[0])
         assert y1.shape == (core.shape[1],)
 
+    def test_matvec_many_is_matvec_in_a_loop(self, make_core):
+        """The same results, in order, for batches of any size, one vector and a numpy batch."""
+        w = self.weights(self.block_shape)
+        r, c = self.block_shape
+        xs = [self.weights((n, r), seed=20 + n) for n in (1, 5, 33)]
+        xs += [self.weights((r,), seed=9), self.weights((3, r), seed=10).numpy()]
+        cores = make_core(seed=11), make_core(seed=11)
+        for core in cores:
+            core.program(w)
+        region = {"rows": (0, r), "cols": (0, c)}
+        many = cores[0].matvec_many(iter(xs), **region)
+        looped = [cores[1].matvec(x, **region) for x in xs]
+        assert len(many) == len(xs)
+        for got, want in zip(many, looped):
+            assert got.shape == want.shape and torch.equal(got, want)
+
+    def test_output_gain_is_checked_and_kept_in_the_state(self, make_core, tmp_path):
+        core = make_core(seed=3)
+        w = self.weights(core.shape)
+        core.program(w)
+        cols = core.shape[1]
+        before = core.state_dict()["output_gain"]
+        for bad in (0.0, -1.0, float("nan"), torch.ones(cols + 1), torch.ones(2, 2), "2", True):
+            with pytest.raises(CoreInputError):
+                core.set_output_gain(bad)
+        assert torch.equal(core.state_dict()["output_gain"], before)
+        core.set_output_gain(2.0, cols=(0, 4))
+        core.set_output_gain(torch.full((cols - 4,), 1.5), cols=slice(4, None))
+        want = torch.cat([torch.full((4,), 2.0), torch.full((cols - 4,), 1.5)])
+        assert torch.equal(core.state_dict()["output_gain"], want)
+        core.program(self.weights(core.shape, seed=6))  # re-programming keeps it
+        restored = make_core(seed=4)
+        restored.load_state_dict(load_state(save_state(core.state_dict(), tmp_path / "core.pt")))
+        assert torch.equal(restored.state_dict()["output_gain"], want)
+        if core.describe().output_bits is None:  # exact outputs: the gain changes nothing
+            x = self.weights((8, core.shape[0]), seed=5)
+            assert relative_error(core.matvec(x), x @ self.weights(core.shape, seed=6)) <= self.rtol(core)
+
     def test_regions_are_independent(self, make_core):
         core = make_core()
         r, c = self.block_shape

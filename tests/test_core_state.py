@@ -40,9 +40,14 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         (lambda s: {**s, "stats": 7}, DAMAGED),
         (lambda s: {**s, "seed": "x"}, DAMAGED),
         (lambda s: {**s, "target": None}, "shape"),
+        (lambda s: {**s, "output_gain": torch.ones(7)}, "output_gain"),
+        (lambda s: {**s, "output_gain": torch.zeros(8)}, "output_gain"),
+        (lambda s: {**s, "output_gain": torch.full((8,), float("inf"))}, "output_gain"),
+        (lambda s: {**s, "output_gain": torch.ones(8, dtype=torch.float64)}, "output_gain"),
     ],
     ids=["no-seed", "no-time", "no-stats", "no-generator", "short-generator", "str-generator",
-         "int-stats", "str-seed", "target-not-a-tensor"],
+         "int-stats", "str-seed", "target-not-a-tensor", "short-gain", "zero-gain", "inf-gain",
+         "float64-gain"],
 )
 def test_a_damaged_state_is_a_state_error_and_changes_nothing(saved, damage, match):
     state, core = saved
@@ -63,3 +68,10 @@ def test_a_good_state_still_loads_exactly(saved):
     assert after["seed"] == 1 and after["time_s"] == 5.0 and after["stats"] == state["stats"]
     assert torch.equal(after["generator"], state["generator"])
     assert torch.equal(after["target"], state["target"])
+
+
+def test_a_state_saved_before_output_gains_loads_with_the_backends_own_range(saved):
+    state, core = saved
+    core.set_output_gain(3.0)
+    core.load_state_dict(_without(state, "output_gain"))
+    assert torch.equal(core.output_gain, torch.ones(core.shape[1]))

@@ -32,7 +32,8 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    at least ``BF16_MIN_BATCH`` vectors, and in float32 otherwise. The products come back in
    bfloat16 too, which rounds each column sum to 8 significant bits: at most ¼ ADC code at full
    scale, below the ADC's own rounding.
-3. ADC: 8-bit signed, full scale ``adc_headroom·‖target[:, j]‖₂`` per column, clip and round; we
+3. ADC: 8-bit signed, full scale ``adc_headroom·‖target[:, j]‖₂ / output_gain[j]`` per column
+   (``set_output_gain``, which ``nmhw.deploy`` calibrates on data), clip and round; we
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
    levels), re-estimated by ``drift_correct()`` from calibration MVMs against ``self.target``.
@@ -158,6 +159,10 @@ class PCMCore(MVMCore):
         resets = 2 * int(on.sum()) + 4 * int((~on).sum())  # the pairs left in RESET
         return cost.program_counters(int(pulses.sum()) + resets, int(unconverged.sum()))
 
+    def _set_output_gain(self, gain, cols):
+        super()._set_output_gain(gain, cols)
+        self._version += 1  # the ADC steps change
+
     # ------------------------------------------------------------------ the array now
     def _effective(self) -> _Effective:
         key = (self.time_s, self._version)
@@ -173,7 +178,7 @@ class PCMCore(MVMCore):
         pos, neg = (g_now[0] + g_now[1]) * to_w, (g_now[2] + g_now[3]) * to_w
         weights = pos - neg
         variance = sigma.square().sum(0) * to_w.square()
-        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0)
+        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0) / self.output_gain
         lsb = torch.where(full_scale > 0, full_scale, torch.ones_like(full_scale)) / ADC_MAX
         per_code = 1.0 / (DAC_MAX * lsb)
         asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0

@@ -13,6 +13,7 @@ import itertools
 import secrets
 import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import zmq
@@ -39,7 +40,7 @@ log = get_logger(__name__)
 
 
 class Connection:
-    """Requests to one server; thread-safe (one request in flight at a time)."""
+    """Requests to one server; thread-safe (one caller's requests in flight at a time)."""
 
     def __init__(
         self,
@@ -79,66 +80,101 @@ class Connection:
     def call(self, op: str, *, core: int | None = None, args: dict[str, Any] | None = None,
              arrays: tuple[Any, ...] = ()) -> Any:
         """Send one request and return its decoded result; raises the server's error if it refused."""
+        return self.call_many(op, [(args, arrays)], core=core)[0]
+
+    def call_many(self, op: str, requests: Sequence[tuple[dict[str, Any] | None, tuple[Any, ...]]], *,
+                  core: int | None = None, window: int = 1) -> list[Any]:
+        """Requests of one op, given as ``(args, arrays)``, with up to ``window`` of them awaiting
+        their replies at once, so the round trips overlap; the decoded results, in order.
+
+        After a timeout only the requests still unanswered are resent (idempotent ops only). The
+        first error reply raises its error; replies still on their way are dropped as stale later."""
+        messages = [self._message(op, core, args or {}, arrays) for args, arrays in requests]
+        attempts = 1 + (self.retries if op in IDEMPOTENT_OPS else 0)
+        replies: dict[int | None, tuple[Reply, list[Any]]] = {}
+        with self._lock:
+            if self._socket is None:
+                raise RuntimeError(f"the connection to {self.url} is closed")
+            for attempt in range(1, attempts + 1):
+                if self._exchange(messages, replies, window):
+                    break
+                log.warning("remote_timeout", url=self.url, op=op, attempt=attempt, of=attempts,
+                            answered=len(replies), of_requests=len(messages))
+                self._socket.close()
+                self._socket = self._new_socket()
+            else:
+                raise RemoteTimeoutError(self._timeout_message(op, attempts))
+        for header, _ in replies.values():
+            if not header.ok:
+                assert header.error is not None
+                raise error_from_wire(header.error)
+        return [decode_tree(replies[rid][0].result, replies[rid][1]) for rid, _ in messages]
+
+    def _message(self, op: str, core: int | None, args: dict[str, Any], arrays: tuple[Any, ...]) -> tuple[int, list[Any]]:
+        """A fresh request id and the request's frames, refused here if over the server's limit."""
         rid = next(self._ids)
         header = {"v": PROTOCOL_VERSION, "id": rid, "op": op, "token": self._token, "core": core}
-        frames = pack(header, arrays=arrays, args=args or {})
+        frames = pack(header, arrays=arrays, args=args)
         size = sum(memoryview(f).nbytes for f in frames)
         if size > self.max_message_bytes:
             raise ProtocolError(
                 f"a {op!r} message of {size} bytes exceeds the server's limit of "
                 f"{self.max_message_bytes}; send smaller blocks (or raise `nmhw serve --max-message-mib`)"
             )
-        attempts = 1 + (self.retries if op in IDEMPOTENT_OPS else 0)
-        with self._lock:
-            if self._socket is None:
-                raise RuntimeError(f"the connection to {self.url} is closed")
-            for attempt in range(1, attempts + 1):
-                reply = self._exchange(frames, rid)
-                if reply is not None:
-                    break
-                log.warning("remote_timeout", url=self.url, op=op, attempt=attempt, of=attempts)
-                self._socket.close()
-                self._socket = self._new_socket()
-            else:
-                raise RemoteTimeoutError(self._timeout_message(op, attempts))
-        header_model, tensors = reply
-        if not header_model.ok:
-            assert header_model.error is not None
-            raise error_from_wire(header_model.error)
-        return decode_tree(header_model.result, tensors)
+        return rid, frames
 
-    def _exchange(self, frames: list[Any], rid: int) -> tuple[Reply, list[Any]] | None:
-        """Send ``frames`` and wait for the reply to ``rid``; None on timeout."""
+    def _exchange(self, messages: list[tuple[int, list[Any]]], replies: dict[int | None, tuple[Reply, list[Any]]],
+                  window: int) -> bool:
+        """Send the messages not yet in ``replies``, at most ``window`` unanswered at a time, and
+        collect their replies by id; False on a timeout, True when all are in or one is an error.
+
+        A reply without an id (the server could not read the request) answers for all of them."""
         sock = self._socket
         assert sock is not None
+        todo = [m for m in messages if m[0] not in replies]
+        waiting: set[int] = set()
+        sent, total = 0, len(todo)
+        full_ms = max(1, int(self.timeout_s * 1000))
         deadline = time.monotonic() + self.timeout_s
-        try:
-            sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
-        except zmq.Again:
-            time.sleep(min(self.timeout_s, 0.1))
-            return None
         # A blocking receive bounded by RCVTIMEO (timeout_s, set when the socket is made) costs
         # less per call than a poll before each receive; only a stale reply shortens it.
         shortened = False
         try:
-            while True:
+            while waiting or sent < total:
+                while sent < total and len(waiting) < window:
+                    rid, frames = todo[sent]
+                    try:
+                        sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        time.sleep(min(self.timeout_s, 0.1))
+                        return False
+                    waiting.add(rid)
+                    sent += 1
                 try:
                     views = check_frames(sock.recv_multipart(copy=False), self.max_message_bytes)
                 except zmq.Again:
-                    return None
+                    return False
                 reply = parse_header(Reply, views[0]) or validate(
                     Reply, read_header(views[0]), "reply header from the server"
                 )
-                if reply.id in (rid, None):
-                    return reply, decode_arrays(reply.arrays, views[1:])
+                if reply.id in waiting or reply.id is None:
+                    replies[reply.id] = reply, decode_arrays(reply.arrays, views[1:])
+                    if not reply.ok:
+                        return True
+                    waiting.discard(reply.id)
+                    deadline = time.monotonic() + self.timeout_s
+                    if shortened:
+                        sock.rcvtimeo, shortened = full_ms, False
+                    continue
                 log.debug("stale_reply_dropped", url=self.url, id=reply.id)
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    return None
+                    return False
                 sock.rcvtimeo, shortened = max(1, int(remaining * 1000)), True
+            return True
         finally:
             if shortened:
-                sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
+                sock.rcvtimeo = full_ms
 
     def _timeout_message(self, op: str, attempts: int) -> str:
         hint = "check that `nmhw serve` runs there and is reachable"

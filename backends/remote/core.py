@@ -15,7 +15,7 @@ import re
 import threading
 import weakref
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,9 @@ class RemoteConfig(CoreConfig):
     )
     timeout_s: float = Field(10.0, gt=0, le=3600, description="wait for each reply at most this long")
     retries: int = Field(3, ge=0, le=100, description="resends of idempotent requests after a timeout")
+    requests_in_flight: int = Field(
+        4, ge=1, le=64, description="matvec_many keeps up to this many batches awaiting the server at once"
+    )
     server_public_key_file: Path | None = Field(
         None, description="the server's CURVE public key file: encrypts the link (ZeroMQ's TLS)"
     )
@@ -146,25 +149,66 @@ class RemoteCore(MVMCore):
         raise NotImplementedError("RemoteCore.program sends whole blocks; the server's core applies the mask")
 
     def matvec(self, x: Any, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
-        """``x @ W[rows, cols]`` on the server's core. A 2-D float32 CPU tensor is sent as it is:
-        the hosted core checks it (shape, NaN) and its errors arrive as the same exceptions, so
-        it is not scanned twice. Anything else the base class converts and checks first."""
-        if type(x) is not torch.Tensor or x.dtype != torch.float32 or x.dim() != 2 or x.device.type != "cpu":
-            return super().matvec(x, rows=rows, cols=cols)
+        """``x @ W[rows, cols]`` on the server's core (see ``matvec_many``): one request, unless
+        the batch must be split or converted first."""
         rs = self._region(rows, self.config.rows, "rows")
-        return self._matvec(x, rs, self._region(cols, self.config.cols, "cols"))
+        cs = self._region(cols, self.config.cols, "cols")
+        if _travels_as_is(x) and x.shape[0] <= self._chunk(rs, cs):
+            return self._call("matvec", _span_args(rs, cs, self.shape), (x,))
+        return self.matvec_many((x,), rows=rs, cols=cs)[0]
+
+    def matvec_many(self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None) -> list[torch.Tensor]:
+        """Independent batches on the server's core, up to ``requests_in_flight`` on their way at
+        once, so their round trips overlap. A 2-D float32 CPU tensor is sent as it is: the hosted
+        core checks it (shape, NaN) and its errors arrive as the same exceptions, so it is not
+        scanned twice; anything else is converted and checked here first. A batch larger than
+        the server's message limit goes in chunks, which are joined."""
+        rs = self._region(rows, self.config.rows, "rows")
+        cs = self._region(cols, self.config.cols, "cols")
+        args, chunk = _span_args(rs, cs, self.shape), self._chunk(rs, cs)
+        requests: list[tuple[dict[str, Any], tuple[torch.Tensor]]] = []
+        batches = []  # per batch: its number of requests, whether it was one vector, its device
+        for x in xs:
+            x, squeeze, device = self._outgoing(x, rs)
+            n = x.shape[0]
+            if n <= chunk:
+                requests.append((args, (x,)))
+            else:
+                requests.extend((args, (x[i : i + chunk],)) for i in range(0, n, chunk))
+            batches.append((max(1, -(-n // chunk)), squeeze, device))
+        results = self.connection.call_many(
+            "matvec", requests, core=self.config.core, window=self.config.requests_in_flight
+        )
+        out, i = [], 0
+        for parts, squeeze, device in batches:
+            y = results[i] if parts == 1 else torch.cat(results[i : i + parts])
+            i += parts
+            y = y[0] if squeeze else y
+            out.append(y if device is None else y.to(device))
+        return out
+
+    def _chunk(self, rows: slice, cols: slice) -> int:
+        """The most vectors of a batch that fit in one message, their results too."""
+        per_vector = 4 * max(rows.stop - rows.start, cols.stop - cols.start)
+        return max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
+
+    def _outgoing(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool, torch.device | None]:
+        """The batch to send, whether it was one vector, and the device its result goes to (None:
+        where it arrives, the CPU)."""
+        if _travels_as_is(x):
+            return x, False, None
+        xt, squeeze = self._as_batch(x, rows)
+        return xt.cpu(), squeeze, None if xt.device.type == "cpu" else xt.device
 
     def _read(self, rows: slice, cols: slice) -> torch.Tensor:
         return self._call("read", _span_args(rows, cols, self.shape))
 
-    def _matvec(self, x: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
-        """One request per batch; a batch larger than the server's message limit goes in chunks."""
-        per_vector = 4 * max(x.shape[1], cols.stop - cols.start)
-        chunk = max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
-        args = _span_args(rows, cols, self.shape)
-        if x.shape[0] <= chunk:
-            return self._call("matvec", args, (x,))
-        return torch.cat([self._call("matvec", args, (x[i : i + chunk],)) for i in range(0, x.shape[0], chunk)])
+    def _matvec(self, x, rows, cols):
+        raise NotImplementedError("RemoteCore.matvec_many sends whole batches; the server's core runs them")
+
+    def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
+        span = None if cols == slice(0, self.config.cols) else [cols.start, cols.stop]
+        self._call("set_output_gain", {"cols": span}, (gain.cpu().contiguous(),))
 
     def _drift_correct(self) -> None:
         self._call("drift_correct")
@@ -188,6 +232,11 @@ class RemoteCore(MVMCore):
     def __repr__(self) -> str:
         d = self._description
         return f"<RemoteCore core {self.config.core} at {self.config.url}: {d.backend} {d.rows}x{d.cols}>"
+
+
+def _travels_as_is(x: Any) -> bool:
+    """A 2-D float32 CPU tensor goes on the wire unconverted (the hosted core checks it)."""
+    return type(x) is torch.Tensor and x.dtype == torch.float32 and x.dim() == 2 and x.device.type == "cpu"
 
 
 def _span_args(rows: slice, cols: slice, shape: tuple[int, int]) -> dict[str, list[int] | None]:

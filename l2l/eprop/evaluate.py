@@ -109,8 +109,10 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
     x = clock(steps)
     theta = trainee.theta().detach()
     u_range = torch.ones(1, theta.shape[0])  # u_t = [clock, spikes] lies in [0, 1]
+    # That one vector is the inputs' range, not data to measure output gains on: those keep the
+    # backend's own ranges.
     chip = deploy(trainee, backend=backend, cores=1, seed=seed, calibration=u_range,
-                  backend_config=backend_config or {}, progress=progress)
+                  calibrate_outputs=False, backend_config=backend_config or {}, progress=progress)
     layer = getattr(chip.model, LAYER)
 
     def run(batch: int):

@@ -50,7 +50,8 @@ PROTOCOL = """## Protocol
   say from which iteration), about the HERMES fit's programming plus read noise at mid-range
   conductances (`docs/pcm.md`).
 - **On-chip evaluation** (`l2l maml evaluate`): deploy via `nmhw.deploy.deploy` on 2 cores
-  (calibration: 100 training-split images); per task, program the meta-learned head, then 4
+  (calibration on 100 training-split images: input ranges, then each fragment's output gain
+  measured on the programmed cores, `docs/deploy.md`); per task, program the meta-learned head, then 4
   delta-rule updates Δθ = α/B (Y − F)ᵀ H from the hardware's features and softmax outputs on the
   25 support images, re-programming only the head; accuracy on the 25 queries after each.
   A 4-bit model programs its 4-bit stochastic rounding, re-drawn at every programming as in

@@ -78,6 +78,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_BATCH,
         help=f"default calibration batch size ({DEFAULT_BATCH})",
     )
+    p.add_argument(
+        "--no-output-calibration",
+        action="store_true",
+        help="keep the backends' own output (ADC) ranges instead of measuring each fragment's "
+        "output gain on the calibration batch",
+    )
     p.add_argument("--seed", type=int, default=0, help="seeds the cores, the default batches and a factory-built model")
     p.add_argument(
         "--verify", action="store_true", help="compare hardware and software outputs on a batch"
@@ -143,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
         cores=args.cores,
         seed=args.seed,
         calibration=calibration,
+        calibrate_outputs=not args.no_output_calibration,
         backend_config={**options, **backend_options(args.backend_option)},
         progress=True,
         source=loaded.source,

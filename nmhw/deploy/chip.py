@@ -25,7 +25,7 @@ from torch import nn
 
 from nmhw.constants import DEFAULT_CORES
 from nmhw.core import MVMCore
-from nmhw.deploy.calibration import calibrate
+from nmhw.deploy.calibration import calibrate, calibrate_output_gains
 from nmhw.deploy.loading import build_from_factory, exported_from_bytes, exported_to_bytes
 from nmhw.deploy.mapping import Mapping, plan_mapping
 from nmhw.deploy.parsing import convert
@@ -169,6 +169,15 @@ class DeployedChip:
             bar.update(task, description="programmed")
         return reports
 
+    def calibrate_output_gains(self, batch: torch.Tensor) -> dict[str, list[float]]:
+        """Measure every fragment's output gain on ``batch`` (model inputs) and set it on its
+        core (``calibration.calibrate_output_gains``); the gains, per layer. ``deploy`` does this
+        when given a calibration batch; call it again after the weights changed a lot."""
+        batch = torch.as_tensor(batch, dtype=torch.float32)
+        gains = calibrate_output_gains(self.model, list(self._layers.values()), batch)
+        log.info("output_gains_calibrated", gains=gains)
+        return gains
+
     # ------------------------------------------------------------------ the cores
     def stats(self) -> dict[str, float]:
         """Core counters summed over the cores (mvms, cells_programmed, devices_programmed, …)."""
@@ -283,12 +292,14 @@ def deploy(
     backend_config: dict[str, Any] | None = None,
     progress: bool = False,
     *,
+    calibrate_outputs: bool = True,
     parallel: bool = True,
     source: dict[str, str] | None = None,
 ) -> DeployedChip:
     """Map, calibrate and program ``model`` onto ``cores`` new cores of ``backend``.
 
-    ``calibration`` is a batch of model inputs for the input ranges (None: dynamic ranges);
+    ``calibration`` is a batch of model inputs for the input ranges (None: dynamic ranges) and,
+    with ``calibrate_outputs``, the output gains measured once programmed (``calibration.py``);
     ``backend_config`` goes to ``nmhw.create_core``; core *i* is seeded from ``seed``.
     """
     backend_config = dict(backend_config or {})
@@ -309,9 +320,12 @@ def deploy(
         exported=exported,
     )
     try:
-        if calibration is not None:
-            calibrate(hw_model, layers, torch.as_tensor(calibration, dtype=torch.float32))
+        batch = None if calibration is None else torch.as_tensor(calibration, dtype=torch.float32)
+        if batch is not None:
+            calibrate(hw_model, layers, batch)
         reports = chip.program(progress=progress)
+        if batch is not None and calibrate_outputs:
+            chip.calibrate_output_gains(batch)
     except BaseException:
         chip.close()
         raise

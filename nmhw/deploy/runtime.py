@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict
 from torch import nn
 
 from nmhw.core import MVMCore
-from nmhw.deploy.mapping import LayerPlan
+from nmhw.deploy.mapping import Fragment, LayerPlan
 from nmhw.deploy.parsing import MVMLayer
 
 T = TypeVar("T")
@@ -40,9 +40,9 @@ PIPELINE_CHUNKS = 4
 PIPELINE_MIN_SAMPLES = 32
 """Fewest samples per slice (smaller batches run in one piece)."""
 
-Mode = Literal["hardware", "software", "calibrate"]
+Mode = Literal["hardware", "software", "calibrate", "record"]
 """``hardware``: products on the cores; ``software``: exact host products (the reference);
-``calibrate``: software, recording the input ranges."""
+``calibrate``: software, recording the input ranges; ``record``: software, keeping the inputs."""
 
 
 class Executor:
@@ -100,6 +100,7 @@ class HardwareMVM(nn.Module):
         self.input_scales: dict[int, float] | None = None  # per row block; None: dynamic
         self.mode: Mode = "hardware"
         self.ranges = torch.zeros(layer.in_rows)
+        self.recorded: list[torch.Tensor] = []  # layer inputs seen in "record" mode
 
     # ------------------------------------------------------------------ calibration
     @functools.cached_property
@@ -193,27 +194,33 @@ class HardwareMVM(nn.Module):
     def _on_host(self, inputs: torch.Tensor) -> torch.Tensor:
         if self.mode == "calibrate" and inputs.numel():
             self.ranges = torch.maximum(self.ranges, inputs.abs().amax(dim=0).cpu())
+        elif self.mode == "record":
+            self.recorded.append(inputs.cpu())
         k, matrix = self.layer.in_rows, self.matrix.to(inputs.device)
         y = inputs @ matrix[:k]
         return y + matrix[k] if self.layer.bias is not None else y
 
-    def _submit(self, inputs: torch.Tensor) -> list[Future[torch.Tensor]]:
-        k, has_bias, s_b = self.layer.in_rows, self.layer.bias is not None, self.bias_scale
+    def fragment_inputs(self, f: Fragment, inputs: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """What fragment ``f``'s rows of the crossbar are driven with for these layer inputs (scaled
+        into the DAC range, the bias row's constant appended), and the scale ``s`` to undo."""
+        k, s_b = self.layer.in_rows, self.bias_scale
+        x = inputs[:, f.rows[0] : min(f.rows[1], k)]
+        if self.input_scales is not None:
+            s = self.input_scales[f.index[0]]
+        elif self.exact_inputs:
+            s = 1.0
+        else:
+            s = max(float(x.abs().max()) if x.numel() else 0.0, 1e-30)
+        if self.layer.bias is not None and f.rows[1] == k + 1:
+            s = max(s, s_b)
+            return torch.cat([x / s, x.new_full((x.shape[0], 1), s_b / s)], dim=1), s
+        # a contiguous copy made here, on the core's thread
+        return (x / s if s != 1.0 else x.contiguous()), s
 
+    def _submit(self, inputs: torch.Tensor) -> list[Future[torch.Tensor]]:
         def job(f):
             def run() -> torch.Tensor:
-                x = inputs[:, f.rows[0] : min(f.rows[1], k)]
-                if self.input_scales is not None:
-                    s = self.input_scales[f.index[0]]
-                elif self.exact_inputs:
-                    s = 1.0
-                else:
-                    s = max(float(x.abs().max()) if x.numel() else 0.0, 1e-30)
-                if has_bias and f.rows[1] == k + 1:
-                    s = max(s, s_b)
-                    x = torch.cat([x / s, x.new_full((x.shape[0], 1), s_b / s)], dim=1)
-                else:  # a contiguous copy made here, on the core's thread
-                    x = x / s if s != 1.0 else x.contiguous()
+                x, s = self.fragment_inputs(f, inputs)
                 y = self.cores[f.core].matvec(x, rows=f.core_rows, cols=f.core_cols)
                 return y if s == 1.0 else y * s
 

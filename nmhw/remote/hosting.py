@@ -28,6 +28,7 @@ from nmhw.remote.protocol import (
     MUTATING_OPS,
     OP_ARGS,
     AdvanceTimeArgs,
+    ColumnsArgs,
     LoadStateArgs,
     ProgramArgs,
     RegionArgs,
@@ -59,6 +60,7 @@ class HostedCores:
             "status": lambda core, a, t: {"time_s": core.time_s, "stats": core.stats},
             "state": lambda core, a, t: core.state_dict(),
             "load_state": self._load_state,
+            "set_output_gain": self._set_output_gain,
         }
 
     def state_path(self, index: int) -> Path:
@@ -144,6 +146,11 @@ class HostedCores:
     def _matvec(self, core: MVMCore, a: RegionArgs, tensors: list[torch.Tensor]) -> torch.Tensor:
         x = self._one_matrix(tensors, "matvec inputs")
         return core.matvec(x, rows=self._span(a.rows), cols=self._span(a.cols))
+
+    def _set_output_gain(self, core: MVMCore, a: ColumnsArgs, tensors: list[torch.Tensor]) -> None:
+        if len(tensors) != 1 or tensors[0].dtype != torch.float32 or tensors[0].dim() != 1:
+            raise CoreInputError("output gains must be sent as one 1-D float32 array")
+        core.set_output_gain(tensors[0], cols=self._span(a.cols))
 
     @staticmethod
     def _advance_time(core: MVMCore, a: AdvanceTimeArgs, tensors: list[torch.Tensor]) -> dict[str, float]:

@@ -60,11 +60,11 @@ DtypeName = Literal["float32", "float64", "int8", "int16", "int32", "int64", "ui
 
 Op = Literal[
     "hello", "program", "read", "matvec", "drift_correct", "advance_time", "status", "state",
-    "load_state",
+    "load_state", "set_output_gain",
 ]
 IDEMPOTENT_OPS = frozenset({"hello", "read", "matvec", "status", "state"})
 """Operations a client may resend after a timeout: repeating them changes no weights."""
-MUTATING_OPS = frozenset({"program", "drift_correct", "advance_time", "load_state"})
+MUTATING_OPS = frozenset({"program", "drift_correct", "advance_time", "load_state", "set_output_gain"})
 """Operations after which the server persists the core's state."""
 
 
@@ -132,6 +132,10 @@ class ProgramArgs(_Strict):
     only_changed: bool = True
 
 
+class ColumnsArgs(_Strict):
+    cols: Span | None = None
+
+
 class AdvanceTimeArgs(_Strict):
     seconds: float
 
@@ -154,6 +158,7 @@ OP_ARGS: dict[str, type[_Strict]] = {
     "status": NoArgs,
     "state": NoArgs,
     "load_state": LoadStateArgs,
+    "set_output_gain": ColumnsArgs,
 }
 
 

@@ -229,6 +229,24 @@ def test_fixed_inputs_clip_at_the_dac_full_scale():
     assert relative_error(core.matvec(3 * x), (3 * x).clamp(-1, 1) @ w) < 0.03
 
 
+def test_output_gain_narrows_the_adc_range_finer_steps_earlier_clipping():
+    core = nmhw.create_core("pcm", seed=0, read_noise_scale=0.0, prog_noise_scale=0.0, drift_scale=0.0)
+    w = torch.full((256, 2), 0.1)
+    core.program(w, col=0)
+    full_scale = core.config.adc_headroom * float(torch.linalg.vector_norm(w[:, 0]))  # 6.4
+    x = torch.zeros(64, 256)
+    x[:, :16] = torch.linspace(-1, 1, 64)[:, None]  # outputs up to 1.6 = full scale / 4
+    exact = x @ w
+    errors, peaks = {}, {}
+    for gain in (1.0, 2.0, 8.0):
+        core.set_output_gain(gain, cols=(0, 2))
+        y = core.matvec(x, cols=(0, 2))
+        errors[gain], peaks[gain] = float((y - exact).abs().max()), float(y.abs().max())
+    assert errors[2.0] < 0.6 * errors[1.0] < 0.06  # half the ADC step
+    assert peaks[8.0] == pytest.approx(full_scale / 8, rel=0.02)  # clipped
+    assert peaks[2.0] == pytest.approx(1.6, rel=0.02)
+
+
 def test_one_phase_asymmetry_costs_precision_four_phase_does_not_see_it():
     w, x = uniform((256, 256), 12), uniform((128, 256), 13)
     errors = {}

@@ -180,6 +180,48 @@ def test_pcm_plans_like_ideal_and_reports_a_plausible_error(omniglot, images):
     )
 
 
+@pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
+def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_software(omniglot, images, tmp_path):
+    from nmhw.deploy.calibration import OUTPUT_GAINS
+
+    fixed = deploy(omniglot, backend="pcm", calibration=images, calibrate_outputs=False, seed=4)
+    chip = deploy(omniglot, backend="pcm", calibration=images, seed=4)
+    for deployed, expect_default in ((fixed, True), (chip, False)):
+        gains = {
+            (name, f.index): float(deployed.cores[f.core].output_gain[f.col])
+            for name in deployed.layer_names
+            for f in deployed.mapping.layer(name).fragments
+        }
+        assert set(gains.values()) <= set(OUTPUT_GAINS)
+        assert (set(gains.values()) == {1.0}) == expect_default
+    # each fragment's columns share one gain
+    for f in chip.mapping.layer("features.3").fragments:
+        g = chip.cores[f.core].output_gain[f.col : f.col + f.cols[1] - f.cols[0]]
+        assert bool((g == g[0]).all())
+    held_out = torch.rand(25, 1, 28, 28, generator=torch.Generator().manual_seed(9))
+    calibrated, default = chip.verify(omniglot, held_out), fixed.verify(omniglot, held_out)
+    for name in ("features.3", "features.6", "features.9"):  # measured: 15 % lower each
+        assert calibrated.layers[name].relative_error < 0.9 * default.layers[name].relative_error
+    error = calibrated.relative_error
+    # the gains survive re-programming the head and a save/load round trip
+    chip.program_weights("head", omniglot.head.weight.detach() + 0.01)
+    assert chip.verify(omniglot, held_out).relative_error < 2 * error
+    before = [core.output_gain.clone() for core in chip.cores]
+    chip.save(tmp_path / "chip.pt")
+    loaded = load_chip(tmp_path / "chip.pt", omniglot)
+    assert all(torch.equal(a, b.output_gain) for a, b in zip(before, loaded.cores))
+    for c in (fixed, chip, loaded):
+        c.close()
+
+
+def test_cores_with_exact_outputs_skip_the_output_calibration(omniglot, images):
+    with_gains = deploy(omniglot, backend="ideal", calibration=images)
+    without = deploy(omniglot, backend="ideal", calibration=images, calibrate_outputs=False)
+    assert with_gains.calibrate_output_gains(images) == {}
+    assert with_gains.stats()["mvms"] == without.stats()["mvms"] == 0
+    assert all(bool((core.output_gain == 1).all()) for core in with_gains.cores)
+
+
 @pytest.fixture
 def closing(monkeypatch):
     """Deployments whose cores and executors record ``close()`` (as remote cores must be closed)."""

@@ -70,6 +70,17 @@ def test_calibration_file_and_more_cores(capsys, tmp_path):
     assert report["cores_available"] == 4 and report["devices_total"] == 342_720
 
 
+@pytest.mark.parametrize("flag", [(), ("--no-output-calibration",)], ids=["calibrated", "fixed"])
+def test_output_gains_are_calibrated_unless_asked_not_to(capsys, tmp_path, flag):
+    from nmhw.io import load_state
+
+    saved = tmp_path / "chip.pt"
+    deploy_json(capsys, "--model", FACTORY, "--input-shape", "1,28,28", "--backend", "pcm",
+                "--save", str(saved), *flag)
+    gains = torch.cat([core["output_gain"] for core in load_state(saved)["cores"]])
+    assert bool((gains == 1).all()) == bool(flag)
+
+
 def run_error(capsys, *argv):
     code = main(["deploy", *argv])
     err = capsys.readouterr().err.strip().splitlines()

@@ -148,6 +148,10 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
         ("read", (), {"rows": [10, 5]}, "outside"),
         ("read", (), {"cols": [0, 10**6]}, "outside"),
         ("advance_time", (), {"seconds": -1.0}, "seconds"),
+        ("set_output_gain", (torch.zeros(256),), {}, "positive"),
+        ("set_output_gain", (torch.ones(3),), {"cols": [0, 4]}, "one per column"),
+        ("set_output_gain", (torch.ones(2, 256),), {}, "one 1-D float32"),
+        ("set_output_gain", (torch.full((256,), float("nan")),), {}, "NaN"),
     ],
 )
 def test_invalid_tensors_and_ranges_get_input_errors(server, op, arrays, args, match):
@@ -313,6 +317,96 @@ def test_concurrent_clients_get_their_own_results(server):
         t.join(timeout=60)
     assert not any(t.is_alive() for t in threads)
     assert failures == []
+
+
+class CountingSocket:
+    """A client socket that records how many of its requests await a reply at once."""
+
+    def __init__(self, sock: zmq.Socket) -> None:
+        object.__setattr__(self, "_sock", sock)
+        object.__setattr__(self, "outstanding", 0)
+        object.__setattr__(self, "most_outstanding", 0)
+
+    def send_multipart(self, *args, **kwargs):
+        out = self._sock.send_multipart(*args, **kwargs)
+        object.__setattr__(self, "outstanding", self.outstanding + 1)
+        object.__setattr__(self, "most_outstanding", max(self.most_outstanding, self.outstanding))
+        return out
+
+    def recv_multipart(self, *args, **kwargs):
+        frames = self._sock.recv_multipart(*args, **kwargs)
+        object.__setattr__(self, "outstanding", self.outstanding - 1)
+        return frames
+
+    def __getattr__(self, name):
+        return getattr(self._sock, name)
+
+    def __setattr__(self, name, value):
+        setattr(self._sock, name, value)
+
+
+def test_matvec_many_keeps_several_requests_in_flight_and_returns_each_its_own_result(server):
+    w = torch.rand(256, 256)
+    core = remote(server, core=1, requests_in_flight=4)
+    try:
+        core.program(w)
+        counting = CountingSocket(core.connection._socket)
+        core.connection._socket = counting
+        g = torch.Generator().manual_seed(3)
+        xs = [torch.rand(n, 256, generator=g) for n in (1, 7, 100, 2, 50, 9, 30, 4, 8, 16)]
+        ys = core.matvec_many(xs)
+        assert counting.most_outstanding == 4 and counting.outstanding == 0
+        assert all(torch.equal(y, x @ w) for x, y in zip(xs, ys))
+    finally:
+        core.close()
+
+
+def test_an_error_inside_matvec_many_raises_it_and_the_core_keeps_serving(server):
+    w = torch.rand(256, 256)
+    core = remote(server, core=1, requests_in_flight=8)
+    try:
+        core.program(w)
+        xs = [torch.rand(4, 256) for _ in range(6)]
+        xs[2] = torch.full((4, 256), float("nan"))
+        with pytest.raises(CoreInputError, match="NaN"):
+            core.matvec_many(xs)
+        x = torch.rand(5, 256)  # the replies still on their way are dropped as stale
+        assert torch.equal(core.matvec(x), x @ w)
+        assert [torch.equal(y, x @ w) for x, y in zip(xs[3:], core.matvec_many(xs[3:]))] == [True] * 3
+    finally:
+        core.close()
+
+
+def test_after_a_timeout_only_the_unanswered_requests_are_resent():
+    """A peer answers two of four pipelined requests, then goes quiet; the client's next socket
+    sends only the other two."""
+    router = zmq.Context.instance().socket(zmq.ROUTER)
+    router.linger = 0
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    seen: list[list[int]] = [[], []]
+
+    def serve() -> None:
+        for attempt, count in ((0, 4), (1, 2)):
+            got = []
+            for _ in range(count):
+                peer, header = router.recv_multipart()
+                request = json.loads(header)
+                got.append((request["args"]["n"], request["id"]))
+            seen[attempt] = [n for n, _ in got]
+            for n, rid in got[:2]:
+                router.send_multipart([peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=n)])
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=0.5, retries=1)
+    try:
+        results = connection.call_many("status", [({"n": n}, ()) for n in range(4)], core=0, window=4)
+        assert results == [0, 1, 2, 3]
+        assert seen == [[0, 1, 2, 3], [2, 3]]
+    finally:
+        connection.close()
+        thread.join(timeout=10)
+        router.close()
 
 
 def test_a_slow_write_holds_up_only_its_own_core():
