@@ -128,7 +128,7 @@ class MVMCore(abc.ABC):
         shape = (config.rows, config.cols)
         self.target = torch.zeros(shape, dtype=torch.float32, device=self.device)
         self.programmed = torch.zeros(shape, dtype=torch.bool, device=self.device)
-        self.output_gain = torch.ones(config.cols, dtype=torch.float32, device=self.device)
+        self._output_gain = torch.ones(config.cols, dtype=torch.float32, device=self.device)
 
     # ------------------------------------------------------------------ the four operations
     @abc.abstractmethod
@@ -262,7 +262,12 @@ class MVMCore(abc.ABC):
 
     def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
         """Store checked gains; a backend that caches what depends on them extends this."""
-        self.output_gain[cols] = gain
+        self._output_gain[cols] = gain
+
+    @property
+    def output_gain(self) -> torch.Tensor:
+        """Each column's output gain (``set_output_gain``), a copy."""
+        return self._output_gain.clone()
 
     def drift_correct(self) -> None:
         """Recalibrate the per-column output correction (a no-op where nothing drifts)."""
@@ -292,7 +297,7 @@ class MVMCore(abc.ABC):
             "generator": self.generator.get_state(),
             "target": self.target.cpu().clone(),
             "programmed": self.programmed.cpu().clone(),
-            "output_gain": self.output_gain.cpu().clone(),
+            "output_gain": self._output_gain.cpu().clone(),
             "tensors": {n: getattr(self, n).cpu().clone() for n in self.state_tensors},
         }
 
@@ -345,7 +350,7 @@ class MVMCore(abc.ABC):
         self.programmed = programmed.to(self.device).clone()
         for n, t in tensors.items():
             setattr(self, n, t.to(self.device).clone())
-        self.output_gain = torch.empty_like(self.output_gain)
+        self._output_gain = torch.empty_like(self._output_gain)
         self._set_output_gain(output_gain.to(self.device), slice(0, config.cols))
 
     # ------------------------------------------------------------------ helpers

@@ -127,6 +127,7 @@ class CoreConformance:
         core.set_output_gain(torch.full((cols - 4,), 1.5), cols=slice(4, None))
         want = torch.cat([torch.full((4,), 2.0), torch.full((cols - 4,), 1.5)])
         assert torch.equal(core.state_dict()["output_gain"], want)
+        assert torch.equal(core.output_gain, want)
         core.program(self.weights(core.shape, seed=6))  # re-programming keeps it
         restored = make_core(seed=4)
         restored.load_state_dict(load_state(save_state(core.state_dict(), tmp_path / "core.pt")))

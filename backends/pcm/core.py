@@ -178,7 +178,7 @@ class PCMCore(MVMCore):
         pos, neg = (g_now[0] + g_now[1]) * to_w, (g_now[2] + g_now[3]) * to_w
         weights = pos - neg
         variance = sigma.square().sum(0) * to_w.square()
-        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0) / self.output_gain
+        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0) / self._output_gain
         lsb = torch.where(full_scale > 0, full_scale, torch.ones_like(full_scale)) / ADC_MAX
         per_code = 1.0 / (DAC_MAX * lsb)
         asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0
@@ -268,6 +268,17 @@ class PCMCore(MVMCore):
 
     # ------------------------------------------------------------------ drift compensation
     def _drift_correct(self):
+        gains = self.output_gain
+        # Fitted at the ADC's own range: the calibration's random inputs would clip in a narrowed
+        # one. The fit is in weight units, so it holds at any output gain.
+        everything = slice(0, self.config.cols)
+        self._set_output_gain(torch.ones_like(gains), everything)
+        try:
+            self._fit_column_correction()
+        finally:
+            self._set_output_gain(gains, everything)
+
+    def _fit_column_correction(self):
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
         full = slice(0, self.config.rows), slice(0, self.config.cols)

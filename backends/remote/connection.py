@@ -89,6 +89,8 @@ class Connection:
 
         After a timeout only the requests still unanswered are resent (idempotent ops only). The
         first error reply raises its error; replies still on their way are dropped as stale later."""
+        if window > 1 and op not in IDEMPOTENT_OPS:
+            raise ValueError(f"only idempotent operations may overlap; {op!r} changes the core: window=1")
         messages = [self._message(op, core, args or {}, arrays) for args, arrays in requests]
         attempts = 1 + (self.retries if op in IDEMPOTENT_OPS else 0)
         replies: dict[int | None, tuple[Reply, list[Any]]] = {}

@@ -137,6 +137,10 @@ class RemoteCore(MVMCore):
     def stats(self) -> dict[str, float]:
         return dict(self._call("status")["stats"])
 
+    @property
+    def output_gain(self) -> torch.Tensor:
+        return self._call("status")["output_gain"]
+
     def program(self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True) -> ProgramReport:
         """Program a block on the server's core; it decides which cells change (``only_changed``)."""
         w = self._as_matrix(weights, "weights")
@@ -153,7 +157,7 @@ class RemoteCore(MVMCore):
         the batch must be split or converted first."""
         rs = self._region(rows, self.config.rows, "rows")
         cs = self._region(cols, self.config.cols, "cols")
-        if _travels_as_is(x) and x.shape[0] <= self._chunk(rs, cs):
+        if _travels_as_is(x) and x.shape[0] <= self._chunk(x, cs):
             return self._call("matvec", _span_args(rs, cs, self.shape), (x,))
         return self.matvec_many((x,), rows=rs, cols=cs)[0]
 
@@ -162,15 +166,16 @@ class RemoteCore(MVMCore):
         once, so their round trips overlap. A 2-D float32 CPU tensor is sent as it is: the hosted
         core checks it (shape, NaN) and its errors arrive as the same exceptions, so it is not
         scanned twice; anything else is converted and checked here first. A batch larger than
-        the server's message limit goes in chunks, which are joined."""
+        the server's message limit goes in chunks, which are joined. (On a core other clients use
+        at the same time, the server may run them in another order; each gets its own result.)"""
         rs = self._region(rows, self.config.rows, "rows")
         cs = self._region(cols, self.config.cols, "cols")
-        args, chunk = _span_args(rs, cs, self.shape), self._chunk(rs, cs)
+        args = _span_args(rs, cs, self.shape)
         requests: list[tuple[dict[str, Any], tuple[torch.Tensor]]] = []
         batches = []  # per batch: its number of requests, whether it was one vector, its device
         for x in xs:
             x, squeeze, device = self._outgoing(x, rs)
-            n = x.shape[0]
+            n, chunk = x.shape[0], self._chunk(x, cs)
             if n <= chunk:
                 requests.append((args, (x,)))
             else:
@@ -187,9 +192,9 @@ class RemoteCore(MVMCore):
             out.append(y if device is None else y.to(device))
         return out
 
-    def _chunk(self, rows: slice, cols: slice) -> int:
-        """The most vectors of a batch that fit in one message, their results too."""
-        per_vector = 4 * max(rows.stop - rows.start, cols.stop - cols.start)
+    def _chunk(self, x: torch.Tensor, cols: slice) -> int:
+        """The most vectors of batch ``x`` that fit in one message, their results too."""
+        per_vector = 4 * max(x.shape[1], cols.stop - cols.start)
         return max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
 
     def _outgoing(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool, torch.device | None]:

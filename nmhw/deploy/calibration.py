@@ -17,12 +17,15 @@ ReLU loses little when its rare large outputs clip, and much when its many small
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
-from nmhw.deploy.runtime import HardwareMVM
+from nmhw.core import MVMCore
+from nmhw.deploy.mapping import Fragment
+from nmhw.deploy.runtime import HardwareMVM, Mode
 from nmhw.errors import ConfigError
 
 DEFAULT_BATCH = 32
@@ -40,50 +43,89 @@ def calibrate(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tens
     """Measure input ranges on ``batch`` and set every layer's input scales from them."""
     for layer in layers:
         layer.ranges = torch.zeros(layer.layer.in_rows)
-    _run(model, layers, batch, "calibrate")
+    _run(model, dict.fromkeys(layers, "calibrate"), batch)
     for layer in layers:
         layer.set_input_ranges(layer.ranges)
 
 
 def calibrate_output_gains(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor) -> dict[str, list[float]]:
     """Set every fragment's output gain from ``batch`` (see the module doc); the gains chosen,
-    per layer in fragment order (layers on exact-output cores are left out)."""
+    per layer in fragment order (fragments on exact-output cores are left out).
+
+    Fragments that share columns of a core share their gain: it is chosen for the sum of their
+    relative errors. If a measurement fails, the gains tried on those columns are undone."""
     measured = [hw for hw in layers if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)]
     if not measured:
         return {}
-    _run(model, layers, batch, "record")
-    recorded = {id(hw): torch.cat(hw.recorded) for hw in measured}
-    for hw in layers:
-        hw.recorded = []
-    chosen = {}
+    _run(model, {hw: "record" if hw in measured else "software" for hw in layers}, batch)
+    probes = []
     for hw in measured:
-        inputs = recorded.pop(id(hw))
-        step = max(1, inputs.shape[0] // OUTPUT_CALIBRATION_VECTORS)
-        inputs = inputs[::step][:OUTPUT_CALIBRATION_VECTORS]
+        inputs = torch.cat(hw.recorded)
+        hw.recorded = []
+        if inputs.shape[0] > OUTPUT_CALIBRATION_VECTORS:
+            inputs = inputs[torch.linspace(0, inputs.shape[0] - 1, OUTPUT_CALIBRATION_VECTORS).round().long()]
         matrix = hw.programmed_matrix()
-        gains = []
         for f in hw.plan.fragments:
-            core = hw.cores[f.core]
-            if core.describe().output_bits is None:
-                continue
-            x, _ = hw.fragment_inputs(f, inputs)
-            exact = x @ matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]
-            best_gain, best_error = 1.0, math.inf
-            for gain in OUTPUT_GAINS:
-                core.set_output_gain(gain, cols=f.core_cols)
-                y = core.matvec(x, rows=f.core_rows, cols=f.core_cols).cpu()
-                error = float((y - exact).square().mean())
-                if error < best_error:
-                    best_gain, best_error = gain, error
-            core.set_output_gain(best_gain, cols=f.core_cols)
-            gains.append(best_gain)
-        chosen[hw.plan.name] = gains
-    return chosen
+            if hw.cores[f.core].describe().output_bits is not None:
+                x, _ = hw.fragment_inputs(f, inputs)
+                probes.append(_Probe(hw, f, x, x @ matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]))
+    chosen: dict[tuple[str, tuple[int, int]], float] = {}
+    for core, cols, group in _column_groups(probes):
+        gain = _best_gain(core, cols, group)
+        chosen.update(((p.hw.plan.name, p.fragment.index), gain) for p in group)
+    return {
+        hw.plan.name: [chosen[(hw.plan.name, f.index)] for f in hw.plan.fragments if (hw.plan.name, f.index) in chosen]
+        for hw in measured
+    }
 
 
-def _run(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor, mode: str) -> None:
-    """Run ``batch`` through ``model`` with ``layers`` in ``mode`` (exact host products)."""
-    for layer in layers:
+class _Probe(NamedTuple):
+    """A fragment, its inputs from the batch (scaled as on the core) and their exact products."""
+
+    hw: HardwareMVM
+    fragment: Fragment
+    x: torch.Tensor
+    exact: torch.Tensor
+
+
+def _column_groups(probes: list[_Probe]) -> list[tuple[MVMCore, tuple[int, int], list[_Probe]]]:
+    """The probes grouped by the columns they share: (core, column span, probes)."""
+    groups: list[tuple[int, list[int], list[_Probe]]] = []
+    for p in sorted(probes, key=lambda p: (p.fragment.core, p.fragment.col)):
+        start, stop = p.fragment.core_cols
+        if groups and groups[-1][0] == p.fragment.core and start < groups[-1][1][1]:
+            groups[-1][1][1] = max(groups[-1][1][1], stop)
+            groups[-1][2].append(p)
+        else:
+            groups.append((p.fragment.core, [start, stop], [p]))
+    return [(group[0].hw.cores[c], (span[0], span[1]), group) for c, span, group in groups]
+
+
+def _best_gain(core: MVMCore, cols: tuple[int, int], probes: list[_Probe]) -> float:
+    """Try each of ``OUTPUT_GAINS`` on ``cols`` and keep the one with the least summed relative
+    squared error of the probes' outputs; the columns' previous gains if a measurement fails."""
+    previous = core.output_gain[cols[0] : cols[1]]
+    best_gain, best_error = 1.0, math.inf
+    try:
+        for gain in OUTPUT_GAINS:
+            core.set_output_gain(gain, cols=cols)
+            error = 0.0
+            for p in probes:
+                f = p.fragment
+                y = core.matvec(p.x, rows=f.core_rows, cols=f.core_cols).cpu()
+                error += float((y - p.exact).square().mean() / p.exact.square().mean().clamp_min(1e-30))
+            if error < best_error:
+                best_gain, best_error = gain, error
+    except BaseException:
+        core.set_output_gain(previous, cols=cols)
+        raise
+    core.set_output_gain(best_gain, cols=cols)
+    return best_gain
+
+
+def _run(model: nn.Module, modes: Mapping[HardwareMVM, Mode], batch: torch.Tensor) -> None:
+    """Run ``batch`` through ``model``, each layer in its mode (all of them host modes)."""
+    for layer, mode in modes.items():
         layer.mode = mode
     try:
         with torch.no_grad():
@@ -95,7 +137,7 @@ def _run(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor, m
             "give inputs of the shape the model expects"
         ) from None
     finally:
-        for layer in layers:
+        for layer in modes:
             layer.mode = "hardware"
 
 

@@ -57,7 +57,7 @@ class HostedCores:
             "matvec": self._matvec,
             "drift_correct": lambda core, a, t: core.drift_correct(),
             "advance_time": self._advance_time,
-            "status": lambda core, a, t: {"time_s": core.time_s, "stats": core.stats},
+            "status": lambda core, a, t: {"time_s": core.time_s, "stats": core.stats, "output_gain": core.output_gain},
             "state": lambda core, a, t: core.state_dict(),
             "load_state": self._load_state,
             "set_output_gain": self._set_output_gain,

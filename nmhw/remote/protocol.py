@@ -1,4 +1,4 @@
-"""The wire protocol between ``nmhw serve`` and the ``remote`` backend (version 1).
+"""The wire protocol between ``nmhw serve`` and the ``remote`` backend (version 2).
 
 A message is one ZeroMQ multipart message: frame 0 is a UTF-8 JSON header, frames 1… are raw
 little-endian arrays, each described in the header's ``arrays`` list by dtype and shape. Nothing
@@ -28,7 +28,9 @@ from pydantic_core import from_json, to_json
 from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError
 from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+"""2 added ``set_output_gain`` and the output gains in ``status``; a peer of another version is
+refused with a message that names both."""
 MAX_HEADER_BYTES = 1 << 20
 """A header holds a few plain values (a core state's config and stats at most)."""
 MAX_ARRAYS = 64

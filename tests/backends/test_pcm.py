@@ -247,6 +247,18 @@ def test_output_gain_narrows_the_adc_range_finer_steps_earlier_clipping():
     assert peaks[2.0] == pytest.approx(1.6, rel=0.02)
 
 
+def test_drift_correction_is_fitted_at_the_adcs_own_range_whatever_the_gain():
+    """Its random calibration inputs would clip in a narrowed range; the fit must not suffer."""
+    w, x = uniform((256, 256), 12), (uniform((64, 256), 13) > 0.94).float()  # sparse inputs
+    core = nmhw.create_core("pcm", seed=0)
+    core.program(w)
+    core.set_output_gain(8.0)
+    before = relative_error(core.matvec(x), x @ w)
+    core.drift_correct()
+    assert relative_error(core.matvec(x), x @ w) < 1.2 * before
+    assert torch.equal(core.output_gain, torch.full((256,), 8.0))
+
+
 def test_one_phase_asymmetry_costs_precision_four_phase_does_not_see_it():
     w, x = uniform((256, 256), 12), uniform((128, 256), 13)
     errors = {}

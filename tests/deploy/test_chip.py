@@ -214,6 +214,32 @@ def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_softwa
         c.close()
 
 
+@pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
+def test_fragments_sharing_columns_share_one_gain_and_a_failed_measurement_is_undone(monkeypatch):
+    model = nn.Sequential(nn.Linear(100, 50, bias=False), nn.ReLU(), nn.Linear(50, 40, bias=False))
+    x = torch.rand(64, 100, generator=torch.Generator().manual_seed(2))
+    chip = deploy(model, backend="pcm", cores=1, calibration=x)
+    a, b = (chip.mapping.layer(n).fragments[0] for n in ("0", "2"))
+    assert a.col == b.col  # stacked in one column stripe of the core
+    gains = chip.cores[0].output_gain
+    shared = gains[b.col : b.col + b.n_cols]
+    assert bool((shared == shared[0]).all()) and bool((gains[a.col : a.col + a.n_cols] == shared[0]).all())
+    calls = {"n": 0}
+    real = type(chip.cores[0]).matvec
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("the link went down")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(type(chip.cores[0]), "matvec", failing)
+    with pytest.raises(RuntimeError, match="link went down"):
+        chip.calibrate_output_gains(x)
+    assert torch.equal(chip.cores[0].output_gain, gains)
+    chip.close()
+
+
 def test_cores_with_exact_outputs_skip_the_output_calibration(omniglot, images):
     with_gains = deploy(omniglot, backend="ideal", calibration=images)
     without = deploy(omniglot, backend="ideal", calibration=images, calibrate_outputs=False)

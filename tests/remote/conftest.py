@@ -29,8 +29,9 @@ START_TIMEOUT_S = 60.0
 
 @contextlib.contextmanager
 def thread_server(backend: str = "ideal", cores: int = 2, *, state_dir: Path | None = None,
-                  port: int = 0, same_seed: bool = False, **options) -> Iterator[CoreServer]:
-    seeds = [0 if same_seed else i for i in range(cores)]
+                  port: int = 0, same_seed: bool = False, seeds: list[int] | None = None,
+                  **options) -> Iterator[CoreServer]:
+    seeds = seeds or [0 if same_seed else i for i in range(cores)]
     hosted = HostedCores([nmhw.create_core(backend, seed=s) for s in seeds], state_dir=state_dir)
     hosted.restore()
     server = CoreServer(hosted, token=TOKEN, host="127.0.0.1", port=port, **options)

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from nmhw.deploy import deploy, load_chip
+from nmhw.deploy.chip import core_seeds
 
-from .conftest import ServeProcess
+from .conftest import TOKEN, ServeProcess, thread_server
 
 
 @pytest.fixture
@@ -46,3 +47,22 @@ def test_omniglot_on_remote_cores_equals_local_ideal(model_and_images, token_fil
     finally:
         server.kill()
         torch.set_num_threads(threads)
+
+
+def test_pcm_behind_the_server_calibrates_and_runs_as_local_pcm(model_and_images):
+    """Output gains are measured through the wire like on local cores: with the cores seeded
+    alike, every gain and every output is the same."""
+    model, images = model_and_images
+    local = deploy(model, backend="pcm", cores=2, calibration=images, seed=3)
+    with thread_server("pcm", seeds=core_seeds(3, 2)) as server:
+        config = {"url": server.url, "token": TOKEN, "timeout_s": 30.0}
+        chip = deploy(model, backend="remote", cores=2, calibration=images, backend_config=config)
+        try:
+            for a, b in zip(chip.cores, local.cores):
+                assert torch.equal(a.output_gain, b.output_gain)
+            assert set(torch.cat([c.output_gain for c in chip.cores]).tolist()) != {1.0}
+            with torch.no_grad():
+                assert torch.equal(chip(images), local(images))
+        finally:
+            chip.close()
+            local.close()

@@ -91,7 +91,7 @@ def test_bool_frames_are_normalised_to_zero_and_one():
         ([], "empty"),
         ([b"\xff\xfe garbage"], "not a UTF-8 JSON header"),
         ([b"[1, 2]"], "JSON object"),
-        ([b'{"v": 2}'], "protocol version 2"),
+        ([b'{"v": 1}'], "protocol version 1 received, this side speaks 2"),
         ([b"{}"], "protocol version None"),
         ([b'{"v": 1}', b"x" * LIMIT], "exceeds the limit"),
         ([b'{"v": 1}'] + [b""] * 100, "at most 64 arrays"),
@@ -105,14 +105,14 @@ def test_malformed_messages_are_refused(frames, match):
 
 
 BAD_REQUEST_HEADERS = {
-    "str-id": {"v": 1, "id": "7", "op": "read"},
-    "bool-id": {"v": 1, "id": True, "op": "read"},
-    "float-id": {"v": 1, "id": 7.0, "op": "read"},
-    "unknown-op": {"v": 1, "id": 7, "op": "__import__"},
-    "extra-field": {"v": 1, "id": 7, "op": "read", "extra": 1},
-    "bad-dtype": {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "object", "shape": [1]}]},
-    "negative-shape": {"v": 1, "id": 7, "op": "read", "arrays": [{"dtype": "float32", "shape": [-1]}]},
-    "negative-core": {"v": 1, "id": 7, "op": "read", "core": -1},
+    "str-id": {"v": PROTOCOL_VERSION, "id": "7", "op": "read"},
+    "bool-id": {"v": PROTOCOL_VERSION, "id": True, "op": "read"},
+    "float-id": {"v": PROTOCOL_VERSION, "id": 7.0, "op": "read"},
+    "unknown-op": {"v": PROTOCOL_VERSION, "id": 7, "op": "__import__"},
+    "extra-field": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "extra": 1},
+    "bad-dtype": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "arrays": [{"dtype": "object", "shape": [1]}]},
+    "negative-shape": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "arrays": [{"dtype": "float32", "shape": [-1]}]},
+    "negative-core": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "core": -1},
 }
 
 
@@ -123,10 +123,10 @@ def test_request_headers_are_validated_strictly(header):
 
 
 GOOD_REQUEST_HEADERS = [
-    {"v": 1, "id": 7, "op": "hello"},
-    {"v": 1, "id": 7, "op": "matvec", "token": "t", "core": 0, "args": {"rows": None, "cols": [0, 5]},
+    {"v": PROTOCOL_VERSION, "id": 7, "op": "hello"},
+    {"v": PROTOCOL_VERSION, "id": 7, "op": "matvec", "token": "t", "core": 0, "args": {"rows": None, "cols": [0, 5]},
      "arrays": [{"dtype": "float32", "shape": [2, 5]}]},
-    {"v": 1, "id": 2**40, "op": "advance_time", "core": 1, "args": {"seconds": float("nan")}},
+    {"v": PROTOCOL_VERSION, "id": 2**40, "op": "advance_time", "core": 1, "args": {"seconds": float("nan")}},
 ]
 
 

@@ -92,10 +92,10 @@ def test_garbage_bytes_on_the_tcp_port_do_not_harm_the_server(server):
     [
         ([b"\x00\x01garbage"], "protocol"),
         ([b'{"v": 99, "id": 1, "op": "read"}'], "protocol"),
-        ([b'{"v": 1, "id": 1}'], "auth"),
-        ([json.dumps({"v": 1, "id": 1, "op": "read", "token": TOKEN, "core": 0, "args": {"rows": [0]}}).encode()], "protocol"),
-        ([json.dumps({"v": 1, "id": 1, "op": "shutdown", "token": TOKEN}).encode()], "protocol"),
-        ([json.dumps({"v": 1, "id": 1, "op": "read", "token": TOKEN, "core": "0"}).encode()], "protocol"),
+        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1}).encode()], "auth"),
+        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "read", "token": TOKEN, "core": 0, "args": {"rows": [0]}}).encode()], "protocol"),
+        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "shutdown", "token": TOKEN}).encode()], "protocol"),
+        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "read", "token": TOKEN, "core": "0"}).encode()], "protocol"),
     ],
     ids=["binary", "version", "no-token", "bad-args", "unknown-op", "str-core"],
 )
@@ -131,6 +131,9 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
             core.program(w[row : row + 60], row=row)
         x = torch.rand(300, 256)
         assert torch.allclose(core.matvec(x), x @ w, rtol=1e-5, atol=1e-5)
+        xs = [torch.rand(130, 256), torch.rand(3, 256), torch.rand(200, 256)]  # chunks in one stream
+        for x, y in zip(xs, core.matvec_many(xs)):
+            assert torch.allclose(y, x @ w, rtol=1e-5, atol=1e-5)
         core.close()
         assert_still_serving(server)
 
@@ -375,6 +378,15 @@ def test_an_error_inside_matvec_many_raises_it_and_the_core_keeps_serving(server
         assert [torch.equal(y, x @ w) for x, y in zip(xs[3:], core.matvec_many(xs[3:]))] == [True] * 3
     finally:
         core.close()
+
+
+def test_only_operations_that_change_nothing_may_overlap(server):
+    connection = Connection(server.url, token=TOKEN, timeout_s=5.0, retries=0)
+    try:
+        with pytest.raises(ValueError, match="window=1"):
+            connection.call_many("advance_time", [({"seconds": 1.0}, ())] * 2, core=0, window=2)
+    finally:
+        connection.close()
 
 
 def test_after_a_timeout_only_the_unanswered_requests_are_resent():
