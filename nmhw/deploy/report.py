@@ -1,4 +1,5 @@
-"""The mapping report: per layer its matrix, fragments and their regions; per core its use; totals.
+"""The mapping report: per layer its matrix, fragments, their regions and output gains; per core
+its use; totals.
 
 One JSON-friendly dict (what ``nmhw deploy --json`` prints) and a rich rendering of it.
 """
@@ -18,6 +19,7 @@ def mapping_report(chip: DeployedChip, verify: VerifyReport | None = None) -> di
     """The report as plain values: ``cores_used``, ``devices_total``, ``layers``, ``cores``,
     ``programmed`` (cells and devices written so far) and, when given, ``verify``."""
     m = chip.mapping
+    gains = [core.output_gain for core in chip.cores]
     layers = []
     for plan in m.layers:
         hw = chip.layer(plan.name)
@@ -37,6 +39,7 @@ def mapping_report(chip: DeployedChip, verify: VerifyReport | None = None) -> di
                         "cols": list(f.cols),
                         "core": f.core,
                         "region": {"rows": list(f.core_rows), "cols": list(f.core_cols)},
+                        "output_gain": float(gains[f.core][f.col]),
                     }
                     for f in plan.fragments
                 ],
@@ -82,6 +85,7 @@ def print_report(report: dict[str, Any], console: Console | None = None) -> None
     layers.add_column("fragment: rows × cols", justify="right")
     layers.add_column("core", justify="right")
     layers.add_column("region: rows × cols", justify="right")
+    layers.add_column("output gain", justify="right")
     for layer in report["layers"]:
         bias = " +bias" if layer["bias_row"] else ""
         for k, f in enumerate(layer["fragments"]):
@@ -91,6 +95,7 @@ def print_report(report: dict[str, Any], console: Console | None = None) -> None
                 "{}:{} × {}:{}".format(*f["rows"], *f["cols"]),
                 str(f["core"]),
                 "{}:{} × {}:{}".format(*f["region"]["rows"], *f["region"]["cols"]),
+                f"{f['output_gain']:g}",
                 end_section=k == len(layer["fragments"]) - 1,
             )
     console.print(layers)

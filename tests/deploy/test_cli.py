@@ -75,10 +75,12 @@ def test_output_gains_are_calibrated_unless_asked_not_to(capsys, tmp_path, flag)
     from nmhw.io import load_state
 
     saved = tmp_path / "chip.pt"
-    deploy_json(capsys, "--model", FACTORY, "--input-shape", "1,28,28", "--backend", "pcm",
-                "--save", str(saved), *flag)
+    report = deploy_json(capsys, "--model", FACTORY, "--input-shape", "1,28,28", "--backend", "pcm",
+                         "--save", str(saved), *flag)
     gains = torch.cat([core["output_gain"] for core in load_state(saved)["cores"]])
     assert bool((gains == 1).all()) == bool(flag)
+    reported = [f["output_gain"] for layer in report["layers"] for f in layer["fragments"]]
+    assert len(reported) == 8 and (set(reported) == {1.0}) == bool(flag)
 
 
 def run_error(capsys, *argv):
