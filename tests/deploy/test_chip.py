@@ -200,7 +200,7 @@ def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_softwa
         assert bool((g == g[0]).all())
     held_out = torch.rand(25, 1, 28, 28, generator=torch.Generator().manual_seed(9))
     calibrated, default = chip.verify(omniglot, held_out), fixed.verify(omniglot, held_out)
-    for name in ("features.3", "features.6", "features.9"):  # measured: 15 % lower each
+    for name in ("features.3", "features.6", "features.9"):  # each at least 10 % lower
         assert calibrated.layers[name].relative_error < 0.9 * default.layers[name].relative_error
     error = calibrated.relative_error
     # the gains survive re-programming the head and a save/load round trip
