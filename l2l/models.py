@@ -60,6 +60,21 @@ class OmniglotCNN(nn.Module):
         return self.head(self.embed(x))
 
 
+@torch.no_grad()
+def rescale_conv_channels(model: OmniglotCNN, *, limit: float, quantile: float) -> None:
+    """Scale each conv output channel (weights and bias together) so that the ``quantile`` of its
+    |weights| sits at ``limit``: how a float model is laid onto a fixed weight grid (the 4-bit
+    levels) before quantisation-aware fine-tuning. The network computes the same function —
+    ReLU commutes with a positive scale and the following batch norm removes it — up to batch
+    norm's ε. The head is left alone: its scale sets the logits'."""
+    for conv in (m for m in model.features if isinstance(m, nn.Conv2d)):
+        magnitude = conv.weight.abs().flatten(1)
+        scale = limit / torch.quantile(magnitude, quantile, dim=1).clamp_min(1e-12)
+        conv.weight.mul_(scale.view(-1, 1, 1, 1))
+        if conv.bias is not None:
+            conv.bias.mul_(scale)
+
+
 def group_relu_batch_norm(h: torch.Tensor, groups: int, eps: float) -> torch.Tensor:
     """ReLU, then batch norm without affine parameters, on ``groups`` consecutive equal batches
     of ``h`` (N, C, H, W), each normalised with its own (biased) batch statistics, as

@@ -33,6 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--resume", type=Path, help="start from this checkpoint instead of OUT/checkpoint.pt"
     )
+    t.add_argument(
+        "--init-from", type=Path,
+        help="a fresh run starts from this checkpoint's weights (fine-tuning; a 4-bit run from a "
+        "float model lays its convs onto the 4-bit grid first); ignored once OUT has a checkpoint",
+    )
     t.add_argument("--bits", type=int, choices=[32, 4])
     t.add_argument(
         "--weight-noise",
@@ -103,7 +108,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--more-tasks",
         type=int,
         default=0,
-        help="also evaluate the first checkpoint on this many tasks",
+        help="also evaluate the first checkpoint, and the first 4-bit one at its nearest levels, "
+        "on this many tasks",
     )
     r.add_argument(
         "--more-backends", nargs="+", default=["ideal", "pcm"], help="backend specs for --more-tasks"
@@ -149,6 +155,9 @@ def run_train(args: argparse.Namespace) -> int:
     if state is not None:
         trainer.load_state_dict(state)
         log.info("resumed", path=str(resume), iteration=trainer.iteration)
+    elif args.init_from is not None:
+        trainer.initialize_from(load_state(args.init_from), str(args.init_from))
+        log.info("initialized", path=str(args.init_from), model=trainer.initialized_from["model"])
     trainer.run(checkpoint_every_s=args.checkpoint_every_s, progress=not args.no_progress)
     if ctx.is_main:
         print(f"{trainer.iteration} iterations, checkpoint {out / 'checkpoint.pt'}")

@@ -48,7 +48,7 @@ HISTOGRAM_EDGES = torch.linspace(-1, 1, 6)
 CALIBRATION_SEED = 20_000
 
 
-BUNDLED_MODELS = ("32bit-noise", "32bit", "4bit")
+BUNDLED_MODELS = ("32bit-noise", "32bit", "4bit-noise", "4bit")
 """The meta-trained models shipped in ``l2l/checkpoints`` as ``maml_<name>.pt``. The first, the
 default, is the 32-bit model fine-tuned with weight noise (``l2l maml train --weight-noise``):
 the one that holds up best on ``pcm``."""

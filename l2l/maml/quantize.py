@@ -12,6 +12,13 @@ import torch
 
 LEVELS_PER_UNIT = 8
 K_MIN, K_MAX = -8, 7
+GRID_TOP = K_MAX / LEVELS_PER_UNIT
+"""The largest level (0.875): where :func:`~l2l.models.rescale_conv_channels` puts a float
+model's large weights when a 4-bit run starts from it."""
+GRID_FIT_QUANTILE = 0.95
+"""Which |w| of each conv channel lands on ``GRID_TOP``; the rest clips. Measured on the bundled
+32-bit + noise model at nearest levels, before any fine-tuning, 100 test tasks: 98.5 % (0.95),
+98.4 % (0.99), 98.2 % (max |w|) in software."""
 ROUNDINGS = ("stochastic", "nearest")
 """How 4-bit weights meet the grid when programmed for evaluation (``l2l maml evaluate --rounding``)."""
 

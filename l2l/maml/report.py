@@ -48,7 +48,11 @@ PROTOCOL = """## Protocol
   channel's max|w|, the scale a core maps to g_max, gradients passing straight through; the
   bundled "32-bit + noise 0.06" model is the 32-bit run continued with σ = 0.06 (its commands
   say from which iteration), about the HERMES fit's programming plus read noise at mid-range
-  conductances (`docs/pcm.md`).
+  conductances (`docs/pcm.md`). The bundled "4-bit + noise 0.06" model is fine-tuned from that
+  one (`--init-from`): each conv channel is first scaled, weights and bias together, so that
+  its 95th-percentile |w| sits on the top level 0.875 — the network computes the same function,
+  as batch norm removes a channel's positive scale — then trained with 4-bit rounding and
+  σ = 0.06; the "4-bit" model is trained with 4-bit rounding from the start, as in the study.
 - **On-chip evaluation** (`l2l maml evaluate`): deploy via `nmhw.deploy.deploy` on 2 cores
   (calibration on 100 training-split images: input ranges, then each fragment's output gain
   measured on the programmed cores, `docs/deploy.md`); per task, program the meta-learned head, then 4
@@ -96,8 +100,9 @@ def _plot_training(states: dict[str, dict], path: Path) -> None:
         hist = state["history"].float()
         if not len(hist):
             continue
+        start = (state.get("initialized_from") or {}).get("iteration", 0)  # fine-tuned: after its source
         window = max(1, min(100, len(hist) // 10))
-        it = hist[window - 1 :, 0] if len(hist) >= window else hist[:, 0]
+        it = start + (hist[window - 1 :, 0] if len(hist) >= window else hist[:, 0])
         (line,) = ax_loss.plot(
             it, _smooth(hist[:, 1], window), label=f"{label} (train, {window}-it mean)"
         )
@@ -105,17 +110,16 @@ def _plot_training(states: dict[str, dict], path: Path) -> None:
         val = state["validation"].float()
         if len(val):
             ax_acc.plot(
-                val[:, 0],
+                start + val[:, 0],
                 val[:, 2],
                 "o--",
                 ms=3,
                 color=line.get_color(),
                 label=f"{label} held-out tasks",
             )
-    ax_loss.set(
-        xlabel="meta-iteration", ylabel="query loss after 4 steps", title="meta-training loss"
-    )
-    ax_acc.set(xlabel="meta-iteration", ylabel="query accuracy", title="meta-training accuracy")
+    xlabel = "meta-iteration (a fine-tuned model's count starts at its source's)"
+    ax_loss.set(xlabel=xlabel, ylabel="query loss after 4 steps", title="meta-training loss")
+    ax_acc.set(xlabel=xlabel, ylabel="query accuracy", title="meta-training accuracy")
     for ax in (ax_loss, ax_acc):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -200,8 +204,9 @@ def write_report(
     data_dir: str | os.PathLike[str] | None = None,
     benchmark: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Evaluate every checkpoint on every backend on ``tasks`` test tasks (and the first
-    checkpoint on ``more_backends`` on ``more_tasks`` tasks, if given), then write the page;
+    """Evaluate every checkpoint on every backend on ``tasks`` test tasks (and, if
+    ``more_tasks``, the first checkpoint and the first 4-bit one at its nearest levels on
+    ``more_backends`` on that many tasks), then write the page;
     the saved output of ``benchmarks/bench_maml.py`` in ``benchmark`` is quoted as the speed section."""
     out = Path(out)
     figures = out.parent / "figures"
@@ -238,18 +243,20 @@ def write_report(
 
     larger = []
     if more_tasks:
-        first = next(iter(states))
-        for spec in [b for b in more_backends if specs[b][0] in registered]:
-            name, config = specs[spec]
-            r = evaluate_checkpoint(
-                states[first]["path"],
-                backend=name,
-                backend_config=config,
-                tasks=more_tasks,
-                seed=seed,
-                data_dir=data_dir,
-            )
-            larger.append((first, r))
+        first_4bit = [v for v in variants if v[2] == "nearest"][:1]
+        for label, path, rounding in [variants[0], *first_4bit]:
+            for spec in [b for b in more_backends if specs[b][0] in registered]:
+                name, config = specs[spec]
+                r = evaluate_checkpoint(
+                    path,
+                    backend=name,
+                    backend_config=config,
+                    tasks=more_tasks,
+                    seed=seed,
+                    data_dir=data_dir,
+                    rounding=rounding,
+                )
+                larger.append((label, r))
 
     _plot_training(states, figures / "maml_loss.png")
     _plot_accuracy(results, figures / "maml_accuracy.png")
@@ -288,6 +295,14 @@ def write_report(
         )
         last_val = f"{100 * float(val[-1, 2]):.1f} % @ {int(val[-1, 0])}" if len(val) else "–"
         cmds = "<br>".join(format_command(c) for c in command_history(state["commands"], 0, ""))
+        source = state.get("initialized_from")
+        if source:
+            cmds = (
+                f"from the {source['model']} model ({source['iteration']:,} it., "
+                f"{source['elapsed_s'] / 60:.0f} min; its commands: "
+                + ", ".join(format_command(c) for c in command_history(source["commands"], 0, ""))
+                + f"), then<br>{cmds}"
+            )
         lines.append(
             f"| {label} | {state['iteration']:,} | {cfg['meta_batch']} | {cfg['seed']} | "
             f"{state['elapsed_s'] / 60:.0f} min | {final} | {last_val} | {cmds} |"

@@ -19,8 +19,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from l2l.maml.algorithm import MAML
-from l2l.maml.quantize import quantize_ste
-from l2l.models import OmniglotCNN
+from l2l.maml.quantize import GRID_FIT_QUANTILE, GRID_TOP, quantize_ste
+from l2l.models import OmniglotCNN, rescale_conv_channels
 from l2l.omniglot.tasks import TaskSampler
 from l2l.training import (
     Checkpointer,
@@ -89,6 +89,7 @@ def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:
         "world_size": int(state["world_size"]),
         "commands": list(state["commands"]),
         "config": dict(state["config"]),
+        "initialized_from": state.get("initialized_from"),
         "final_train_loss_last100": round(float(recent.mean()), 4) if len(recent) else None,
         "validation_last": {
             "iteration": int(val[-1, 0]),
@@ -178,6 +179,7 @@ class MetaTrainer:
         self.elapsed_s = 0.0
         self.history: list[tuple[float, float, float]] = []  # (iteration, loss, accuracy)
         self.validation: list[tuple[float, float, float]] = []
+        self.initialized_from: dict[str, Any] | None = None
 
     # ---- state -------------------------------------------------------------------------------
 
@@ -195,6 +197,30 @@ class MetaTrainer:
             "weight_rng": self.forward_weights.generator.get_state() if self.forward_weights else None,
             "history": torch.tensor(self.history, dtype=torch.float64).reshape(-1, 3),
             "validation": torch.tensor(self.validation, dtype=torch.float64).reshape(-1, 3),
+            "initialized_from": self.initialized_from,
+        }
+
+    def initialize_from(self, state: dict[str, Any], source: str) -> None:
+        """Start this fresh run from another run's weights (fine-tuning; optimiser, samplers and
+        iteration start anew). A 4-bit run from a float model first lays each conv channel onto
+        the 4-bit grid (:func:`~l2l.models.rescale_conv_channels`, which keeps the network's
+        function). The source's provenance goes into this run's checkpoints."""
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise StateError(f"{source}: not a MAML checkpoint (format {state.get('format')!r})")
+        if self.iteration:
+            raise StateError("only a fresh run can be initialised from another checkpoint")
+        try:
+            self.model.load_state_dict(state["model"])
+        except RuntimeError as err:
+            raise ConfigError(f"{source}: its network does not match this run's: {err}") from err
+        if self.config.bits == 4 and state["config"]["bits"] != 4:
+            rescale_conv_channels(self.model, limit=GRID_TOP, quantile=GRID_FIT_QUANTILE)
+        self.initialized_from = {
+            "path": source,
+            "model": model_label(state["config"]),
+            "iteration": int(state["iteration"]),
+            "elapsed_s": float(state["elapsed_s"]),
+            "commands": list(state["commands"]),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -226,6 +252,7 @@ class MetaTrainer:
         self.elapsed_s = float(state["elapsed_s"])
         self.history = [tuple(r) for r in state["history"].tolist()]
         self.validation = [tuple(r) for r in state["validation"].tolist()]
+        self.initialized_from = state.get("initialized_from")
 
     def save(self) -> None:
         if self.checkpointer is not None:

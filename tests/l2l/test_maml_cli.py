@@ -44,13 +44,17 @@ def test_evaluate_json(run_dir, capsys):
     assert result["devices_per_update"] == 1120
 
 
-def test_evaluate_a_4bit_model_at_nearest_levels(omniglot_dir, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("NMHW_DATA_DIR", str(omniglot_dir))
+def test_a_4bit_model_from_a_float_one_at_nearest_levels(run_dir, tmp_path, capsys):
     out = tmp_path / "run4"
-    train = ["maml", "train", "--bits", "4", "--out", str(out), "--iterations", "1", "--meta-batch", "2",
-             "--val-every", "0", "--no-progress"]  # fmt: skip
-    assert main(train) == 0
+    train = ["maml", "train", "--bits", "4", "--out", str(out), "--meta-batch", "2", "--val-every", "0",
+             "--init-from", str(run_dir / "checkpoint.pt"), "--no-progress", "--iterations"]  # fmt: skip
+    assert main([*train, "1"]) == 0
+    assert main([*train, "2"]) == 0  # the same command again resumes the fine-tuned run
     capsys.readouterr()
+    assert main(["maml", "info", str(out / "checkpoint.pt")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["iterations"] == 2 and info["config"]["bits"] == 4
+    assert info["initialized_from"]["model"] == "32-bit" and info["initialized_from"]["iteration"] == 2
     evaluate = ["maml", "evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--tasks", "2",
                 "--rounding", "nearest", "--json"]  # fmt: skip
     assert main(evaluate) == 0

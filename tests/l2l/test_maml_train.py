@@ -11,7 +11,7 @@ import torch.multiprocessing as mp
 from l2l.maml.train import ForwardWeights, MetaTrainer, TrainConfig
 from l2l.models import OmniglotCNN
 from l2l.training import Checkpointer, DistributedContext
-from nmhw.errors import ConfigError
+from nmhw.errors import ConfigError, StateError
 
 
 def _images(classes: int = 8) -> torch.Tensor:
@@ -173,3 +173,49 @@ def test_two_processes_make_the_same_update_as_one(tmp_path):
         scale = p.grad.abs().max()
         assert (p.grad - two["grads"][name]).abs().max() <= 1e-5 * scale, name
     assert abs(two["loss"] - loss) < 1e-6
+
+
+def test_rescaling_conv_channels_onto_the_grid_keeps_the_function():
+    from l2l.models import rescale_conv_channels
+
+    torch.manual_seed(0)
+    model = OmniglotCNN().double().eval()
+    for norm in (m for m in model.features if isinstance(m, torch.nn.BatchNorm2d)):
+        norm.eps = 1e-12  # exact but for ε, which scales with the channel
+    x = torch.randn(10, 1, 28, 28, dtype=torch.float64)  # centred: no channel is dead
+    before = model(x)
+    rescale_conv_channels(model, limit=0.875, quantile=0.95)
+    for conv in (m for m in model.features if isinstance(m, torch.nn.Conv2d)):
+        q = torch.quantile(conv.weight.abs().flatten(1), 0.95, dim=1)
+        torch.testing.assert_close(q, torch.full_like(q, 0.875))
+    torch.testing.assert_close(model(x), before, rtol=1e-9, atol=1e-9)
+
+
+def test_a_fresh_4bit_run_starts_from_a_float_model_and_records_it(tmp_path):
+    source = MetaTrainer(_tiny(iterations=2), _images(), command="l2l maml train")
+    source.run(progress=False)
+    tuned = MetaTrainer(_tiny(bits=4, iterations=1), _images(), command="l2l maml train --bits 4")
+    tuned.initialize_from(source.state_dict(), "float.pt")
+    x = torch.randn(6, 1, 28, 28)
+    torch.testing.assert_close(tuned.model.eval()(x), source.model.eval()(x), rtol=0.02, atol=0.02)
+    assert not torch.equal(tuned.model.features[0].weight, source.model.features[0].weight)
+    tuned.run(progress=False)
+    state = tuned.state_dict()
+    assert state["iteration"] == 1
+    assert state["initialized_from"] == {
+        "path": "float.pt", "model": "32-bit", "iteration": 2,
+        "elapsed_s": source.elapsed_s, "commands": source.state_dict()["commands"],
+    }
+    resumed = MetaTrainer(_tiny(bits=4, iterations=2), _images())
+    resumed.load_state_dict(state)
+    assert resumed.state_dict()["initialized_from"] == state["initialized_from"]
+    with pytest.raises(StateError, match="fresh run"):
+        resumed.initialize_from(source.state_dict(), "float.pt")
+
+
+def test_initializing_from_another_network_says_what_differs():
+    source = MetaTrainer(_tiny(iterations=0, ways=3), _images())
+    with pytest.raises(ConfigError, match="does not match"):
+        MetaTrainer(_tiny(iterations=0), _images()).initialize_from(source.state_dict(), "x.pt")
+    with pytest.raises(StateError, match="not a MAML checkpoint"):
+        MetaTrainer(_tiny(iterations=0), _images()).initialize_from({"format": "other"}, "x.pt")
