@@ -16,9 +16,9 @@ GRID_TOP = K_MAX / LEVELS_PER_UNIT
 """The largest level (0.875): where :func:`~l2l.models.rescale_conv_channels` puts a float
 model's large weights when a 4-bit run starts from it."""
 GRID_FIT_QUANTILE = 0.95
-"""Which |w| of each conv channel lands on ``GRID_TOP``; the rest clips. Measured on the bundled
-32-bit + noise model at nearest levels, before any fine-tuning, 100 test tasks: 98.5 % (0.95),
-98.4 % (0.99), 98.2 % (max |w|) in software."""
+"""Which |w| of each conv channel lands on ``GRID_TOP``; the rest clips. Of the 95th and 99th
+percentiles and the max, the 95th kept the bundled 32-bit + noise model most accurate at its
+nearest levels before any fine-tuning (``l2l maml evaluate --rounding nearest``)."""
 ROUNDINGS = ("stochastic", "nearest")
 """How 4-bit weights meet the grid when programmed for evaluation (``l2l maml evaluate --rounding``)."""
 
