@@ -29,14 +29,14 @@ from torch import nn
 
 from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import ROUNDINGS, nearest_round_4bit, stochastic_round_4bit
-from l2l.maml.train import CHECKPOINT_FORMAT, model_label
+from l2l.maml.train import model_label, require_maml_checkpoint
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
 from nmhw.cli.options import format_backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy
-from nmhw.errors import ConfigError, StateError
+from nmhw.errors import ConfigError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
 
@@ -72,9 +72,7 @@ class MetaTrained:
 def load_meta_trained(path: str | os.PathLike[str] | None = None) -> MetaTrained:
     """The network and training settings stored in a ``l2l maml train`` checkpoint."""
     path = Path(path) if path is not None else bundled_checkpoint()
-    state = load_state(path)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise StateError(f"{path}: not a MAML checkpoint written by `l2l maml train`")
+    state = require_maml_checkpoint(load_state(path), str(path))
     config = state["config"]
     model = OmniglotCNN(ways=config["ways"])
     model.load_state_dict(state["model"])

@@ -92,6 +92,10 @@ def _smooth(values: torch.Tensor, window: int) -> torch.Tensor:
     return torch.nn.functional.conv1d(values.view(1, 1, -1), kernel).flatten()
 
 
+def _commands_markdown(entries: list, separator: str) -> str:
+    return separator.join(format_command(c) for c in command_history(entries, 0, ""))
+
+
 def _plot_training(states: dict[str, dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
@@ -294,14 +298,13 @@ def write_report(
             else "–"
         )
         last_val = f"{100 * float(val[-1, 2]):.1f} % @ {int(val[-1, 0])}" if len(val) else "–"
-        cmds = "<br>".join(format_command(c) for c in command_history(state["commands"], 0, ""))
+        cmds = _commands_markdown(state["commands"], "<br>")
         source = state.get("initialized_from")
         if source:
             cmds = (
                 f"from the {source['model']} model ({source['iteration']:,} it., "
                 f"{source['elapsed_s'] / 60:.0f} min; its commands: "
-                + ", ".join(format_command(c) for c in command_history(source["commands"], 0, ""))
-                + f"), then<br>{cmds}"
+                f"{_commands_markdown(source['commands'], ', ')}), then<br>{cmds}"
             )
         lines.append(
             f"| {label} | {state['iteration']:,} | {cfg['meta_batch']} | {cfg['seed']} | "

@@ -72,6 +72,14 @@ class TrainConfig(BaseModel):
     val_tasks: int = Field(100, ge=1)
 
 
+def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
+    """``state`` if it is a checkpoint written by ``l2l maml train``, else a clear error."""
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise StateError(f"{source}: not a MAML checkpoint written by `l2l maml train` ({found!r})")
+    return state
+
+
 def model_label(config: dict[str, Any]) -> str:
     """How reports name a meta-trained model: bit width, and the weight noise it trained with."""
     noise = config.get("weight_noise", 0.0)
@@ -205,8 +213,7 @@ class MetaTrainer:
         iteration start anew). A 4-bit run from a float model first lays each conv channel onto
         the 4-bit grid (:func:`~l2l.models.rescale_conv_channels`, which keeps the network's
         function). The source's provenance goes into this run's checkpoints."""
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise StateError(f"{source}: not a MAML checkpoint (format {state.get('format')!r})")
+        require_maml_checkpoint(state, source)
         if self.iteration:
             raise StateError("only a fresh run can be initialised from another checkpoint")
         try:
@@ -224,8 +231,7 @@ class MetaTrainer:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise StateError(f"not a MAML checkpoint (format {state.get('format')!r})")
+        require_maml_checkpoint(state, "resumed state")
         free = RUNTIME_FIELDS | SCHEDULE_FIELDS
         saved = {k: v for k, v in state["config"].items() if k not in free}
         mine = {k: v for k, v in self.config.model_dump().items() if k not in free}
