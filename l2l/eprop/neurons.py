@@ -7,7 +7,9 @@
 
 with α = e^{−δt/τ_m}, ρ = e^{−δt/τ_a}. Gradients of the spike use the pseudo-derivative
 ψ_t = λ·max(0, 1 − |(v_t − A_t)/v_th|)/v_th (zero while refractory), which is also the
-postsynaptic factor of e-prop's eligibility traces. The recurrent weights' diagonal is held at
+postsynaptic factor of e-prop's eligibility traces. A group with ``threshold_gradient=False``
+treats the adaptive threshold A_t as a constant inside the spike function, as the authors' code
+does (their custom gradient returns None for it); the reset term −z_{t−1} A_t keeps its gradient. The recurrent weights' diagonal is held at
 0 (no autapses) by whoever owns the weights (:func:`no_autapses`).
 """
 
@@ -73,6 +75,8 @@ class NeuronGroup:
     tau_a_ms: float = TAU_A_MS
     beta: float = ADAPTATION_BETA
     refractory_steps: int = REFRACTORY_STEPS
+    threshold_gradient: bool = True
+    """Whether the spike's gradient reaches the ALIF threshold A_t (False: the authors' code)."""
 
     @property
     def alpha(self) -> float:
@@ -113,7 +117,10 @@ def neuron_step(
         b = group.rho * b + state.z
         threshold = group.v_th + group.beta * b * adaptive
     v = group.alpha * state.v + current - state.z * threshold
-    v_scaled = (v - threshold) / group.v_th
+    spike_threshold = threshold
+    if not group.threshold_gradient and isinstance(threshold, torch.Tensor):
+        spike_threshold = threshold.detach()
+    v_scaled = (v - spike_threshold) / group.v_th
     refractory = state.r > 0
     z = spike(v_scaled).masked_fill(refractory, 0.0)
     r = torch.clamp(state.r + group.refractory_steps * z.detach() - 1.0, 0.0, group.refractory_steps)

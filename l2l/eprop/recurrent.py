@@ -66,7 +66,9 @@ class _SpikingRun(torch.autograd.Function):
     """Forward: the neuron equations for all T steps. Backward, with q_t = ∂L/∂z_t·ψ_t + ∂L/∂ψ_t·ψ'_t:
 
         δv_t = q_t + α δv_{t+1}
-        δb_t = −β (q_t + z_{t−1} δv_t) + ρ δb_{t+1}                   (ALIF neurons)
+        δb_t = −β (q_t + z_{t−1} δv_t) + ρ δb_{t+1}                   (ALIF neurons; without
+                                                                       q_t if the group stops
+                                                                       the threshold's gradient)
         ∂L/∂z_t = g_t + δv_{t+1} W_recᵀ − A_{t+1} δv_{t+1} + δb_{t+1}  (g_t: from outside)
 
     and ∂L/∂I_t = δv_t, ∂L/∂W_rec = Σ_t z_{t−1}ᵀ δv_t as one sparse × dense product.
@@ -163,8 +165,11 @@ class _SpikingRun(torch.autograd.Function):
                 q.add_(slope_term[t])
             delta = grad_current[t].copy_(q) if delta is None else torch.add(q, delta, alpha=alpha, out=grad_current[t])
             if bs is not None:
-                new_b = q[:, ada] if t == 0 else torch.addcmul(q[:, ada], zs[t - 1, :, ada], delta[:, ada])
-                new_b = new_b.mul(-beta)
+                # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset z_{t−1}·A_t
+                new_b = q[:, ada].clone() if group.threshold_gradient else torch.zeros_like(q[:, ada])
+                if t > 0:
+                    new_b.addcmul_(zs[t - 1, :, ada], delta[:, ada])
+                new_b.mul_(-beta)
                 delta_b = new_b if delta_b is None else new_b.add_(delta_b, alpha=rho)
         grad_w = None
         if ctx.needs_input_grad[1]:

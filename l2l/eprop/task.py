@@ -24,6 +24,8 @@ from l2l.robot import INTEGRATION_STEP, JOINT_LIMITS_RAD, forward_kinematics, wo
 CLOCK_NEURONS = 5
 CLOCK_PERIOD_STEPS = 10
 """Clock and one-hot position neurons fire at 100 Hz: every 10th 1 ms step."""
+CLOCK_WINDOW_STEPS = 50
+"""Each clock neuron is active for 50 ms, one after another."""
 POSITION_NEURONS_PER_AXIS = 16
 LSG_INPUTS = CLOCK_NEURONS + 3 * POSITION_NEURONS_PER_AXIS
 """The LSG's input neurons: the clock and the target position's code on each of 3 axes."""
@@ -38,7 +40,8 @@ class TaskConfig(BaseModel):
     increment_std: float = Field(0.65 * math.sqrt(0.01), gt=0, description="Wiener step std, rad/s")
     hann_length: int = Field(120, ge=2, description="smoothing window length M, steps")
     encoding: Literal["onehot", "binary"] = Field(
-        "onehot", description="position code: 16 one-hot regions per axis, or a 16-bit binary code"
+        "onehot", description="position code: 16 one-hot regions per axis, or the authors' 16-bit "
+        "binary code (least significant bit first)"
     )
     resample_unsafe: bool = Field(True, description="redraw targets that leave the joint limits")
 
@@ -65,11 +68,15 @@ class TaskBatch:
 
 
 def clock(steps: int = 250) -> torch.Tensor:
-    """(T, 5): neuron k fires at t = 50k + {0, 10, 20, 30, 40} ms — the same in every trial."""
+    """(T, 5): neuron k fires at t = 50k + {0, 10, 20, 30, 40} ms — the same in every trial.
+
+    Each neuron's window is 50 steps whatever T is (the authors' 249-step trials end with neuron 4
+    at 200…240 ms, as 250-step ones do); past 250 steps the neurons take turns again.
+    """
+    t = torch.arange(steps)
     x = torch.zeros(steps, CLOCK_NEURONS)
-    window = steps // CLOCK_NEURONS
-    for k in range(CLOCK_NEURONS):
-        x[k * window : (k + 1) * window : CLOCK_PERIOD_STEPS, k] = 1.0
+    firing = t % CLOCK_PERIOD_STEPS == 0
+    x[t[firing], (t[firing] // CLOCK_WINDOW_STEPS) % CLOCK_NEURONS] = 1.0
     return x
 
 
@@ -123,7 +130,7 @@ def position_code(position_m: torch.Tensor, encoding: str) -> torch.Tensor:
         code = code * firing.view(steps, 1, 1)
     elif encoding == "binary":
         value = ((position_m + 1.0) * 2**15).floor().clamp(0, 2**16 - 1).long()
-        bits = 2 ** torch.arange(n - 1, -1, -1)
+        bits = 2 ** torch.arange(n)  # neuron k carries bit k, least significant first (SPEC §4a)
         code = ((value.unsqueeze(-1) // bits) % 2).to(position_m.dtype)
     else:
         raise ValueError(f"unknown position encoding {encoding!r}; use 'onehot' or 'binary'")

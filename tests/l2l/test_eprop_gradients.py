@@ -47,10 +47,11 @@ def test_fast_episode_gradients_match_autograd_through_plain_loop(seed):
         torch.testing.assert_close(gf, gp, rtol=1e-7, atol=1e-9 * gp.abs().max().item())
 
 
-@pytest.mark.parametrize("per_trajectory,adaptive", [(False, 0), (True, 0), (False, 5)])
-def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive):
+@pytest.mark.parametrize("per_trajectory,adaptive,threshold_gradient",
+                         [(False, 0, True), (True, 0, True), (False, 5, True), (False, 5, False)])
+def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive, threshold_gradient):
     torch.manual_seed(0)
-    group = NeuronGroup(12, v_th=0.6, n_adaptive=adaptive)
+    group = NeuronGroup(12, v_th=0.6, n_adaptive=adaptive, threshold_gradient=threshold_gradient)
     current = (torch.randn(3, 40, 12) * 0.8).double().requires_grad_()
     shape = (3, 12, 12) if per_trajectory else (12, 12)
     w = (torch.randn(*shape) * 0.4).double().requires_grad_()
@@ -64,6 +65,19 @@ def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive):
         torch.autograd.grad((plain.z * gz).sum() + (plain.psi * gp).sum(), (current, w)),
     ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_stopping_the_threshold_gradient_changes_only_the_gradients():
+    """The authors' stop-gradient through the ALIF threshold: same spikes, other gradients."""
+    torch.manual_seed(2)
+    current = (torch.randn(3, 40, 12) * 0.8 + 0.3).double().requires_grad_()
+    w = no_autapses(torch.randn(12, 12).double() * 0.4)
+    runs = [spiking_run(current, w, NeuronGroup(12, v_th=0.6, n_adaptive=6, threshold_gradient=flag))
+            for flag in (True, False)]
+    assert torch.equal(runs[0].z, runs[1].z) and runs[0].z.sum() > 0
+    g = torch.randn_like(runs[0].z)
+    with_grad, stopped = (torch.autograd.grad((run.z * g).sum(), current)[0] for run in runs)
+    assert (with_grad - stopped).abs().max() > 1e-3 * with_grad.abs().max()
 
 
 def test_spiking_run_refractoriness_and_strided_weights():

@@ -13,6 +13,10 @@ def test_clock_fires_five_neurons_in_turn_at_100_hz():
         assert torch.nonzero(x[:, k]).flatten().tolist() == [50 * k + d for d in (0, 10, 20, 30, 40)]
 
 
+def test_clock_of_the_authors_249_step_trials_keeps_the_50_ms_windows():
+    assert torch.equal(clock(249), clock(250)[:249])
+
+
 def test_hann_smoothing_preserves_constants_away_from_the_start_and_starts_from_rest():
     raw = torch.ones(1, 250, dtype=torch.float64)
     out = hann_smooth(raw, 120)
@@ -55,7 +59,7 @@ def test_binary_code_is_the_authors_16_bit_code():
     p = torch.tensor([[[0.5, -0.25, 0.0]]])
     code = position_code(p, "binary").view(3, 16)
     for c, bits in zip((0.5, -0.25, 0.0), code):
-        value = int(sum(int(b) << (15 - i) for i, b in enumerate(bits)))
+        value = int(sum(int(b) << i for i, b in enumerate(bits)))  # neuron k carries bit k
         assert value == math.floor((c + 1) * 2**15)
 
 

@@ -1,0 +1,133 @@
+"""Reading the study authors' released weights without running what their pickles name.
+
+Their files (``shared/authors-checkpoints/``) pickle ``functools.partial(ResourceVariable,
+initial_value=<numpy array>, name=..., ...)`` objects; ``pickle.load`` would import TensorFlow
+and call whatever the file names. :func:`read_authors_weights` resolves only an allow-list:
+numpy's array reconstruction (non-object dtypes only), ``functools.partial`` and the two
+TensorFlow names, each mapped to an inert stand-in that just keeps its arguments. Any other
+global, or a partial of anything but a variable, is refused before it is built.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmhw.errors import StateError
+
+MAX_FILE_BYTES = 64 * 2**20
+"""Both released files are under 4 MB; anything far larger is not one of them."""
+
+
+class _Variable:
+    """Stands in for TensorFlow's ``ResourceVariable``: a name the partial points at, never called."""
+
+
+class _DType:
+    """Stands in for ``tensorflow.as_dtype(...)``: remembers what it was given."""
+
+    def __init__(self, spec: Any) -> None:
+        self.spec = spec
+
+
+class _Partial:
+    """Stands in for ``functools.partial``: keeps the keyword arguments, calls nothing."""
+
+    def __init__(self, func: Any) -> None:
+        if func is not _Variable:
+            raise pickle.UnpicklingError("a partial of something other than a variable")
+        self.kwargs: dict[str, Any] = {}
+
+    def __setstate__(self, state: tuple) -> None:
+        func, args, kwargs, _ = state
+        if func is not _Variable or args or not isinstance(kwargs, dict):
+            raise pickle.UnpicklingError("a partial that is not a plain variable definition")
+        self.kwargs = dict(kwargs)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> _Partial:
+        """A variable's pickle rebuilds it by calling its partial with nothing: keep the partial."""
+        if args or kwargs:
+            raise pickle.UnpicklingError("a variable rebuilt with extra arguments")
+        return self
+
+
+def _plain_dtype(dtype: Any) -> np.dtype:
+    dtype = np.dtype(dtype)
+    if dtype.hasobject:
+        raise pickle.UnpicklingError("an array of Python objects")
+    return dtype
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    """numpy's ``_reconstruct`` for plain ndarrays; the pickle's BUILD then fills the data."""
+    if subtype is not np.ndarray:
+        raise pickle.UnpicklingError("an array subclass")
+    return np.ndarray.__new__(np.ndarray, shape, _plain_dtype(dtype))
+
+
+def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
+    """numpy's ``_frombuffer`` (protocol-5 arrays) for non-object dtypes."""
+    array = np.frombuffer(buffer, dtype=_plain_dtype(dtype))
+    return array.reshape(shape, order=order).copy()
+
+
+def _dtype(spec: Any, align: bool = False, copy: bool = False) -> np.dtype:
+    return _plain_dtype(np.dtype(spec, align, copy))
+
+
+_ALLOWED: dict[tuple[str, str], Any] = {
+    ("functools", "partial"): _Partial,
+    ("tensorflow.python.ops.resource_variable_ops", "ResourceVariable"): _Variable,
+    ("tensorflow.python.framework.dtypes", "as_dtype"): _DType,
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): _dtype,
+}
+for _module in ("numpy.core", "numpy._core"):
+    _ALLOWED[(f"{_module}.multiarray", "_reconstruct")] = _reconstruct
+    _ALLOWED[(f"{_module}.numeric", "_frombuffer")] = _frombuffer
+
+
+class _AllowListUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        try:
+            return _ALLOWED[(module, name)]
+        except KeyError:
+            raise pickle.UnpicklingError(f"it names {module}.{name}, which is not on the allow-list") from None
+
+
+def read_authors_weights(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """The float32 arrays of one of the authors' weight pickles, by variable name.
+
+    The robot-arm file is a dict (its keys are the names); the Omniglot file is a list, named by
+    each variable's own ``name`` (``kernel1`` … ``kernel5``). Raises :class:`StateError` with one
+    line for anything else, before any of it runs.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StateError(f"{path}: no such file")
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise StateError(f"{path}: {path.stat().st_size} bytes; the authors' weight files are < 4 MB")
+    try:
+        with path.open("rb") as fh:
+            data = _AllowListUnpickler(fh).load()
+    except Exception as exc:  # malformed, truncated or hostile: all are refused alike
+        raise StateError(f"{path}: refused, not one of the authors' weight pickles ({exc})") from None
+    if isinstance(data, dict):
+        items = list(data.items())
+    elif isinstance(data, list):
+        items = [(getattr(v, "kwargs", {}).get("name"), v) for v in data]
+    else:
+        raise StateError(f"{path}: refused, holds a {type(data).__name__}, not a list or dict of variables")
+    weights: dict[str, np.ndarray] = {}
+    for name, variable in items:
+        value = variable.kwargs.get("initial_value") if isinstance(variable, _Partial) else None
+        if not isinstance(name, str) or not isinstance(value, np.ndarray):
+            raise StateError(f"{path}: refused, an entry is not a named variable with an array value")
+        if not np.issubdtype(value.dtype, np.floating) or not np.isfinite(value).all():
+            raise StateError(f"{path}: variable {name!r} is not a finite float array")
+        weights[name] = value.astype(np.float32)
+    return weights

@@ -1,0 +1,55 @@
+"""The allow-list unpickler for the authors' released weights: reads them, runs nothing else."""
+
+import functools
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from l2l.authors import read_authors_weights
+from nmhw.errors import StateError
+
+SHARED = Path(__file__).resolve().parents[3] / "shared" / "authors-checkpoints"
+needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="shared/authors-checkpoints not beside the repo")
+
+
+@needs_shared
+def test_reads_both_released_files_with_their_shapes():
+    robot = read_authors_weights(SHARED / "robot-eprop.pickle")
+    assert {k: v.shape for k, v in robot.items()} == {
+        "W_in_lsg": (53, 800), "W_rec_lsg": (800, 800), "W_out_lsg": (800, 250),
+        "W_in_trainee": (5, 250), "W_rec_trainee": (250, 250), "W_out_trainee": (250, 2)}
+    omniglot = read_authors_weights(SHARED / "omniglot-maml.pickle")
+    assert list(omniglot) == ["kernel1", "kernel2", "kernel3", "kernel4", "kernel5"]
+    assert omniglot["kernel2"].shape == (3, 3, 56, 56) and omniglot["kernel5"].shape == (56, 5)
+    assert all(v.dtype == np.float32 for v in (*robot.values(), *omniglot.values()))
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, ("touch SHOULD-NOT-EXIST",))
+
+
+@pytest.mark.parametrize("payload", [
+    _RunsCode(),
+    {"w": functools.partial(print, initial_value=np.zeros(2))},  # a partial of a callable
+    {"w": np.array([object()], dtype=object)},
+])
+def test_refuses_anything_off_the_allow_list_in_one_line(tmp_path, payload, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "hostile.pickle"
+    path.write_bytes(pickle.dumps(payload))
+    with pytest.raises(StateError, match="refused") as info:
+        read_authors_weights(path)
+    assert "\n" not in str(info.value)
+    assert not (tmp_path / "SHOULD-NOT-EXIST").exists()
+
+
+def test_truncated_and_missing_files_are_clear_errors(tmp_path):
+    with pytest.raises(StateError, match="no such file"):
+        read_authors_weights(tmp_path / "absent.pickle")
+    (tmp_path / "cut.pickle").write_bytes(pickle.dumps({"a": 1})[:5])
+    with pytest.raises(StateError, match="refused"):
+        read_authors_weights(tmp_path / "cut.pickle")
