@@ -1,14 +1,18 @@
-"""Seconds per natural e-prop outer iteration (episode + loss + backward), fast vs straightforward.
+"""Seconds per natural e-prop outer iteration (episode + loss + backward), fast vs straightforward,
+and what bfloat16 does to speed and gradients.
 
 Full model: 800-neuron LSG (30 % ALIF), 250-neuron trainee, refractoriness, rate regularisation,
-the kinematics loss; both implementations measured side by side in one run.
+the kinematics loss, on the authors' trials (249 steps, binary code); every variant is measured
+side by side in one run, on the same targets.
 
-    python benchmarks/bench_eprop.py --batch 16 90 --repeats 3 --threads 2 [--bf16-backward]
+    python benchmarks/bench_eprop.py --batch 16 90 --repeats 3 --threads 1 --bf16-backward
 
-Goal (issue 6): ≤ 1.5 s at batch 90 on 2 cores, ≥ 3× faster than the straightforward loop.
 ``--bf16-backward`` also times the fast version with the LSG's backward recurrence in bfloat16
-(not exact; see ``l2l.eprop.recurrent.spiking_run``). Besides wall-clock seconds it reports the
-process's CPU seconds per iteration, which other jobs on a shared machine disturb less.
+and prints the gradients' agreement with float32 (cosine and relative error per parameter). The
+study's schedule (100,000 iterations) is projected from each batch-90 time. Besides wall-clock
+seconds it reports the process's CPU seconds per iteration, which other jobs on a shared machine
+disturb less. Whether bfloat16 is native here (AMX / AVX512-BF16) is printed first: without it
+torch's bfloat16 matmuls are far slower than float32.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import os
 import platform
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -26,6 +31,10 @@ from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.reference import straightforward_episode
 from l2l.eprop.task import sample_tasks
+from l2l.eprop.train import AUTHORS_TASK
+from nmhw.precision import native_bf16
+
+SCHEDULE_ITERATIONS = 100_000
 
 
 def seconds_per_iteration(episode_fn, trainee, lsg, tasks, repeats: int) -> tuple[float, float]:
@@ -53,19 +62,49 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     trainee, lsg = Trainee(g), LearningSignalGenerator(g)
-    print(f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s), "
-          f"median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start")
+    print(f"{platform.machine()} ({_cpu_model()}), {os.cpu_count()} CPUs, torch {torch.__version__}, "
+          f"{args.threads} thread(s), median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start; "
+          f"bfloat16 native: {native_bf16('cpu')}")
     print("s/it = wall-clock seconds (CPU seconds) per outer iteration")
     columns = ["fast"] + (["fast bf16-bw"] if args.bf16_backward else []) + ([] if args.skip_straightforward else ["plain"])
     print(f"{'batch':>5} " + " ".join(f"{c + ' s/it':>18}" for c in columns) + f" {'speed-up':>9} {'load':>5}")
     episodes = {"fast": run_episode, "fast bf16-bw": functools.partial(run_episode, bf16_backward=True),
                 "plain": straightforward_episode}
+    agreements = {}
     for batch in args.batch:
-        tasks = sample_tasks(batch, g)
+        tasks = sample_tasks(batch, g, AUTHORS_TASK)
         measured = {c: seconds_per_iteration(episodes[c], trainee, lsg, tasks, args.repeats) for c in columns}
         speed_up = f"{measured['plain'][0] / measured['fast'][0]:>8.1f}×" if "plain" in measured else f"{'-':>9}"
         cells = " ".join(f"{f'{w:.2f} ({c:.2f})':>18}" for w, c in measured.values())
         print(f"{batch:>5} {cells} {speed_up} {os.getloadavg()[0]:>5.2f}", flush=True)
+        if batch == 90:
+            for c, (wall, _) in measured.items():
+                print(f"      {c}: {SCHEDULE_ITERATIONS:,} iterations ≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h")
+        if args.bf16_backward:
+            agreements[batch] = gradient_agreement(trainee, lsg, tasks)
+    for batch, rows in agreements.items():
+        print(f"gradients, bf16 backward against float32, batch {batch}: "
+              + "; ".join(f"{name} cos {cos:.6f}, rel. err {rel:.2e}" for name, cos, rel in rows))
+
+
+def gradient_agreement(trainee, lsg, tasks) -> list[tuple[str, float, float]]:
+    """Per parameter: cosine and relative error ‖g_bf16 − g‖ / ‖g‖ of one batch's gradients."""
+    named = [*(("trainee." + n, p) for n, p in trainee.named_parameters()),
+             *(("lsg." + n, p) for n, p in lsg.named_parameters())]
+    grads = []
+    for bf16 in (False, True):
+        loss, _ = meta_loss(run_episode(trainee, lsg, tasks, bf16_backward=bf16), tasks)
+        grads.append(torch.autograd.grad(loss, [p for _, p in named]))
+    return [(name, float(torch.nn.functional.cosine_similarity(a.double().flatten(), b.double().flatten(), dim=0)),
+             float((b - a).norm() / a.norm())) for (name, _), a, b in zip(named, *grads)]
+
+
+def _cpu_model() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor() or "unknown CPU"
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ global, or a partial of anything but a variable, is refused before it is built.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 from pathlib import Path
@@ -66,7 +67,10 @@ def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
     """numpy's ``_reconstruct`` for plain ndarrays; the pickle's BUILD then fills the data."""
     if subtype is not np.ndarray:
         raise pickle.UnpicklingError("an array subclass")
-    return np.ndarray.__new__(np.ndarray, shape, _plain_dtype(dtype))
+    dtype = _plain_dtype(dtype)
+    if math.prod(np.atleast_1d(shape).tolist()) * dtype.itemsize > MAX_FILE_BYTES:
+        raise pickle.UnpicklingError("an array larger than the file could hold")
+    return np.ndarray.__new__(np.ndarray, shape, dtype)
 
 
 def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:

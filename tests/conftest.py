@@ -1,4 +1,4 @@
-"""Shared fixtures: the Omniglot data directory when the shared copy exists."""
+"""Shared fixtures: the Omniglot data directory and the authors' weights when the shared copy exists."""
 
 from __future__ import annotations
 
@@ -10,7 +10,17 @@ import torch
 
 from l2l.models import omniglot_cnn
 
-SHARED_OMNIGLOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "omniglot"
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED_OMNIGLOT = SHARED / "data" / "omniglot"
+
+
+@pytest.fixture(scope="session")
+def authors_checkpoints() -> Path:
+    """The study authors' released weight pickles (../shared/authors-checkpoints); skip if absent."""
+    folder = SHARED / "authors-checkpoints"
+    if not (folder / "robot-eprop.pickle").is_file():
+        pytest.skip("the authors' weights not found: place them in ../shared/authors-checkpoints")
+    return folder
 
 
 @pytest.fixture(scope="session")

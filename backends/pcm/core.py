@@ -44,7 +44,6 @@ ops here do the same arithmetic on CUDA and for the 1-phase asymmetry.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 
 import torch
@@ -54,6 +53,7 @@ from backends.pcm.config import PCMConfig
 from nmhw import MVMCore
 from nmhw.constants import ADC_BITS, DAC_BITS
 from nmhw.logs import get_logger
+from nmhw.precision import native_bf16
 
 log = get_logger(__name__)
 
@@ -67,15 +67,6 @@ _NOISE_TABLE_SALT = 0x5EED_7AB1E
 BF16_MIN_BATCH = 32
 """Below this many vectors per call the float32 product is as fast or faster on CPU (oneDNN's
 bfloat16 setup outweighs what it saves)."""
-
-
-@functools.cache
-def _native_bf16(device_type: str) -> bool:
-    """Whether bfloat16 matmuls are native (fast) here; ``torch.cpu`` exposes the CPU probes."""
-    if device_type == "cuda":
-        return True
-    probes = (getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
-    return any(p is not None and p() for p in probes)
 
 
 @dataclass(frozen=True)
@@ -234,7 +225,7 @@ class PCMCore(MVMCore):
     def _array_dtype(self, batch: int) -> torch.dtype:
         choice = self.config.array_dtype
         if choice == "auto":
-            fast = batch >= BF16_MIN_BATCH and _native_bf16(torch.device(self.device).type)
+            fast = batch >= BF16_MIN_BATCH and native_bf16(torch.device(self.device).type)
             return torch.bfloat16 if fast else torch.float32
         return getattr(torch, choice)
 

@@ -17,10 +17,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     # Unset options come from the run's checkpoint when it resumes, else from TrainConfig (SPEC §4).
     train.add_argument("--iterations", type=int, help="total outer iterations (100,000)")
     train.add_argument("--batch", type=int, help="trajectories per iteration (90)")
-    train.add_argument("--lr", type=float, help="Adam learning rate before its decay (1.5e-3)")
+    train.add_argument("--lr", type=float,
+                       help="Adam's learning rate from this run's first iteration on, decaying from there (1.5e-3)")
+    train.add_argument("--lr-decay-every", type=int, help="iterations between ×0.99 decays (500)")
     train.add_argument("--seed", type=int, help="(0)")
-    train.add_argument("--encoding", choices=["onehot", "binary"], help="target position code for the LSG (onehot)")
+    train.add_argument("--encoding", choices=["onehot", "binary"],
+                       help="target position code for the LSG (binary, the authors')")
+    train.add_argument("--steps", type=int, help="1 ms steps per run (249, the authors')")
+    flag = argparse.BooleanOptionalAction
+    train.add_argument("--threshold-gradient", action=flag, dest="alif_threshold_gradient",
+                       help="let the spike's gradient reach the LSG's adaptive thresholds (off, the authors')")
+    train.add_argument("--lsg-readout-init", choices=["normal", "glorot_uniform"],
+                       help="the LSG readout's initialisation, for a fresh run (glorot_uniform, the authors')")
+    train.add_argument("--clamp-angles", action=flag, dest="clamp_angles_in_loss",
+                       help="clip predicted angles at the joint limits in the loss (off, the authors')")
+    train.add_argument("--adam-eps", type=float, help="Adam's ε (1e-7, the authors')")
+    train.add_argument("--bf16-backward", action=flag,
+                       help="the LSG's backward recurrence in bfloat16: faster with AMX, not exact (off)")
     train.add_argument("--checkpoint-every-s", type=float, help="(180)")
+    train.add_argument("--bf16-moments", action=flag,
+                       help="save Adam's moments in bfloat16: a checkpoint under 10 MB to commit (off)")
     train.add_argument("--init-from", help="start from this checkpoint or bundle (when run-dir has none)")
     train.add_argument("--bundle", help="also write the shippable bundle here at the end")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -31,6 +47,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
     pack.set_defaults(func=_bundle)
+
+    imp = commands.add_parser("import", help="the authors' released weights (their pickle) as a bundle")
+    imp.add_argument("file", help="the authors' pretrained-weights.pickle (read without unpickling code)")
+    imp.add_argument("--out", required=True, help="where to write the bundle (.pt, with .json beside it)")
+    imp.set_defaults(func=_import)
+
+    info = commands.add_parser("info", help="what a checkpoint or bundle holds: recipe, iterations, rate, source")
+    info.add_argument("checkpoint", nargs="?", help="checkpoint or bundle (default: the bundled one)")
+    info.add_argument("--json", action="store_true", help="print it as JSON")
+    info.set_defaults(func=_info)
 
     evaluate = commands.add_parser("evaluate", help="one-shot learning of held-out targets on a backend")
     evaluate.add_argument("--backend", default="ideal",
@@ -50,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     report.add_argument("--seed", type=int, default=1234)
     report.add_argument("--output", default="docs/results-eprop.md")
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
+    report.add_argument("--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)")
+    report.add_argument("--recipes", help="quote this saved output of benchmarks/eprop_recipes.py")
     _common(report)
     report.set_defaults(func=_report)
 
@@ -67,22 +95,29 @@ def _threads(args: argparse.Namespace) -> None:
 def _train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from l2l.eprop.checkpoint import bundle, read_checkpoint
+    from l2l.eprop.checkpoint import LEGACY_RECIPE, bundle, read_checkpoint
     from l2l.eprop.train import TrainConfig, train
 
     _threads(args)
     resume = Path(args.run_dir) / "checkpoint.pt"
     base = read_checkpoint(resume)["config"] if resume.is_file() else {}
-    given = {k: getattr(args, k) for k in ("iterations", "batch", "lr", "seed", "checkpoint_every_s")
-             if getattr(args, k) is not None}
-    if args.encoding is not None:
-        given["task"] = {**base.get("task", {}), "encoding": args.encoding}
-    config = TrainConfig(**{**base, **given})
+    given = {k: getattr(args, k) for k in CONFIG_OPTIONS if getattr(args, k) is not None}
+    task = {k: getattr(args, k) for k in ("encoding", "steps") if getattr(args, k) is not None}
+    if task:
+        given["task"] = {**base.get("task", TrainConfig().task.model_dump()), **task}
+    if "lr" in given:  # the given rate holds from where this run starts
+        given["lr_from_iteration"] = None
+    config = TrainConfig(**{**(LEGACY_RECIPE if base else {}), **base, **given})
     state = train(config, args.run_dir, device=args.device, init_from=args.init_from,
                   progress=not args.no_progress, command=args.command_line)
     if args.bundle and state["iteration"] >= config.iterations:
         bundle(state, args.bundle)
     return 0
+
+
+CONFIG_OPTIONS = ("iterations", "batch", "lr", "lr_decay_every", "seed", "checkpoint_every_s", "alif_threshold_gradient",
+                  "lsg_readout_init", "clamp_angles_in_loss", "adam_eps", "bf16_backward", "bf16_moments")
+"""The train options that map one to one onto TrainConfig fields."""
 
 
 def _bundle(args: argparse.Namespace) -> int:
@@ -93,6 +128,22 @@ def _bundle(args: argparse.Namespace) -> int:
     state = read_checkpoint(Path(args.run_dir) / "checkpoint.pt")
     path = bundle(state, args.output or BUNDLED)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, iteration {state['iteration']})")
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from l2l.eprop.authors import import_authors
+
+    path = import_authors(args.file, args.out, command=args.command_line)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): the authors' weights, binary code, 249 steps")
+    return 0
+
+
+def _info(args: argparse.Namespace) -> int:
+    from l2l.eprop.checkpoint import BUNDLED, describe, read_checkpoint
+
+    facts = describe(read_checkpoint(args.checkpoint or BUNDLED))
+    print(json.dumps(facts, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in facts.items()))
     return 0
 
 
@@ -112,6 +163,6 @@ def _report(args: argparse.Namespace) -> int:
     _threads(args)
     path = write_report(args.output, checkpoint=args.checkpoint, backends=args.backends,
                         trajectories=args.trajectories, seed=args.seed, device=args.device,
-                        benchmark=args.benchmark)
+                        benchmark=args.benchmark, authors=args.authors, recipes=args.recipes)
     print(f"wrote {path}")
     return 0

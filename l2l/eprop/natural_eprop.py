@@ -75,10 +75,13 @@ def rate_penalty(z: torch.Tensor, rate_hz: float) -> torch.Tensor:
     return RATE_REGULARISATION * ((rate - rate_hz * 1e-3) ** 2).sum()
 
 
-def meta_loss(episode: Episode, tasks: TaskBatch) -> tuple[torch.Tensor, dict[str, float]]:
-    """0.5·MSE(ω) + 0.5·MSE(xyz) + rate terms (trainee over both runs, LSG), and metrics."""
+def meta_loss(
+    episode: Episode, tasks: TaskBatch, *, clamp_angles: bool = True
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """0.5·MSE(ω) + 0.5·MSE(xyz) + rate terms (trainee over both runs, LSG), and metrics;
+    ``clamp_angles=False`` integrates the predicted velocities without the joint limits."""
     omega = episode.omega
-    position = forward_kinematics(integrate_velocity(omega))
+    position = forward_kinematics(integrate_velocity(omega, clamp=clamp_angles))
     mse_omega = ((omega - tasks.omega) ** 2).mean()
     mse_position = ((position - tasks.position_m) ** 2).mean()
     trainee_z = torch.cat([episode.first.z, episode.second.z], 1)

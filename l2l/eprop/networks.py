@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from torch import nn
@@ -28,6 +29,8 @@ TRAINEE_GROUP = NeuronGroup(TRAINEE_NEURONS, v_th=0.6)
 LSG_GROUP = NeuronGroup(LSG_NEURONS, v_th=1.3, n_adaptive=LSG_ADAPTIVE)
 KAPPA = decay(READOUT_TAU_MS)
 """Decay of both leaky readouts."""
+ReadoutInit = Literal["normal", "glorot_uniform"]
+"""The LSG readout's initialisation: N(0, 1/n), or Glorot-uniform as in the authors' code."""
 
 
 def _gaussian(generator: torch.Generator, *shape: int, scale: float) -> torch.Tensor:
@@ -72,6 +75,7 @@ class LearningSignalGenerator(nn.Module):
         generator: torch.Generator | None = None,
         signals: int = TRAINEE_NEURONS,
         group: NeuronGroup = LSG_GROUP,
+        readout_init: ReadoutInit = "normal",
     ) -> None:
         super().__init__()
         g = generator or torch.Generator().manual_seed(1)
@@ -79,7 +83,12 @@ class LearningSignalGenerator(nn.Module):
         self.group = group
         self.w_in = nn.Parameter(_gaussian(g, LSG_INPUTS, n, scale=1 / math.sqrt(LSG_INPUTS)))
         self.w_rec = nn.Parameter(no_autapses(_gaussian(g, n, n, scale=1 / math.sqrt(n))))
-        self.w_out = nn.Parameter(_gaussian(g, n, signals, scale=1 / math.sqrt(n)))
+        if readout_init == "glorot_uniform":  # the authors' Keras default: U(±√(6 / (fan_in + fan_out)))
+            limit = math.sqrt(6 / (n + signals))
+            w_out = (torch.rand(n, signals, generator=g) * 2 - 1) * limit
+        else:
+            w_out = _gaussian(g, n, signals, scale=1 / math.sqrt(n))
+        self.w_out = nn.Parameter(w_out)
 
     def forward(self, lsg_input: torch.Tensor, *, bf16_backward: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Learning signals L (B, T, 250) and the LSG's spikes (B, T, 800) for inputs (B, T, 53);

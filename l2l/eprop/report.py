@@ -163,6 +163,37 @@ def _speed(benchmark: str | os.PathLike[str] | None) -> list[str]:
     )
 
 
+AUTHORS_IN_THEIR_CODE = ("0.051 / 0.044 rad/s and 2.37 cm on the 461 of 900 targets that stay within "
+                         "the joint limits (software; shared/authors-checkpoints/README.md)")
+
+
+def _evaluate_all(checkpoint: str | os.PathLike[str], backends: list[str], trajectories: int, seed: int,
+                  device: str) -> dict[str, EvaluationResult]:
+    return {b: evaluate(b, checkpoint=checkpoint, trajectories=trajectories, seed=seed, device=device)
+            for b in [SOFTWARE, *backends]}
+
+
+def _authors_section(authors: str | os.PathLike[str] | None, backends: list[str], trajectories: int,
+                     seed: int, device: str) -> list[str]:
+    """The authors' released weights (a bundle of ``l2l eprop import``) on the same targets."""
+    if authors is None:
+        return []
+    results = _evaluate_all(authors, backends, trajectories, seed, device)
+    return ["## The authors' released weights, in our code", "",
+            (f"`{authors}`, written by `l2l eprop import ../shared/authors-checkpoints/robot-eprop.pickle "
+             f"--out {authors}` (their binary code, 249 steps), on the same {trajectories} held-out "
+             f"targets. Their own code gives {AUTHORS_IN_THEIR_CODE}."), "",
+            *_table(results), ""]
+
+
+def _recipes_section(recipes: str | os.PathLike[str] | None) -> list[str]:
+    section = quoted_benchmark(
+        recipes, "Recipes side by side",
+        "Short runs from one seed on one target stream, each recipe a set of `TrainConfig` fields, "
+        "as printed by `benchmarks/eprop_recipes.py` (its first line gives the run's size):")
+    return section + (["![eprop_recipes.png](figures/eprop_recipes.png)", ""] if section else [])
+
+
 def write_report(
     output: str | os.PathLike[str] = "docs/results-eprop.md",
     *,
@@ -172,17 +203,18 @@ def write_report(
     seed: int = 1234,
     device: str = "cpu",
     benchmark: str | os.PathLike[str] | None = None,
+    authors: str | os.PathLike[str] | None = None,
+    recipes: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Evaluate ``checkpoint`` on software and ``backends``, plot, and write the page; the output
-    of ``benchmarks/bench_eprop.py`` saved in ``benchmark`` is quoted in a speed section."""
+    """Evaluate ``checkpoint`` (and the authors' imported weights, ``authors``) on software and
+    ``backends``, plot, and write the page; the saved outputs of ``benchmarks/bench_eprop.py``
+    (``benchmark``) and ``benchmarks/eprop_recipes.py`` (``recipes``) are quoted."""
     output = Path(output)
     source = Path(checkpoint) if checkpoint else BUNDLED
     state = read_checkpoint(source)
     registered = available_backends()
     chosen = backends or [b for b in DEFAULT_BACKENDS if b in registered]
-    results = {SOFTWARE: evaluate(SOFTWARE, checkpoint=source, trajectories=trajectories, seed=seed, device=device)}
-    for b in chosen:
-        results[b] = evaluate(b, checkpoint=source, trajectories=trajectories, seed=seed, device=device)
+    results = _evaluate_all(source, chosen, trajectories, seed, device)
     figures = _figures(results, state.get("history", {}), output.parent / "figures")
     encoding = results[SOFTWARE].encoding
     config = state["config"]
@@ -239,6 +271,8 @@ def write_report(
         "changes of the re-programmed cells."),
         "- `eprop_training.png`: meta-loss and ω RMSE after the update during meta-training.",
         "",
+        *_authors_section(authors, chosen, trajectories, seed, device),
+        *_recipes_section(recipes),
         *_speed(benchmark),
         "## Interpretations made here",
         "",

@@ -1,5 +1,6 @@
 """Meta-training natural e-prop: Adam on the loss after one update (SPEC §4: lr 1.5e-3, ×0.99
-every 500 iterations, mini-batches of trajectories).
+every 500 iterations, mini-batches of trajectories). A rate given on a resume is the rate from
+that iteration on, decaying from there; the checkpoint and the history record the rate in use.
 
 Runs resume exactly from the last atomic checkpoint in the run directory (networks, Adam, the
 task RNG); ``torchrun`` splits each mini-batch over processes and averages gradients.
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from l2l.eprop.checkpoint import FORMAT, commands_of, networks_from, read_checkpoint
 from l2l.eprop.natural_eprop import meta_loss, run_episode
-from l2l.eprop.networks import LearningSignalGenerator, Trainee
+from l2l.eprop.networks import LearningSignalGenerator, ReadoutInit, Trainee
 from l2l.eprop.task import TaskConfig, sample_tasks
 from l2l.training import (
     Checkpointer,
@@ -30,6 +32,7 @@ from l2l.training import (
     shard,
 )
 from nmhw.logs import get_logger
+from nmhw.precision import native_bf16
 
 log = get_logger(__name__)
 
@@ -37,22 +40,48 @@ HISTORY_EVERY = 10
 """Iterations averaged into one point of the loss history."""
 
 
+AUTHORS_TASK = TaskConfig(steps=249, encoding="binary")
+"""The trials of the authors' code: 249 steps, their 16-bit binary position code."""
+
+
 class TrainConfig(BaseModel):
+    """The meta-training recipe. Defaults follow the authors' code (SPEC §4a), which produced
+    their released weights; each difference from the study's text is a field."""
+
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     iterations: int = Field(100_000, ge=1, description="outer iterations in total")
     batch: int = Field(90, ge=1, description="trajectories per outer iteration")
-    lr: float = Field(1.5e-3, gt=0)
+    lr: float = Field(1.5e-3, gt=0, description="Adam's rate at iteration lr_from_iteration")
+    lr_from_iteration: int | None = Field(
+        None, ge=0, description="where the rate is lr and its decay starts (None: where the run starts)")
     lr_decay: float = Field(0.99, gt=0, le=1)
     lr_decay_every: int = Field(500, ge=1, description="iterations between lr decays")
+    adam_eps: float = Field(1e-7, gt=0, description="Adam's ε (the authors' Keras value; torch's is 1e-8)")
     seed: int = 0
-    task: TaskConfig = TaskConfig()
+    task: TaskConfig = AUTHORS_TASK
+    alif_threshold_gradient: bool = Field(
+        False, description="let the spike's gradient reach the LSG's adaptive thresholds (the authors stop it)")
+    lsg_readout_init: ReadoutInit = Field("glorot_uniform", description="the LSG readout's initialisation")
+    clamp_angles_in_loss: bool = Field(
+        False, description="clip the integrated predicted angles at the joint limits in the loss")
+    bf16_backward: bool = Field(
+        False, description="the LSG's backward recurrence in bfloat16 (faster with AMX; not exact)")
     checkpoint_every_s: float = Field(180.0, gt=0, description="seconds between checkpoints")
+    bf16_moments: bool = Field(
+        False, description="save Adam's moments in bfloat16 (a checkpoint under 10 MB; a resume is then "
+        "not bitwise exact)")
+
+    def lr_at(self, iteration: int) -> float:
+        """Adam's rate for ``iteration``: lr at lr_from_iteration, ×lr_decay every lr_decay_every."""
+        start = self.lr_from_iteration or 0
+        return self.lr * self.lr_decay ** (max(iteration - start, 0) // self.lr_decay_every)
 
 
 def _initial_state(config: TrainConfig) -> dict[str, Any]:
     g = torch.Generator().manual_seed(config.seed)
-    trainee, lsg = Trainee(g), LearningSignalGenerator(g)
+    trainee = Trainee(g)
+    lsg = LearningSignalGenerator(g, readout_init=config.lsg_readout_init)
     return {"trainee": trainee.state_dict(), "lsg": lsg.state_dict(), "optimizer": None,
             "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
 
@@ -81,28 +110,43 @@ def train(
         state, source = _initial_state(config), None
     if source and state.get("config", {}).get("task") != config.task.model_dump():
         log.warning("task_settings_differ", checkpoint=source)
+    iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
+    if config.lr_from_iteration is None:  # a new --lr counts from here, not from iteration 0
+        config = config.model_copy(update={"lr_from_iteration": iteration})
+    if config.bf16_backward and not native_bf16(dev.type):
+        log.warning("bf16_not_native", device=str(dev),
+                    advice="this device has no native bfloat16 matmuls; --no-bf16-backward is faster here")
     trainee, lsg = networks_from(state)
+    lsg.group = replace(lsg.group, threshold_gradient=config.alif_threshold_gradient)
     trainee.to(dev)
     lsg.to(dev)
     params = list(trainee.parameters()) + list(lsg.parameters())
-    optimizer = torch.optim.Adam(params, lr=config.lr)
+    optimizer = torch.optim.Adam(params, lr=config.lr_at(iteration), eps=config.adam_eps)
     if state["optimizer"] is not None:
         optimizer.load_state_dict(state["optimizer"])
     task_rng = torch.Generator().manual_seed(config.seed + 1)
     if state["task_rng"] is not None:
         task_rng.set_state(state["task_rng"])
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
-    iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     first_iteration, first_wall = iteration, wall
     commands = command_history(commands_of(state), iteration, command)
-    log.info("training_start", iteration=iteration, source=source, batch=config.batch, world=ctx.world_size)
+    log.info("training_start", iteration=iteration, source=source, batch=config.batch,
+             world=ctx.world_size, lr=config.lr_at(iteration), lr_from_iteration=config.lr_from_iteration)
+
+    def optimizer_state() -> dict[str, Any]:
+        saved = optimizer.state_dict()
+        if config.bf16_moments:  # Adam's load_state_dict casts them back to the parameters' dtype
+            saved["state"] = {k: {name: v.to(torch.bfloat16) if name.startswith("exp_avg") else v
+                                  for name, v in st.items()} for k, st in saved["state"].items()}
+        return saved
 
     def snapshot() -> dict[str, Any]:
         return {"format": FORMAT, "config": config.model_dump(),
                 "command": commands[0]["command"] if commands else "",
                 "commands": commands,
                 "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
-                "optimizer": optimizer.state_dict(), "iteration": iteration, "wall_time_s": wall,
+                "optimizer": optimizer_state(), "iteration": iteration, "wall_time_s": wall,
+                "lr": optimizer.param_groups[0]["lr"],
                 "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size}
 
     pending: dict[str, list[float]] = {}
@@ -112,12 +156,14 @@ def train(
         while iteration < config.iterations:
             start = time.perf_counter()
             for group in optimizer.param_groups:
-                group["lr"] = config.lr * config.lr_decay ** (iteration // config.lr_decay_every)
+                group["lr"] = config.lr_at(iteration)
             tasks = sample_tasks(config.batch, task_rng, config.task)
             mine = shard(range(config.batch), ctx)
             tasks = tasks.select(slice(mine.start, mine.stop)).to(dev)
             optimizer.zero_grad(set_to_none=True)
-            loss, metrics = meta_loss(run_episode(trainee, lsg, tasks), tasks)
+            episode = run_episode(trainee, lsg, tasks, bf16_backward=config.bf16_backward)
+            loss, metrics = meta_loss(episode, tasks, clamp_angles=config.clamp_angles_in_loss)
+            metrics["lr"] = optimizer.param_groups[0]["lr"]
             loss.backward()
             average_gradients(params, ctx)
             optimizer.step()

@@ -81,6 +81,8 @@ INTEGRATION_STEP = 0.01
 authors' code's factor (SPEC §4a), which produced the published numbers."""
 
 
-def integrate_velocity(omega: torch.Tensor, step: float = INTEGRATION_STEP) -> torch.Tensor:
-    """Joint angles (…, T, 2) from angular velocities (…, T, 2), starting at 0, clipped to limits."""
-    return clamp_to_limits(step * torch.cumsum(omega, dim=-2))
+def integrate_velocity(omega: torch.Tensor, step: float = INTEGRATION_STEP, *, clamp: bool = True) -> torch.Tensor:
+    """Joint angles (…, T, 2) from angular velocities (…, T, 2), starting at 0, clipped to the
+    limits unless ``clamp=False`` (the authors' loss does not clip)."""
+    angles = step * torch.cumsum(omega, dim=-2)
+    return clamp_to_limits(angles) if clamp else angles

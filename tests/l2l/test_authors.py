@@ -3,7 +3,6 @@
 import functools
 import os
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,17 +10,13 @@ import pytest
 from l2l.authors import read_authors_weights
 from nmhw.errors import StateError
 
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "authors-checkpoints"
-needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="shared/authors-checkpoints not beside the repo")
 
-
-@needs_shared
-def test_reads_both_released_files_with_their_shapes():
-    robot = read_authors_weights(SHARED / "robot-eprop.pickle")
+def test_reads_both_released_files_with_their_shapes(authors_checkpoints):
+    robot = read_authors_weights(authors_checkpoints / "robot-eprop.pickle")
     assert {k: v.shape for k, v in robot.items()} == {
         "W_in_lsg": (53, 800), "W_rec_lsg": (800, 800), "W_out_lsg": (800, 250),
         "W_in_trainee": (5, 250), "W_rec_trainee": (250, 250), "W_out_trainee": (250, 2)}
-    omniglot = read_authors_weights(SHARED / "omniglot-maml.pickle")
+    omniglot = read_authors_weights(authors_checkpoints / "omniglot-maml.pickle")
     assert list(omniglot) == ["kernel1", "kernel2", "kernel3", "kernel4", "kernel5"]
     assert omniglot["kernel2"].shape == (3, 3, 56, 56) and omniglot["kernel5"].shape == (56, 5)
     assert all(v.dtype == np.float32 for v in (*robot.values(), *omniglot.values()))

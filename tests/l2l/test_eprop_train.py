@@ -141,3 +141,28 @@ def test_cli_resume_keeps_the_run_settings(tmp_path):
     config = read_checkpoint(tmp_path / "checkpoint.pt")["config"]
     assert config["iterations"] == 2 and config["batch"] == 2 and config["lr"] == 1e-4
     assert config["task"] == SHORT.model_dump()
+
+
+def test_lr_given_on_resume_is_the_rate_from_there_on(tmp_path):
+    """--lr on a resume is not decayed again by the iterations already done (issue 16)."""
+    run = tmp_path / "run"
+    common = ["eprop", "train", "--run-dir", str(run), "--batch", "2", "--steps", "130",
+              "--no-progress", "--checkpoint-every-s", "1e9", "--lr-decay-every", "2"]
+    assert main([*common, "--iterations", "4"]) == 0
+    first = read_checkpoint(run / "checkpoint.pt")
+    assert first["config"]["lr_from_iteration"] == 0
+    assert first["lr"] == pytest.approx(1.5e-3 * 0.99)  # iteration 3: one decay
+    assert main([*common, "--iterations", "6", "--lr", "4e-4"]) == 0
+    state = read_checkpoint(run / "checkpoint.pt")
+    assert state["config"]["lr_from_iteration"] == 4
+    assert state["history"]["lr"][-1] == pytest.approx(4e-4)  # iterations 4 and 5 ran at L
+    assert state["lr"] == pytest.approx(4e-4)
+    # resumed again without --lr: the schedule anchored at 4 holds (iteration 6: one decay)
+    assert main([*common, "--iterations", "7"]) == 0
+    assert read_checkpoint(run / "checkpoint.pt")["lr"] == pytest.approx(4e-4 * 0.99)
+
+
+def test_lr_schedule_decays_from_its_anchor():
+    config = TrainConfig(lr=1e-3, lr_from_iteration=1000, lr_decay=0.5, lr_decay_every=500)
+    assert [config.lr_at(i) for i in (1000, 1499, 1500, 2000)] == pytest.approx([1e-3, 1e-3, 5e-4, 2.5e-4])
+    assert TrainConfig(lr=1e-3).lr_at(600) == pytest.approx(0.99e-3)

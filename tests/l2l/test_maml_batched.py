@@ -98,9 +98,14 @@ def test_second_order_head_gradient_is_exact():
 @pytest.mark.parametrize("first_order", [False, True])
 def test_4bit_transform_matches_generic_autograd_path(first_order):
     """With stochastic 4-bit weights (same generator seed → same draws), the closed-form path
-    chains through the straight-through transform exactly as autograd does on the full model."""
-    model = _model(seed=1)
+    chains through the straight-through transform exactly as autograd does on the full model.
+
+    In float64: in float32 the two paths' rounding (their sums run in other orders, and the
+    order depends on the CPU's kernels) can tip a weight across a rounding threshold, which
+    changes that weight's 4-bit level and the gradients with it."""
+    model = _model(seed=1).double()
     batch = _batch(tasks=3, shots=3, queries=4)  # support and query sizes differ
+    batch = TaskBatch(batch.support_x.double(), batch.support_y, batch.query_x.double(), batch.query_y)
     results = []
     for embed in ("embed_groups", None):
         maml = MAML(
