@@ -3,31 +3,58 @@
 from __future__ import annotations
 
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 OMNIGLOT_CHANNELS = 56
 """Filters per conv block: MAML's 64 reduced to 56 so the network fits two 256 × 256 cores."""
 
 
+class NetworkConfig(BaseModel):
+    """What the Omniglot network computes beyond its weights. The defaults are the project's
+    own models; weights trained elsewhere (the authors' TensorFlow code) record theirs, so the
+    same module runs both."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    conv_bias: bool = Field(
+        True, description="convs carry a bias (one more crossbar row each); the authors' have none"
+    )
+    batch_norm_eps: float = Field(
+        1e-5, gt=0, lt=1, description="ε of the batch norms: PyTorch's 1e-5, or Keras' 1e-3"
+    )
+
+
 class OmniglotCNN(nn.Module):
     """4 × [3×3 conv stride 2 (+bias) → ReLU → batch norm], global max pool, dense head.
 
-    Batch norm has no affine parameters and always normalises with the current batch's statistics
+    ``conv_bias`` and ``batch_norm_eps`` are the :class:`NetworkConfig` fields. Batch norm has no affine parameters and always normalises with the current batch's statistics
     (transductive per task, also at test time), as in the authors' implementation. The head has no
     bias; only it adapts in the inner loop. On the chip the convs take 10 + 3 × 505 rows
     (im2col with a bias row) and the head 56: 85,680 weights = 342,720 devices.
     """
 
     def __init__(
-        self, ways: int = 5, channels: int = OMNIGLOT_CHANNELS, in_channels: int = 1
+        self,
+        ways: int = 5,
+        channels: int = OMNIGLOT_CHANNELS,
+        in_channels: int = 1,
+        *,
+        conv_bias: bool = True,
+        batch_norm_eps: float = 1e-5,
     ) -> None:
         super().__init__()
         blocks: list[nn.Module] = []
         for i in range(4):
             blocks += [
-                nn.Conv2d(in_channels if i == 0 else channels, channels, 3, stride=2, padding=1),
+                nn.Conv2d(
+                    in_channels if i == 0 else channels, channels, 3, stride=2, padding=1,
+                    bias=conv_bias,
+                ),
                 nn.ReLU(),
-                nn.BatchNorm2d(channels, affine=False, track_running_stats=False),
+                nn.BatchNorm2d(
+                    channels, eps=batch_norm_eps, affine=False, track_running_stats=False
+                ),
             ]
         self.features = nn.Sequential(*blocks)
         self.pool = nn.AdaptiveMaxPool2d(1)
@@ -37,6 +64,10 @@ class OmniglotCNN(nn.Module):
                 nn.init.xavier_uniform_(m.weight)
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
+
+    @classmethod
+    def from_config(cls, network: NetworkConfig, ways: int = 5) -> OmniglotCNN:
+        return cls(ways=ways, **network.model_dump())
 
     def embed(self, x: torch.Tensor) -> torch.Tensor:
         """The 56 max-pooled features h that the dense head (and the delta rule) sees."""

@@ -97,6 +97,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     i.set_defaults(func=run_info)
 
+    m = cmds.add_parser(
+        "import", help="the study authors' released weights (a pickle) as a checkpoint of ours"
+    )
+    m.add_argument("file", type=Path, help="their pickle (shared/authors-checkpoints/omniglot-maml.pickle)")
+    m.add_argument("--out", type=Path, required=True, help="the checkpoint to write (.pt)")
+    m.set_defaults(func=run_import)
+
     r = cmds.add_parser("report", help="write docs/results-maml.md and its figures")
     r.add_argument("--out", type=Path, default=Path("docs/results-maml.md"))
     r.add_argument("--checkpoints", type=Path, nargs="+", help="default: the bundled ones")
@@ -141,7 +148,9 @@ def run_train(args: argparse.Namespace) -> int:
     config = TrainConfig(**{**base, **given})
     ctx = init_distributed(args.device)
     device = ctx.device
-    train_images, test_images = split_classes(load_omniglot(args.data_dir), config.split)
+    train_images, test_images = split_classes(
+        load_omniglot(args.data_dir, resize=config.resize), config.split
+    )
     trainer = MetaTrainer(
         config,
         train_images,
@@ -193,6 +202,19 @@ def run_info(args: argparse.Namespace) -> int:
             checkpoint_summary(load_state(args.checkpoint or bundled_checkpoint())), indent=2
         )
     )
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from l2l.maml.importer import import_authors_maml
+    from nmhw.io import save_state
+
+    state = import_authors_maml(args.file, args.command_line)
+    save_state(state, args.out)
+    config = state["config"]
+    origin = config["imported_from"]
+    print(f"wrote {args.out}: {origin['file']} (sha256 {origin['sha256'][:12]}…), "
+          f"network {config['network']}, resize {config['resize']}")
     return 0
 
 

@@ -29,9 +29,9 @@ from torch import nn
 
 from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import ROUNDINGS, nearest_round_4bit, stochastic_round_4bit
-from l2l.maml.train import model_label, require_maml_checkpoint
+from l2l.maml.train import TrainConfig, model_label, require_maml_checkpoint
 from l2l.models import OmniglotCNN
-from l2l.omniglot.data import load_omniglot, split_classes
+from l2l.omniglot.data import Resize, load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
 from nmhw.cli.options import format_backend_spec
 from nmhw.constants import DEFAULT_CORES
@@ -70,13 +70,14 @@ class MetaTrained:
 
 
 def load_meta_trained(path: str | os.PathLike[str] | None = None) -> MetaTrained:
-    """The network and training settings stored in a ``l2l maml train`` checkpoint."""
+    """The network and settings stored in a ``l2l maml train`` (or ``import``) checkpoint; the
+    settings with every field, older checkpoints' missing ones at their defaults."""
     path = Path(path) if path is not None else bundled_checkpoint()
     state = require_maml_checkpoint(load_state(path), str(path))
-    config = state["config"]
-    model = OmniglotCNN(ways=config["ways"])
+    config = TrainConfig.model_validate(state["config"])
+    model = OmniglotCNN.from_config(config.network, ways=config.ways)
     model.load_state_dict(state["model"])
-    return MetaTrained(model.eval(), config, path, int(state["iteration"]))
+    return MetaTrained(model.eval(), config.model_dump(), path, int(state["iteration"]))
 
 
 def delta_rule(
@@ -225,10 +226,11 @@ def omniglot_test_tasks(
     seed: int = 0,
     split: str = "background",
     data_dir: str | os.PathLike[str] | None = None,
+    resize: Resize = "pil-bilinear",
 ) -> tuple[TaskBatch, torch.Tensor]:
     """``tasks`` unrotated 5-way 5-shot tasks of the test alphabets, and a calibration batch of
     training-split images (100, 1, 28, 28)."""
-    train, test = split_classes(load_omniglot(data_dir), split)
+    train, test = split_classes(load_omniglot(data_dir, resize=resize), split)
     batch = TaskSampler(test, seed=seed).sample(tasks)
     calibration = TaskSampler(train, seed=CALIBRATION_SEED).sample(4).support_x.flatten(0, 1)
     return batch, calibration
@@ -248,7 +250,11 @@ def evaluate_checkpoint(
     """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``."""
     meta = load_meta_trained(checkpoint)
     batch, calibration = omniglot_test_tasks(
-        tasks, seed=seed, split=meta.config["split"], data_dir=data_dir
+        tasks,
+        seed=seed,
+        split=meta.config["split"],
+        data_dir=data_dir,
+        resize=meta.config["resize"],
     )
     result = evaluate_on_backend(
         meta.model,
@@ -266,6 +272,8 @@ def evaluate_checkpoint(
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)
     result.extra["meta_iterations"] = meta.iteration
+    if meta.config["imported_from"]:
+        result.extra["imported_from"] = meta.config["imported_from"]
     if backend_config:
         result.extra["backend_config"] = dict(backend_config)
     return result

@@ -20,8 +20,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from l2l.maml.algorithm import MAML
 from l2l.maml.quantize import GRID_FIT_QUANTILE, GRID_TOP, quantize_ste
-from l2l.models import OmniglotCNN, rescale_conv_channels
+from l2l.models import NetworkConfig, OmniglotCNN, rescale_conv_channels
+from l2l.omniglot.data import Resize
 from l2l.omniglot.tasks import TaskSampler
+from l2l.provenance import ImportedWeights
 from l2l.training import (
     Checkpointer,
     DistributedContext,
@@ -70,6 +72,13 @@ class TrainConfig(BaseModel):
     seed: int = 0
     val_every: int = Field(250, ge=0, description="iterations between validations (0: never)")
     val_tasks: int = Field(100, ge=1)
+    resize: Resize = Field(
+        "pil-bilinear", description="how the 105 × 105 images become 28 × 28 (omniglot.data.RESIZES)"
+    )
+    network: NetworkConfig = NetworkConfig()
+    imported_from: ImportedWeights | None = Field(
+        None, description="weights trained elsewhere and imported (`l2l maml import`), not here"
+    )
 
 
 def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
@@ -83,7 +92,8 @@ def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
 def model_label(config: dict[str, Any]) -> str:
     """How reports name a meta-trained model: bit width, and the weight noise it trained with."""
     noise = config.get("weight_noise", 0.0)
-    return f"{config['bits']}-bit" + (f" + noise {noise:g}" if noise else "")
+    origin = "authors' " if config.get("imported_from") else ""
+    return f"{origin}{config['bits']}-bit" + (f" + noise {noise:g}" if noise else "")
 
 
 def checkpoint_summary(state: dict[str, Any]) -> dict[str, Any]:
@@ -139,7 +149,7 @@ def build_maml(
     config: TrainConfig, device: torch.device, task_chunk: int | None = None
 ) -> tuple[MAML, ForwardWeights | None]:
     torch.manual_seed(config.seed)
-    model = OmniglotCNN(ways=config.ways).to(device)
+    model = OmniglotCNN.from_config(config.network, ways=config.ways).to(device)
     forward = None
     if config.bits == 4 or config.weight_noise:
         forward = ForwardWeights(
@@ -232,8 +242,14 @@ class MetaTrainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         require_maml_checkpoint(state, "resumed state")
+        if "optimizer" not in state:
+            raise StateError(
+                "the checkpoint holds imported weights without training state (optimiser, "
+                "samplers), so it cannot be resumed"
+            )
         free = RUNTIME_FIELDS | SCHEDULE_FIELDS
-        saved = {k: v for k, v in state["config"].items() if k not in free}
+        saved_config = TrainConfig.model_validate(state["config"]).model_dump()  # older: defaults
+        saved = {k: v for k, v in saved_config.items() if k not in free}
         mine = {k: v for k, v in self.config.model_dump().items() if k not in free}
         if saved != mine:
             diff = {k: (saved.get(k), mine.get(k)) for k in mine if saved.get(k) != mine.get(k)}

@@ -7,8 +7,9 @@ folders they extract to), looked for in ``--data-dir``, then ``$NMHW_DATA_DIR`` 
 there, and every zip is checked against known digests before it is read.
 
 Preprocessing follows the authors' code (SPEC §3a): images in [0, 1], **not** inverted (stroke
-0, background 1), bilinear resize 105 → 28. The result — all 1,623 characters × 20 drawers as
-28 × 28 uint8 — is saved once as a tensor file in the cache directory (never in the repository).
+0, background 1), bilinear resize 105 → 28, by one of :data:`RESIZES`. The result — all 1,623
+characters × 20 drawers as 28 × 28 uint8 — is saved once per resize as a tensor file in the
+cache directory (never in the repository).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -36,6 +38,12 @@ DRAWERS = 20
 ZIP_NAMES = ("images_background", "images_evaluation")
 OFFICIAL_URL = "https://raw.githubusercontent.com/brendenlake/omniglot/master/python/{name}.zip"
 CACHE_FORMAT = "l2l.omniglot/1"
+RESIZES = ("pil-bilinear", "tf-bilinear")
+"""How a 105 × 105 PNG becomes 28 × 28. ``pil-bilinear``: PIL's bilinear filter, whose support
+widens with the 3.75× reduction (antialiased; the project's own models were trained on it).
+``tf-bilinear``: ``tf.image.resize``'s default, interpolating the four nearest pixels at
+half-pixel centres with no antialiasing — what the authors' code feeds its network."""
+Resize = Literal["pil-bilinear", "tf-bilinear"]
 
 KNOWN_DIGESTS: dict[str, dict[str, frozenset[str]]] = {
     # sha256 of the re-packed zips in the project's shared data folder (same PNGs, new container);
@@ -151,12 +159,24 @@ def locate(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path:
     return download(name, cache_dir() / "omniglot")
 
 
-def _png_to_array(data: bytes) -> np.ndarray:
+def _require_resize(resize: str) -> None:
+    if resize not in RESIZES:
+        raise ConfigError(f"unknown resize {resize!r}; use one of {', '.join(RESIZES)}")
+
+
+def _png_to_array(data: bytes, resize: Resize = "pil-bilinear") -> np.ndarray:
     from PIL import Image
 
     with Image.open(io.BytesIO(data)) as img:
-        small = img.convert("L").resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BILINEAR)
-        return np.asarray(small, dtype=np.uint8)
+        gray = img.convert("L")
+        if resize == "pil-bilinear":
+            small = gray.resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BILINEAR)
+            return np.asarray(small, dtype=np.uint8)
+        full = torch.from_numpy(np.array(gray, dtype=np.float32))[None, None]
+    small = torch.nn.functional.interpolate(
+        full, size=(IMAGE_SIZE, IMAGE_SIZE), mode="bilinear", align_corners=False, antialias=False
+    )
+    return small[0, 0].round().clamp(0, 255).to(torch.uint8).numpy()
 
 
 def _read_split(source: Path, name: str) -> dict[tuple[str, str], list[tuple[str, bytes]]]:
@@ -182,8 +202,11 @@ def _read_split(source: Path, name: str) -> dict[tuple[str, str], list[tuple[str
     return groups
 
 
-def preprocess(data_dir: str | os.PathLike[str] | None = None) -> Omniglot:
+def preprocess(
+    data_dir: str | os.PathLike[str] | None = None, resize: Resize = "pil-bilinear"
+) -> Omniglot:
     """Decode and resize every image of both splits (≈ half a minute)."""
+    _require_resize(resize)
     images, alphabets, characters, background = [], [], [], []
     for name in ZIP_NAMES:
         groups = _read_split(locate(name, data_dir), name)
@@ -192,7 +215,7 @@ def preprocess(data_dir: str | os.PathLike[str] | None = None) -> Omniglot:
                 raise StateError(
                     f"{name}/{alphabet}/{character}: {len(files)} images, expected {DRAWERS}"
                 )
-            images.append(np.stack([_png_to_array(b) for _, b in sorted(files)]))
+            images.append(np.stack([_png_to_array(b, resize) for _, b in sorted(files)]))
             alphabets.append(alphabet)
             characters.append(character)
             background.append(name == "images_background")
@@ -205,10 +228,15 @@ def preprocess(data_dir: str | os.PathLike[str] | None = None) -> Omniglot:
 
 
 def load_omniglot(
-    data_dir: str | os.PathLike[str] | None = None, *, refresh: bool = False
+    data_dir: str | os.PathLike[str] | None = None,
+    *,
+    resize: Resize = "pil-bilinear",
+    refresh: bool = False,
 ) -> Omniglot:
     """The preprocessed dataset, from the cache file if present, else built and cached."""
-    path = cache_dir() / f"omniglot-{IMAGE_SIZE}x{IMAGE_SIZE}.pt"
+    _require_resize(resize)
+    suffix = "" if resize == "pil-bilinear" else f"-{resize}"  # the first cache file keeps its name
+    path = cache_dir() / f"omniglot-{IMAGE_SIZE}x{IMAGE_SIZE}{suffix}.pt"
     if path.is_file() and not refresh:
         state = load_state(path)
         if state.get("format") == CACHE_FORMAT:
@@ -219,7 +247,7 @@ def load_omniglot(
                 background=state["background"],
             )
         log.warning("omniglot_cache_stale", path=str(path))
-    data = preprocess(data_dir)
+    data = preprocess(data_dir, resize)
     save_state(
         {
             "format": CACHE_FORMAT,
