@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="Omniglot zips or folder (else $NMHW_DATA_DIR, cache, download)")
+    p.add_argument("--maml-checkpoint",
+                   help="a MAML checkpoint (`l2l maml train` or `import`) instead of the bundled one")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 
@@ -45,8 +47,8 @@ def run(args: argparse.Namespace) -> int:
     for spec in dict.fromkeys(["ideal", args.backend]):
         name, config = backend_spec(spec)
         console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{spec}[/] ({args.tasks} tasks) …")
-        r = maml.evaluate_checkpoint(backend=name, backend_config=config, tasks=args.tasks, seed=args.seed,
-                                     data_dir=args.data_dir)
+        r = maml.evaluate_checkpoint(args.maml_checkpoint, backend=name, backend_config=config,
+                                     tasks=args.tasks, seed=args.seed, data_dir=args.data_dir)
         results["maml"][spec] = r.public()
     for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
         name, config = backend_spec(spec)
@@ -73,7 +75,7 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
         cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
         table.add_row(backend, *cells, f"{r['devices_per_update']:,}")
     first = next(iter(rows.values()))
-    table.caption = (f"{first['tasks']} unseen tasks, bundled {first['model']} model; "
+    table.caption = (f"{first['tasks']} unseen tasks, {first['model']} model; "
                      f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
     return table
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from l2l.maml.quantize import ROUNDINGS
+from l2l.omniglot.tasks import DRAWS
 from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
 
@@ -85,6 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
     e.add_argument("--data-dir", type=Path)
+    e.add_argument("--draw", choices=DRAWS, default="distinct",
+                   help="test tasks of distinct classes and images (default), or drawn as the "
+                   "authors' evaluation does, to compare with their figures (SPEC §3a)")
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
     e.set_defaults(func=run_evaluate)
@@ -187,6 +191,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         backend_config={**options, **args.backend_config},
         data_dir=args.data_dir,
         rounding=args.rounding,
+        draw=args.draw,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0

@@ -227,11 +227,12 @@ def omniglot_test_tasks(
     split: str = "background",
     data_dir: str | os.PathLike[str] | None = None,
     resize: Resize = "pil-bilinear",
+    draw: str = "distinct",
 ) -> tuple[TaskBatch, torch.Tensor]:
-    """``tasks`` unrotated 5-way 5-shot tasks of the test alphabets, and a calibration batch of
-    training-split images (100, 1, 28, 28)."""
+    """``tasks`` unrotated 5-way 5-shot tasks of the test alphabets, drawn by ``draw``
+    (``omniglot.tasks.DRAWS``), and a calibration batch of training-split images (100, 1, 28, 28)."""
     train, test = split_classes(load_omniglot(data_dir, resize=resize), split)
-    batch = TaskSampler(test, seed=seed).sample(tasks)
+    batch = TaskSampler(test, seed=seed, draw=draw).sample(tasks)
     calibration = TaskSampler(train, seed=CALIBRATION_SEED).sample(4).support_x.flatten(0, 1)
     return batch, calibration
 
@@ -246,8 +247,10 @@ def evaluate_checkpoint(
     backend_config: dict[str, Any] | None = None,
     data_dir: str | os.PathLike[str] | None = None,
     rounding: str = "stochastic",
+    draw: str = "distinct",
 ) -> EvaluationResult:
-    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``."""
+    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``;
+    ``draw="authors"`` draws the test tasks as the authors' evaluation does."""
     meta = load_meta_trained(checkpoint)
     batch, calibration = omniglot_test_tasks(
         tasks,
@@ -255,6 +258,7 @@ def evaluate_checkpoint(
         split=meta.config["split"],
         data_dir=data_dir,
         resize=meta.config["resize"],
+        draw=draw,
     )
     result = evaluate_on_backend(
         meta.model,
@@ -272,6 +276,8 @@ def evaluate_checkpoint(
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)
     result.extra["meta_iterations"] = meta.iteration
+    if draw != "distinct":
+        result.extra["draw"] = draw
     if meta.config["imported_from"]:
         result.extra["imported_from"] = meta.config["imported_from"]
     if backend_config:
@@ -283,7 +289,8 @@ def format_result(result: EvaluationResult) -> str:
     model = result.extra.get("model", f"{result.bits}-bit")
     if "rounding" in result.extra:
         model += f", {result.extra['rounding']} rounding"
-    lines = [f"{result.label}, {model} model, {result.tasks} tasks ({result.checkpoint})"]
+    drawn = ", drawn as the authors' evaluation draws them" if "draw" in result.extra else ""
+    lines = [f"{result.label}, {model} model, {result.tasks} tasks{drawn} ({result.checkpoint})"]
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")
     lines.append(f"  devices re-programmed per update: {result.public()['devices_per_update']}")

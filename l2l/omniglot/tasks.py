@@ -34,8 +34,17 @@ class TaskBatch:
         )
 
 
+DRAWS = ("distinct", "authors")
+"""How the classes and images of a task are drawn. ``distinct``: distinct classes, distinct
+images. ``authors``: as the authors' evaluation draws them (their ``omniglot_v2.py``), for
+comparing with their figures only — classes with replacement (a task may hold one character
+under two labels), and all query slots of a class hold the same image, so the query batch's
+statistics are those of one image per class (SPEC §3a)."""
+
+
 class TaskSampler:
-    """Distinct classes per task, distinct images per class (support and query disjoint).
+    """Distinct classes per task, distinct images per class (support and query disjoint); or,
+    with ``draw="authors"``, the authors' draw (:data:`DRAWS`).
 
     With ``rotate`` every class of a task is turned by one random multiple of 90°, so rotations
     act as new classes (meta-training, SPEC §3). All randomness comes from ``generator``, so a
@@ -51,7 +60,10 @@ class TaskSampler:
         queries: int = 5,
         rotate: bool = False,
         seed: int = 0,
+        draw: str = "distinct",
     ) -> None:
+        if draw not in DRAWS:
+            raise ConfigError(f"unknown task draw {draw!r}; use one of {', '.join(DRAWS)}")
         classes, drawers = images.shape[:2]
         if ways > classes:
             raise ConfigError(
@@ -63,6 +75,7 @@ class TaskSampler:
             )
         self.images = images
         self.ways, self.shots, self.queries, self.rotate = ways, shots, queries, rotate
+        self.draw = draw
         self.generator = torch.Generator().manual_seed(seed)
 
     def state(self) -> torch.Tensor:
@@ -74,10 +87,15 @@ class TaskSampler:
     def sample(self, tasks: int) -> TaskBatch:
         g, n, k, q = self.generator, self.ways, self.shots, self.queries
         classes, drawers = self.images.shape[:2]
-        cls = torch.rand(tasks, classes, generator=g).argsort(dim=1)[:, :n]  # (T, N) distinct
+        if self.draw == "authors":
+            cls = torch.randint(classes, (tasks, n), generator=g)  # with replacement
+        else:
+            cls = torch.rand(tasks, classes, generator=g).argsort(dim=1)[:, :n]  # (T, N) distinct
         idx = torch.rand(tasks, n, drawers, generator=g).argsort(dim=2)[
             :, :, : k + q
         ]  # (T, N, K+Q)
+        if self.draw == "authors":
+            idx[:, :, k:] = idx[:, :, k : k + 1].clone()  # one query image in every query slot
         x = self.images[cls.unsqueeze(-1), idx].float().div_(255)  # (T, N, K+Q, 28, 28)
         if self.rotate:
             turns = torch.randint(0, 4, (tasks, n), generator=g)

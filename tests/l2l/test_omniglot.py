@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -121,6 +122,43 @@ def test_sampler_distinct_classes_and_images():
             drawers = (b.support_x[t, 5 * n : 5 * n + 5, 0, 0, 1] * 255).round().tolist()
             drawers += (b.query_x[t, 5 * n : 5 * n + 5, 0, 0, 1] * 255).round().tolist()
             assert len(set(drawers)) == 10
+
+
+def test_sampler_draws_as_the_authors_evaluation_when_asked():
+    b = TaskSampler(_identified_images(), seed=3, draw="authors").sample(40)
+
+    def ids(x: torch.Tensor, pixel: int) -> torch.Tensor:
+        return (x[:, :, 0, 0, pixel] * 255).round().long().view(40, 5, 5)
+
+    s_cls, q_cls = ids(b.support_x, 0), ids(b.query_x, 0)
+    assert torch.equal(s_cls, q_cls) and (s_cls == s_cls[..., :1]).all()
+    repeated = [len(set(s_cls[t, :, 0].tolist())) < 5 for t in range(40)]
+    assert any(repeated)  # classes with replacement: 12 classes, 40 tasks
+    s_img, q_img = ids(b.support_x, 1), ids(b.query_x, 1)
+    assert (q_img == q_img[..., :1]).all()  # one query image fills a class's query slots
+    assert all(q_img[t, n, 0] not in s_img[t, n] for t in range(40) for n in range(5))
+    with pytest.raises(og.ConfigError, match="task draw"):
+        TaskSampler(_identified_images(), draw="vinyals")
+
+
+def test_tf_bilinear_resize_is_half_pixel_interpolation_without_antialiasing():
+    """The reference: tf.image.resize (bilinear, antialias=False) samples source coordinate
+    (i + ½) · 105/28 − ½ from the four nearest pixels."""
+    rng = np.random.default_rng(0)
+    image = (rng.random((105, 105)) > 0.5).astype(np.uint8) * 255
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG")
+    coord = np.clip((np.arange(28) + 0.5) * 105 / 28 - 0.5, 0, None)
+    lo = np.floor(coord).astype(int)
+    hi, frac = np.minimum(lo + 1, 104), coord - lo
+    rows = image[lo] * (1 - frac)[:, None] + image[hi] * frac[:, None]
+    want = rows[:, lo] * (1 - frac)[None] + rows[:, hi] * frac[None]
+    got = og._png_to_array(buffer.getvalue(), "tf-bilinear")
+    assert np.abs(got.astype(float) - want).max() <= 0.5 + 1e-3  # rounded to uint8
+    antialiased = og._png_to_array(buffer.getvalue(), "pil-bilinear")
+    assert np.abs(antialiased.astype(float) - want).mean() > 10  # a different filter
+    with pytest.raises(og.ConfigError, match="resize"):
+        og.load_omniglot(resize="nearest")
 
 
 def test_sampler_rotates_whole_classes_by_quarter_turns():
