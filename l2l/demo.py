@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help="Omniglot zips or folder (else $NMHW_DATA_DIR, cache, download)")
     p.add_argument("--maml-checkpoint",
-                   help="a MAML checkpoint (`l2l maml train` or `import`) instead of the bundled one")
+                   help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 

@@ -28,10 +28,12 @@ class NetworkConfig(BaseModel):
 class OmniglotCNN(nn.Module):
     """4 × [3×3 conv stride 2 (+bias) → ReLU → batch norm], global max pool, dense head.
 
-    ``conv_bias`` and ``batch_norm_eps`` are the :class:`NetworkConfig` fields. Batch norm has no affine parameters and always normalises with the current batch's statistics
-    (transductive per task, also at test time), as in the authors' implementation. The head has no
-    bias; only it adapts in the inner loop. On the chip the convs take 10 + 3 × 505 rows
-    (im2col with a bias row) and the head 56: 85,680 weights = 342,720 devices.
+    Batch norm has no affine parameters and always normalises with the current batch's
+    statistics (transductive per task, also at test time), as in the authors' implementation.
+    The head has no bias; only it adapts in the inner loop. On the chip the convs take
+    10 + 3 × 505 rows (im2col with a bias row) and the head 56: 85,680 weights = 342,720
+    devices (without conv biases, ``conv_bias=False``: 9 + 3 × 504 rows). ``conv_bias`` and
+    ``batch_norm_eps`` are the :class:`NetworkConfig` fields.
     """
 
     def __init__(

@@ -104,7 +104,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     m = cmds.add_parser(
         "import", help="the study authors' released weights (a pickle) as a checkpoint of ours"
     )
-    m.add_argument("file", type=Path, help="their pickle (shared/authors-checkpoints/omniglot-maml.pickle)")
+    m.add_argument(
+        "file", type=Path, help="their pickle (shared/authors-checkpoints/omniglot-maml.pickle)"
+    )
     m.add_argument("--out", type=Path, required=True, help="the checkpoint to write (.pt)")
     m.set_defaults(func=run_import)
 

@@ -230,7 +230,8 @@ def omniglot_test_tasks(
     draw: str = "distinct",
 ) -> tuple[TaskBatch, torch.Tensor]:
     """``tasks`` unrotated 5-way 5-shot tasks of the test alphabets, drawn by ``draw``
-    (``omniglot.tasks.DRAWS``), and a calibration batch of training-split images (100, 1, 28, 28)."""
+    (``omniglot.tasks.DRAWS``), and a calibration batch of training-split images
+    (100, 1, 28, 28)."""
     train, test = split_classes(load_omniglot(data_dir, resize=resize), split)
     batch = TaskSampler(test, seed=seed, draw=draw).sample(tasks)
     calibration = TaskSampler(train, seed=CALIBRATION_SEED).sample(4).support_x.flatten(0, 1)

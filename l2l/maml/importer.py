@@ -45,7 +45,9 @@ def _expect(weights: dict[str, np.ndarray], name: str, shape: tuple[int | None, 
     if w is None or w.ndim != len(shape) or any(s not in (None, n) for s, n in zip(shape, w.shape)):
         found = "absent" if w is None else f"{tuple(w.shape)}"
         wanted = tuple("any" if s is None else s for s in shape)
-        raise StateError(f"not the authors' Omniglot MAML weights: {name} is {found}, wanted {wanted}")
+        raise StateError(
+            f"not the authors' Omniglot MAML weights: {name} is {found}, wanted {wanted}"
+        )
     return w
 
 

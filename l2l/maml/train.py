@@ -73,7 +73,7 @@ class TrainConfig(BaseModel):
     val_every: int = Field(250, ge=0, description="iterations between validations (0: never)")
     val_tasks: int = Field(100, ge=1)
     resize: Resize = Field(
-        "pil-bilinear", description="how the 105 × 105 images become 28 × 28 (omniglot.data.RESIZES)"
+        "pil-bilinear", description="how the 105 × 105 images become 28 × 28 (data.RESIZES)"
     )
     network: NetworkConfig = NetworkConfig()
     imported_from: ImportedWeights | None = Field(

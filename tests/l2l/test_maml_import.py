@@ -1,4 +1,4 @@
-"""``l2l maml import``: the authors' released weights mapped exactly, recorded, refused if hostile."""
+"""``l2l maml import``: the authors' weights mapped exactly, recorded, refused if hostile."""
 
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ from l2l.maml.importer import KERNELS, authors_model, import_authors_maml
 from l2l.provenance import AUTHORS_COMMIT, AUTHORS_REPOSITORY
 from nmhw.errors import StateError
 
-AUTHORS_MAML = Path(__file__).resolve().parents[3] / "shared" / "authors-checkpoints" / "omniglot-maml.pickle"
+SHARED = Path(__file__).resolve().parents[3] / "shared"
+AUTHORS_MAML = SHARED / "authors-checkpoints" / "omniglot-maml.pickle"
 
 
 @pytest.fixture(scope="module")
@@ -105,8 +106,9 @@ def test_cli_refuses_a_pickle_that_would_run_code_in_one_line(tmp_path, monkeypa
     assert not (tmp_path / "SHOULD-NOT-EXIST").exists() and not (tmp_path / "bundle.pt").exists()
 
 
-def test_an_imported_bundle_evaluates_through_the_normal_commands(authors_maml, omniglot_dir,
-                                                                  tmp_path, monkeypatch, capsys):  # fmt: skip
+def test_an_imported_bundle_evaluates_through_the_normal_commands(
+    authors_maml, omniglot_dir, tmp_path, monkeypatch, capsys
+):
     monkeypatch.setenv("NMHW_DATA_DIR", str(omniglot_dir))
     bundle = tmp_path / "authors.pt"
     assert main(["maml", "import", str(authors_maml), "--out", str(bundle)]) == 0
