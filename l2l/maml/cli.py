@@ -140,7 +140,7 @@ def _threads(args: argparse.Namespace) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from l2l.maml.train import MetaTrainer, TrainConfig
+    from l2l.maml.train import SEMANTIC_FIELDS, MetaTrainer, TrainConfig, require_maml_checkpoint
     from l2l.omniglot.data import load_omniglot, split_classes
     from l2l.training import Checkpointer, init_distributed
     from nmhw.io import load_state
@@ -150,7 +150,12 @@ def run_train(args: argparse.Namespace) -> int:
     out = args.out or Path(f"runs/maml-{given.get('bits', 32)}bit")
     resume = args.resume or (out / "checkpoint.pt")
     state = load_state(resume) if resume.is_file() else None
+    source = None
+    if state is None and args.init_from is not None:
+        source = require_maml_checkpoint(load_state(args.init_from), str(args.init_from))
     base = state["config"] if state is not None else {}
+    if source is not None:  # the source's weights keep their meaning
+        base = {k: source["config"][k] for k in SEMANTIC_FIELDS if k in source["config"]}
     config = TrainConfig(**{**base, **given})
     ctx = init_distributed(args.device)
     device = ctx.device
@@ -170,8 +175,8 @@ def run_train(args: argparse.Namespace) -> int:
     if state is not None:
         trainer.load_state_dict(state)
         log.info("resumed", path=str(resume), iteration=trainer.iteration)
-    elif args.init_from is not None:
-        trainer.initialize_from(load_state(args.init_from), str(args.init_from))
+    elif source is not None:
+        trainer.initialize_from(source, str(args.init_from))
         log.info("initialized", path=str(args.init_from), model=trainer.initialized_from["model"])
     trainer.run(checkpoint_every_s=args.checkpoint_every_s, progress=not args.no_progress)
     if ctx.is_main:

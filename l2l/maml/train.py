@@ -43,6 +43,9 @@ CHECKPOINT_FORMAT = "l2l.maml/1"
 VALIDATION_SEED = 10_000
 RUNTIME_FIELDS = {"iterations", "val_every", "val_tasks"}
 """Settings that may change on resume: they do not alter the training trajectory."""
+SEMANTIC_FIELDS = ("resize", "network")
+"""What a network computes beyond its weights: a fresh run from another's weights
+(``--init-from``) takes them over, so the weights keep their meaning."""
 SCHEDULE_FIELDS = {"meta_lr", "weight_noise"}
 """Settings a resume may change on purpose (a learning-rate step, say): the trajectory changes
 from that iteration on, which the checkpoint's command history records."""

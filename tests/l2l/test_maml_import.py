@@ -123,3 +123,13 @@ def test_an_imported_bundle_evaluates_through_the_normal_commands(
     assert result["accuracy"][0] == pytest.approx(0.2) and result["accuracy"][-1] >= 0.8
     assert main(["maml", "train", "--out", str(tmp_path / "run"), "--resume", str(bundle)]) == 1
     assert "cannot be resumed" in capsys.readouterr().err
+    tune = tmp_path / "tuned"
+    train = ["maml", "train", "--out", str(tune), "--init-from", str(bundle), "--iterations", "1",
+             "--meta-batch", "2", "--val-every", "0", "--no-progress"]  # fmt: skip
+    assert main(train) == 0  # a fresh run from their weights computes what they were trained to
+    capsys.readouterr()
+    assert main(["maml", "info", str(tune / "checkpoint.pt")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["config"]["network"] == {"conv_bias": False, "batch_norm_eps": 1e-3}
+    assert info["config"]["resize"] == "tf-bilinear" and info["config"]["imported_from"] is None
+    assert info["initialized_from"]["model"] == "authors' 32-bit"
