@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from l2l.maml.quantize import ROUNDINGS
+from l2l.omniglot.tasks import DRAWS
 from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
 
@@ -85,6 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
     e.add_argument("--data-dir", type=Path)
+    e.add_argument("--draw", choices=DRAWS, default="distinct",
+                   help="test tasks of distinct classes and images (default), or drawn as the "
+                   "authors' evaluation does, to compare with their figures (SPEC §3a)")
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
     e.set_defaults(func=run_evaluate)
@@ -96,6 +100,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "checkpoint", type=Path, nargs="?", help="default: the bundled 32bit-noise model"
     )
     i.set_defaults(func=run_info)
+
+    m = cmds.add_parser(
+        "import", help="the study authors' released weights (a pickle) as a checkpoint of ours"
+    )
+    m.add_argument(
+        "file", type=Path, help="their pickle (shared/authors-checkpoints/omniglot-maml.pickle)"
+    )
+    m.add_argument("--out", type=Path, required=True, help="the checkpoint to write (.pt)")
+    m.set_defaults(func=run_import)
 
     r = cmds.add_parser("report", help="write docs/results-maml.md and its figures")
     r.add_argument("--out", type=Path, default=Path("docs/results-maml.md"))
@@ -127,7 +140,7 @@ def _threads(args: argparse.Namespace) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from l2l.maml.train import MetaTrainer, TrainConfig
+    from l2l.maml.train import SEMANTIC_FIELDS, MetaTrainer, TrainConfig, require_maml_checkpoint
     from l2l.omniglot.data import load_omniglot, split_classes
     from l2l.training import Checkpointer, init_distributed
     from nmhw.io import load_state
@@ -137,11 +150,18 @@ def run_train(args: argparse.Namespace) -> int:
     out = args.out or Path(f"runs/maml-{given.get('bits', 32)}bit")
     resume = args.resume or (out / "checkpoint.pt")
     state = load_state(resume) if resume.is_file() else None
+    source = None
+    if state is None and args.init_from is not None:
+        source = require_maml_checkpoint(load_state(args.init_from), str(args.init_from))
     base = state["config"] if state is not None else {}
+    if source is not None:  # the source's weights keep their meaning
+        base = {k: source["config"][k] for k in SEMANTIC_FIELDS if k in source["config"]}
     config = TrainConfig(**{**base, **given})
     ctx = init_distributed(args.device)
     device = ctx.device
-    train_images, test_images = split_classes(load_omniglot(args.data_dir), config.split)
+    train_images, test_images = split_classes(
+        load_omniglot(args.data_dir, resize=config.resize), config.split
+    )
     trainer = MetaTrainer(
         config,
         train_images,
@@ -155,8 +175,8 @@ def run_train(args: argparse.Namespace) -> int:
     if state is not None:
         trainer.load_state_dict(state)
         log.info("resumed", path=str(resume), iteration=trainer.iteration)
-    elif args.init_from is not None:
-        trainer.initialize_from(load_state(args.init_from), str(args.init_from))
+    elif source is not None:
+        trainer.initialize_from(source, str(args.init_from))
         log.info("initialized", path=str(args.init_from), model=trainer.initialized_from["model"])
     trainer.run(checkpoint_every_s=args.checkpoint_every_s, progress=not args.no_progress)
     if ctx.is_main:
@@ -178,6 +198,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         backend_config={**options, **args.backend_config},
         data_dir=args.data_dir,
         rounding=args.rounding,
+        draw=args.draw,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0
@@ -193,6 +214,19 @@ def run_info(args: argparse.Namespace) -> int:
             checkpoint_summary(load_state(args.checkpoint or bundled_checkpoint())), indent=2
         )
     )
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from l2l.maml.importer import import_authors_maml
+    from nmhw.io import save_state
+
+    state = import_authors_maml(args.file, args.command_line)
+    save_state(state, args.out)
+    config = state["config"]
+    origin = config["imported_from"]
+    print(f"wrote {args.out}: {origin['file']} (sha256 {origin['sha256'][:12]}…), "
+          f"network {config['network']}, resize {config['resize']}")
     return 0
 
 
