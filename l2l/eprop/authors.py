@@ -8,7 +8,6 @@ where they came from, so every ``evaluate``, ``report`` and example takes it lik
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -19,11 +18,10 @@ from l2l.authors import read_authors_weights
 from l2l.eprop.checkpoint import FORMAT, bundle
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.train import TrainConfig
+from l2l.provenance import ImportedWeights
 from l2l.training import command_history
 from nmhw.errors import StateError
 
-AUTHORS_REPOSITORY = "IGITUGraz/RapidLearningInMemoryComputing"
-AUTHORS_COMMIT = "cc689bdf89833e6c765a35fa0f31b9b153b59f9c"
 AUTHORS_PATH = "online_learning_robot/checkpoints/pretrained-weights.pickle"
 SHAPES = {"W_in_lsg": (53, 800), "W_rec_lsg": (800, 800), "W_out_lsg": (800, 250),
           "W_in_trainee": (5, 250), "W_rec_trainee": (250, 250), "W_out_trainee": (250, 2)}
@@ -44,14 +42,11 @@ def authors_state(path: str | os.PathLike[str]) -> dict[str, Any]:
         lsg.w_in.copy_(w["W_in_lsg"])
         lsg.w_rec.copy_(w["W_rec_lsg"])
         lsg.w_out.copy_(w["W_out_lsg"])
-    config = TrainConfig()  # the defaults are the authors' recipe: binary code, 249 steps
-    source = {"file": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-              "repository": AUTHORS_REPOSITORY, "commit": AUTHORS_COMMIT, "path": AUTHORS_PATH,
-              "note": "meta-trained by the study's authors; iterations unknown (their schedule: 100,000 at batch 90)"}
+    # the defaults are the authors' recipe (binary code, 249 steps); the source is a config field
+    config = TrainConfig(imported_from=ImportedWeights.of(path, AUTHORS_PATH))
     return {"format": FORMAT, "config": config.model_dump(), "command": "", "commands": [],
             "trainee": trainee.state_dict(), "lsg": lsg.state_dict(), "optimizer": None,
-            "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None,
-            "imported_from": source}
+            "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
 
 
 def import_authors(path: str | os.PathLike[str], out: str | os.PathLike[str], command: str = "") -> Path:

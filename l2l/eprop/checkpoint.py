@@ -47,10 +47,10 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
              "lr_schedule": {k: config.get(k) for k in ("lr", "lr_from_iteration", "lr_decay", "lr_decay_every")},
              "task": config.get("task"),
              "recipe": {k: config.get(k) for k in ("alif_threshold_gradient", "lsg_readout_init",
-                                                    "clamp_angles_in_loss", "adam_eps", "bf16_backward")},
-             "resumable": state.get("optimizer") is not None, "commands": commands_of(state)}
-    if "imported_from" in state:
-        facts["imported_from"] = state["imported_from"]
+                                                    "clamp_angles_in_loss", "adam_eps", "bf16_backward",
+                                                    "bf16_moments")},
+             "resumable": state.get("optimizer") is not None, "commands": commands_of(state),
+             "imported_from": config.get("imported_from")}
     return facts
 
 
@@ -66,7 +66,8 @@ def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write the shippable form of a training checkpoint, and its metadata beside it as JSON."""
     path = save_state({**state, "optimizer": None}, path)
     meta = {k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")}
-    meta |= {k: state[k] for k in ("lr", "imported_from") if k in state}
+    meta |= {k: state[k] for k in ("lr",) if k in state}
+    meta["imported_from"] = state["config"].get("imported_from")
     meta |= {"seed": state["config"]["seed"], "batch": state["config"]["batch"],
              "encoding": state["config"]["task"]["encoding"], "format": FORMAT}
     atomic_write_bytes(path.with_suffix(".json"), (json.dumps(meta, indent=2) + "\n").encode())

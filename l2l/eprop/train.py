@@ -21,6 +21,7 @@ from l2l.eprop.checkpoint import FORMAT, commands_of, networks_from, read_checkp
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, ReadoutInit, Trainee
 from l2l.eprop.task import TaskConfig, sample_tasks
+from l2l.provenance import ImportedWeights
 from l2l.training import (
     Checkpointer,
     GracefulStop,
@@ -68,6 +69,8 @@ class TrainConfig(BaseModel):
     bf16_backward: bool = Field(
         False, description="the LSG's backward recurrence in bfloat16 (faster with AMX; not exact)")
     checkpoint_every_s: float = Field(180.0, gt=0, description="seconds between checkpoints")
+    imported_from: ImportedWeights | None = Field(
+        None, description="the released weights this state started from (l2l eprop import)")
     bf16_moments: bool = Field(
         False, description="save Adam's moments in bfloat16 (a checkpoint under 10 MB; a resume is then "
         "not bitwise exact)")

@@ -31,8 +31,8 @@ def test_import_maps_the_six_arrays_and_records_semantics_and_source(robot, tmp_
     task = state["config"]["task"]
     assert task["encoding"] == "binary" and task["steps"] == 249
     assert state["config"]["alif_threshold_gradient"] is False
-    assert state["imported_from"]["commit"].startswith("cc689bdf")
-    assert len(state["imported_from"]["sha256"]) == 64
+    source = state["config"]["imported_from"]
+    assert source["commit"].startswith("cc689bdf") and len(source["sha256"]) == 64
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["imported_from"]["repository"] == "IGITUGraz/RapidLearningInMemoryComputing"
     capsys.readouterr()
