@@ -34,6 +34,7 @@ CANDIDATES: dict[str, dict] = {
     "binary, stop-gradient": {**OLD, "alif_threshold_gradient": False,
                               "task": TaskConfig(steps=250, encoding="binary")},
     "the authors' recipe": {"task": AUTHORS_TASK},
+    "the authors' recipe, lr 5e-4": {"task": AUTHORS_TASK, "lr": 5e-4},
 }
 
 
