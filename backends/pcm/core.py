@@ -79,10 +79,23 @@ def _native_bf16(device_type: str) -> bool:
 
 
 @dataclass(frozen=True)
-class _Effective:
-    """The array as it reads at one clock value, in DAC-code → ADC-code units."""
+class _Array:
+    """The devices as they read at one clock value, in weight units: what output gains leave alone
+    (so trying gains, as ``nmhw.deploy`` calibration does, recomputes none of the drift)."""
 
     key: tuple[float, int]
+    weights: torch.Tensor  # per cell
+    variance: torch.Tensor  # read-noise variance, weight units², per cell
+    pos: torch.Tensor | None  # positive-pair part of weights (1-phase asymmetry only)
+    neg: torch.Tensor | None
+    target_norm: torch.Tensor  # per column: the ADC's full scale at output gain 1 / headroom
+
+
+@dataclass(frozen=True)
+class _Effective:
+    """The array as it reads at one clock value and output gain, in DAC-code → ADC-code units."""
+
+    key: tuple[float, int, int]
     weights: torch.Tensor  # weight units, per cell
     variance: torch.Tensor  # read-noise variance, weight units², per cell
     codes: torch.Tensor  # (2, rows, cols): weights / (DAC_MAX · lsb) and variance / (DAC_MAX · lsb)²
@@ -120,7 +133,9 @@ class PCMCore(MVMCore):
         self.w_scale = torch.ones(self.shape, dtype=torch.float32, **kw)
         self.col_gain = torch.ones(self.config.cols, dtype=torch.float32, **kw)
         self.col_offset = torch.zeros(self.config.cols, dtype=torch.float32, **kw)
-        self._version = 0
+        self._version = 0  # bumped by whatever changes the devices or the column correction
+        self._gain_version = 0  # bumped by output gains
+        self._array: _Array | None = None
         self._cache: _Effective | None = None
         self._noise_table: torch.Tensor | None = None
         draws = self.config.read_noise_draws
@@ -161,13 +176,13 @@ class PCMCore(MVMCore):
 
     def _set_output_gain(self, gain, cols):
         super()._set_output_gain(gain, cols)
-        self._version += 1  # the ADC steps change
+        self._gain_version += 1  # the ADC steps change, the devices do not
 
     # ------------------------------------------------------------------ the array now
-    def _effective(self) -> _Effective:
+    def _array_now(self) -> _Array:
         key = (self.time_s, self._version)
-        if self._cache is not None and self._cache.key == key:
-            return self._cache
+        if self._array is not None and self._array.key == key:
+            return self._array
         p, cfg = self.preset, self.config
         age = (self.time_s - self.programmed_at_s).clamp_min(0.0)
         g_now = self.g_prog_uS * device.drift_factor(age, self.nu, p)
@@ -176,19 +191,32 @@ class PCMCore(MVMCore):
         sigma = device.read_sigma_uS(g_now, x_dev, age, p, cfg)
         to_w = self.w_scale / p.g_max_uS
         pos, neg = (g_now[0] + g_now[1]) * to_w, (g_now[2] + g_now[3]) * to_w
-        weights = pos - neg
-        variance = sigma.square().sum(0) * to_w.square()
-        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0) / self._output_gain
+        asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0
+        self._array = _Array(
+            key=key,
+            weights=pos - neg,
+            variance=sigma.square().sum(0) * to_w.square(),
+            pos=pos if asym else None,
+            neg=neg if asym else None,
+            target_norm=torch.linalg.vector_norm(self.target, dim=0),
+        )
+        return self._array
+
+    def _effective(self) -> _Effective:
+        key = (self.time_s, self._version, self._gain_version)
+        if self._cache is not None and self._cache.key == key:
+            return self._cache
+        array = self._array_now()
+        full_scale = self.config.adc_headroom * array.target_norm / self._output_gain
         lsb = torch.where(full_scale > 0, full_scale, torch.ones_like(full_scale)) / ADC_MAX
         per_code = 1.0 / (DAC_MAX * lsb)
-        asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0
         self._cache = _Effective(
             key=key,
-            weights=weights,
-            variance=variance,
-            codes=torch.stack((weights * per_code, variance * per_code.square())),
-            pos_codes=pos * per_code if asym else None,
-            neg_codes=neg * per_code if asym else None,
+            weights=array.weights,
+            variance=array.variance,
+            codes=torch.stack((array.weights * per_code, array.variance * per_code.square())),
+            pos_codes=None if array.pos is None else array.pos * per_code,
+            neg_codes=None if array.neg is None else array.neg * per_code,
             lsb=lsb,
             out_gain=lsb * self.col_gain,
             out_offset=self.col_offset,

@@ -7,17 +7,22 @@ they fill the DAC's [-1, 1] full scale without clipping on data like the batch. 
 fragments scale by each call's own range instead (dynamic ranges).
 
 *Output gains.* Once programmed, every fragment on a core that digitises its outputs
-(``output_bits``) is run on its own inputs from the batch at each gain of ``OUTPUT_GAINS``
+(``output_bits``) is run on its own inputs from the batch at gains of ``OUTPUT_GAINS``
 (``MVMCore.set_output_gain``: a narrower converter range, finer steps, earlier clipping), and
 keeps the gain whose outputs are nearest the exact products (least squared error). Measured on
 the core itself, so the choice accounts for everything the device does — a layer followed by a
 ReLU loses little when its rare large outputs clip, and much when its many small ones round.
+The measurement is most of a deployment's cost, so it is done in two rounds: every gain on a
+spread quarter of the inputs (``SCREEN_VECTORS``), then the ``FINALISTS`` best on the other
+inputs as well, chosen on all of them; a gain that loses the first round is off the optimum by
+more than the measurement's noise. The inputs are recorded in the same pass as the ranges.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping, Sequence
+import concurrent.futures
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
 import torch
@@ -38,45 +43,80 @@ OUTPUT_GAINS = (1.0, 0.5, 0.75, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
 OUTPUT_CALIBRATION_VECTORS = 4096
 """Most input vectors per fragment that the output gains are measured on (spread over the batch)."""
 
+SCREEN_VECTORS = 1024
+"""Input vectors per fragment that every gain is tried on in the first round."""
 
-def calibrate(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor) -> None:
-    """Measure input ranges on ``batch`` and set every layer's input scales from them."""
+FINALISTS = 3
+"""Gains of the first round measured on all the inputs in the second."""
+
+
+def calibrate(
+    model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor, *, record: bool = False
+) -> None:
+    """Measure input ranges on ``batch`` and set every layer's input scales from them; with
+    ``record``, the layers whose output gains are measured keep their inputs for
+    :func:`calibrate_output_gains` (``recorded=True``), which then needs no pass of its own."""
     for layer in layers:
         layer.ranges = torch.zeros(layer.layer.in_rows)
-    _run(model, dict.fromkeys(layers, "calibrate"), batch)
+    _run(model, dict.fromkeys(layers, "calibrate"), batch, _measured(layers) if record else [])
     for layer in layers:
         layer.set_input_ranges(layer.ranges)
 
 
-def calibrate_output_gains(model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor) -> dict[str, list[float]]:
+def calibrate_output_gains(
+    model: nn.Module,
+    layers: Sequence[HardwareMVM],
+    batch: torch.Tensor,
+    *,
+    recorded: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, list[float]]:
     """Set every fragment's output gain from ``batch`` (see the module doc); the gains chosen,
-    per layer in fragment order (fragments on exact-output cores are left out).
+    per layer in fragment order (fragments on exact-output cores are left out). ``recorded``:
+    :func:`calibrate` kept the batch's inputs already. ``progress(done, total)`` is called as
+    the column groups (the fragments sharing columns) are measured, from ``(0, total)`` on.
 
     Fragments that share columns of a core share their gain: it is chosen for the sum of their
     relative errors. If a measurement fails, the gains tried on those columns are undone."""
-    measured = [hw for hw in layers if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)]
+    measured = _measured(layers)
     if not measured:
         return {}
-    _run(model, {hw: "record" if hw in measured else "software" for hw in layers}, batch)
+    if not recorded:
+        _run(model, dict.fromkeys(layers, "software"), batch, measured)
     probes = []
     for hw in measured:
-        inputs = torch.cat(hw.recorded)
-        hw.recorded = []
+        inputs = torch.cat(hw.recorded or [torch.empty(0, hw.layer.in_rows)])
+        hw.recorded = None
         if inputs.shape[0] > OUTPUT_CALIBRATION_VECTORS:
             inputs = inputs[torch.linspace(0, inputs.shape[0] - 1, OUTPUT_CALIBRATION_VECTORS).round().long()]
         matrix = hw.programmed_matrix()
         for f in hw.plan.fragments:
             if hw.cores[f.core].describe().output_bits is not None:
                 x, _ = hw.fragment_inputs(f, inputs)
-                probes.append(_Probe(hw, f, x, x @ matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]))
+                probes.append(_Probe.of(hw, f, x, x @ matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]))
+    groups = _column_groups(probes)
+    if progress is not None:
+        progress(0, len(groups))
+    # each core measures its groups on its own worker thread, as it runs its fragments
+    futures = measured[0].executor.submit(
+        [(group[0].fragment.core, functools.partial(_best_gain, core, cols, group))
+         for core, cols, group in groups]
+    )
+    for done, _ in enumerate(concurrent.futures.as_completed(futures), 1):
+        if progress is not None:
+            progress(done, len(groups))
     chosen: dict[tuple[str, tuple[int, int]], float] = {}
-    for core, cols, group in _column_groups(probes):
-        gain = _best_gain(core, cols, group)
-        chosen.update(((p.hw.plan.name, p.fragment.index), gain) for p in group)
+    for (_, _, group), future in zip(groups, futures):
+        chosen.update(((p.hw.plan.name, p.fragment.index), future.result()) for p in group)
     return {
         hw.plan.name: [chosen[(hw.plan.name, f.index)] for f in hw.plan.fragments if (hw.plan.name, f.index) in chosen]
         for hw in measured
     }
+
+
+def _measured(layers: Sequence[HardwareMVM]) -> list[HardwareMVM]:
+    """The layers with a fragment on a core that digitises its outputs."""
+    return [hw for hw in layers if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)]
 
 
 class _Probe(NamedTuple):
@@ -86,6 +126,21 @@ class _Probe(NamedTuple):
     fragment: Fragment
     x: torch.Tensor
     exact: torch.Tensor
+    exact_sq: float  # the exact products' summed squares
+
+    @classmethod
+    def of(cls, hw: HardwareMVM, fragment: Fragment, x: torch.Tensor, exact: torch.Tensor) -> _Probe:
+        return cls(hw, fragment, x, exact, float(exact.square().sum(dtype=torch.float64)))
+
+    def split(self) -> tuple[_Probe, _Probe | None]:
+        """The first round's spread share of the inputs, and the rest (None if nothing is left)."""
+        n = self.x.shape[0]
+        if n <= SCREEN_VECTORS:
+            return self, None
+        screen = torch.zeros(n, dtype=torch.bool)
+        screen[torch.linspace(0, n - 1, SCREEN_VECTORS).round().long()] = True
+        return (self.of(self.hw, self.fragment, self.x[screen], self.exact[screen]),
+                self.of(self.hw, self.fragment, self.x[~screen], self.exact[~screen]))
 
 
 def _column_groups(probes: list[_Probe]) -> list[tuple[MVMCore, tuple[int, int], list[_Probe]]]:
@@ -102,35 +157,67 @@ def _column_groups(probes: list[_Probe]) -> list[tuple[MVMCore, tuple[int, int],
 
 
 def _best_gain(core: MVMCore, cols: tuple[int, int], probes: list[_Probe]) -> float:
-    """Try each of ``OUTPUT_GAINS`` on ``cols`` and keep the one with the least summed relative
-    squared error of the probes' outputs; the columns' previous gains if a measurement fails."""
+    """The gain of ``OUTPUT_GAINS`` with the least summed relative squared error of the probes'
+    outputs (two rounds, see the module doc), set on ``cols``; the columns' previous gains if a
+    measurement fails."""
     previous = core.output_gain[cols[0] : cols[1]]
-    best_gain, best_error = 1.0, math.inf
+    first, rest = zip(*(p.split() for p in probes))
     try:
-        for gain in OUTPUT_GAINS:
-            core.set_output_gain(gain, cols=cols)
-            error = 0.0
-            for p in probes:
-                f = p.fragment
-                y = core.matvec(p.x, rows=f.core_rows, cols=f.core_cols).cpu()
-                error += float((y - p.exact).square().mean() / p.exact.square().mean().clamp_min(1e-30))
-            if error < best_error:
-                best_gain, best_error = gain, error
+        errors = {g: _squared_errors(core, cols, g, first) for g in OUTPUT_GAINS}
+        if any(r is not None for r in rest):
+            finalists = sorted(OUTPUT_GAINS, key=lambda g: _relative(errors[g]))[:FINALISTS]
+            errors = {
+                g: errors[g] + _squared_errors(core, cols, g, rest)
+                for g in OUTPUT_GAINS  # in this order: the earliest of equals wins
+                if g in finalists
+            }
     except BaseException:
         core.set_output_gain(previous, cols=cols)
         raise
-    core.set_output_gain(best_gain, cols=cols)
-    return best_gain
+    best = min(errors, key=lambda g: _relative(errors[g]))  # ties: the first, 1 before others
+    core.set_output_gain(best, cols=cols)
+    return best
 
 
-def _run(model: nn.Module, modes: Mapping[HardwareMVM, Mode], batch: torch.Tensor) -> None:
-    """Run ``batch`` through ``model``, each layer in its mode (all of them host modes)."""
+def _squared_errors(
+    core: MVMCore, cols: tuple[int, int], gain: float, probes: Sequence[_Probe | None]
+) -> torch.Tensor:
+    """Per probe, the summed squared error of its outputs at ``gain`` and the summed squared
+    exact products, (probes, 2) in float64; zeros for a missing probe."""
+    core.set_output_gain(gain, cols=cols)
+    sums = torch.zeros(len(probes), 2, dtype=torch.float64)
+    for i, p in enumerate(probes):
+        if p is not None:
+            f = p.fragment
+            y = core.matvec(p.x, rows=f.core_rows, cols=f.core_cols).cpu()
+            sums[i, 0] = float((y - p.exact).square_().sum(dtype=torch.float64))
+            sums[i, 1] = p.exact_sq
+    return sums
+
+
+def _relative(sums: torch.Tensor) -> float:
+    """The probes' relative squared errors, summed."""
+    return float((sums[:, 0] / sums[:, 1].clamp_min(1e-30)).sum())
+
+
+def _run(
+    model: nn.Module,
+    modes: Mapping[HardwareMVM, Mode],
+    batch: torch.Tensor,
+    record: Sequence[HardwareMVM] = (),
+) -> None:
+    """Run ``batch`` through ``model``, each layer in its mode (all of them host modes); the
+    ``record`` layers keep their inputs in ``recorded``."""
     for layer, mode in modes.items():
         layer.mode = mode
+    for layer in record:
+        layer.recorded = []
     try:
         with torch.no_grad():
             model(batch)
     except (RuntimeError, ValueError, TypeError, IndexError) as exc:
+        for layer in record:
+            layer.recorded = None
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(
             f"the model cannot run on the calibration batch of shape {tuple(batch.shape)} ({first}); "

@@ -149,14 +149,7 @@ class DeployedChip:
         layers = list(self._layers.values())
         if not progress:
             return [hw.program(only_changed=only_changed) for hw in layers]
-        columns = (
-            TextColumn("{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("cells"),
-            TimeElapsedColumn(),
-        )
-        with Progress(*columns, console=Console(stderr=True)) as bar:
+        with _progress_bar("cells") as bar:
             task = bar.add_task("programming", total=self.mapping.cells_total)
             reports = []
             for hw in layers:
@@ -169,12 +162,27 @@ class DeployedChip:
             bar.update(task, description="programmed")
         return reports
 
-    def calibrate_output_gains(self, batch: torch.Tensor) -> dict[str, list[float]]:
+    def calibrate_output_gains(
+        self, batch: torch.Tensor, *, progress: bool = False
+    ) -> dict[str, list[float]]:
         """Measure every fragment's output gain on ``batch`` (model inputs) and set it on its
         core (``calibration.calibrate_output_gains``); the gains, per layer. ``deploy`` does this
         when given a calibration batch; call it again after the weights changed a lot."""
-        batch = torch.as_tensor(batch, dtype=torch.float32)
-        gains = calibrate_output_gains(self.model, list(self._layers.values()), batch)
+        return self._calibrate_output_gains(torch.as_tensor(batch, dtype=torch.float32), progress)
+
+    def _calibrate_output_gains(
+        self, batch: torch.Tensor, progress: bool, *, recorded: bool = False
+    ) -> dict[str, list[float]]:
+        layers = list(self._layers.values())
+        if not progress:
+            gains = calibrate_output_gains(self.model, layers, batch, recorded=recorded)
+        else:
+            with _progress_bar("column groups") as bar:
+                task = bar.add_task("calibrating output gains", total=None)
+                gains = calibrate_output_gains(
+                    self.model, layers, batch, recorded=recorded,
+                    progress=lambda done, total: bar.update(task, completed=done, total=total),
+                )
         log.info("output_gains_calibrated", gains=gains)
         return gains
 
@@ -240,6 +248,18 @@ class DeployedChip:
 
     def __repr__(self) -> str:
         return f"<DeployedChip {self.backend!r} {len(self.cores)} cores, layers {self.layer_names}>"
+
+
+def _progress_bar(unit: str) -> Progress:
+    """The progress display of a deployment's phases, on stderr."""
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn(unit),
+        TimeElapsedColumn(),
+    )
+    return Progress(*columns, console=Console(stderr=True))
 
 
 def _close_cores(cores: Sequence[MVMCore]) -> None:
@@ -321,11 +341,11 @@ def deploy(
     )
     try:
         batch = None if calibration is None else torch.as_tensor(calibration, dtype=torch.float32)
-        if batch is not None:
-            calibrate(hw_model, layers, batch)
+        if batch is not None:  # the output gains' inputs are recorded in the same pass
+            calibrate(hw_model, layers, batch, record=calibrate_outputs)
         reports = chip.program(progress=progress)
         if batch is not None and calibrate_outputs:
-            chip.calibrate_output_gains(batch)
+            chip._calibrate_output_gains(batch, progress, recorded=True)
     except BaseException:
         chip.close()
         raise

@@ -40,9 +40,9 @@ PIPELINE_CHUNKS = 4
 PIPELINE_MIN_SAMPLES = 32
 """Fewest samples per slice (smaller batches run in one piece)."""
 
-Mode = Literal["hardware", "software", "calibrate", "record"]
+Mode = Literal["hardware", "software", "calibrate"]
 """``hardware``: products on the cores; ``software``: exact host products (the reference);
-``calibrate``: software, recording the input ranges; ``record``: software, keeping the inputs."""
+``calibrate``: software, recording the input ranges."""
 
 
 class Executor:
@@ -100,7 +100,7 @@ class HardwareMVM(nn.Module):
         self.input_scales: dict[int, float] | None = None  # per row block; None: dynamic
         self.mode: Mode = "hardware"
         self.ranges = torch.zeros(layer.in_rows)
-        self.recorded: list[torch.Tensor] = []  # layer inputs seen in "record" mode
+        self.recorded: list[torch.Tensor] | None = None  # while a list, host modes keep the inputs
 
     # ------------------------------------------------------------------ calibration
     @functools.cached_property
@@ -194,7 +194,7 @@ class HardwareMVM(nn.Module):
     def _on_host(self, inputs: torch.Tensor) -> torch.Tensor:
         if self.mode == "calibrate" and inputs.numel():
             self.ranges = torch.maximum(self.ranges, inputs.abs().amax(dim=0).cpu())
-        elif self.mode == "record":
+        if self.recorded is not None:
             self.recorded.append(inputs.cpu())
         k, matrix = self.layer.in_rows, self.matrix.to(inputs.device)
         y = inputs @ matrix[:k]

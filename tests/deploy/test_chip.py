@@ -300,3 +300,42 @@ def test_a_failed_load_closes_the_cores(closing, tmp_path):
     with pytest.raises(StateError, match="do not match the saved mapping"):
         load_chip(tmp_path / "chip.pt", model=nn.Linear(300, 20))
     assert [type(c).__name__ for c in closing] == ["ClosingCore", "ClosingCore"]
+
+
+@pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
+def test_deploy_runs_the_calibration_batch_through_software_once_and_shows_the_gain_phase(
+    omniglot, images, capfd, monkeypatch
+):
+    from nmhw.deploy.runtime import HardwareMVM
+
+    passes = []
+    on_host = HardwareMVM._on_host
+
+    def counting(self, inputs):
+        if self.layer.name == "features.0":
+            passes.append(self.mode)
+        return on_host(self, inputs)
+
+    monkeypatch.setattr(HardwareMVM, "_on_host", counting)
+    chip = deploy(omniglot, backend="pcm", calibration=images, progress=True)
+    chip.close()
+    # the input ranges and the inputs the output gains are measured on come from one pass
+    assert passes == ["calibrate"]
+    assert "calibrating output gains" in capfd.readouterr().err
+
+
+@pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
+def test_the_two_round_gain_search_is_as_good_as_trying_every_gain_on_every_input(
+    omniglot, monkeypatch
+):
+    from nmhw.deploy import calibration
+
+    x = torch.rand(64, 1, 28, 28, generator=torch.Generator().manual_seed(3))
+    held_out = torch.rand(25, 1, 28, 28, generator=torch.Generator().manual_seed(9))
+    searched = deploy(omniglot, backend="pcm", calibration=x, seed=5)
+    monkeypatch.setattr(calibration, "SCREEN_VECTORS", calibration.OUTPUT_CALIBRATION_VECTORS)
+    exhaustive = deploy(omniglot, backend="pcm", calibration=x, seed=5)
+    errors = [c.verify(omniglot, held_out).relative_error for c in (searched, exhaustive)]
+    assert errors[0] < 1.05 * errors[1]
+    for c in (searched, exhaustive):
+        c.close()
