@@ -23,3 +23,53 @@ def test_spec_round_trips_through_its_label():
 def test_malformed_specs_say_how_to_write_them(bad):
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         backend_spec(bad)
+
+
+COMMANDS_WITH_ONE_BACKEND = [
+    ("nmhw", ["deploy", "--backend", "quantized"]),
+    ("nmhw", ["serve", "--backend", "quantized"]),
+    ("l2l", ["maml", "evaluate", "--backend", "quantized"]),
+    ("l2l", ["eprop", "evaluate", "--backend", "quantized"]),
+]
+
+
+def _parser(prog):
+    if prog == "nmhw":
+        from nmhw.cli import build_parser
+    else:
+        from l2l.cli import build_parser
+    return build_parser()
+
+
+@pytest.mark.parametrize("prog,argv", COMMANDS_WITH_ONE_BACKEND, ids=lambda v: " ".join(v) if isinstance(v, list) else v)
+def test_backend_option_is_the_spelling_and_backend_config_its_alias(prog, argv):
+    from nmhw.cli.options import backend_config
+
+    parser = _parser(prog)
+    spelled = parser.parse_args([*argv, "--backend-option", "weight_bits=4", "--backend-option", "x=a"])
+    alias = parser.parse_args([*argv, "--backend-config", '{"weight_bits": 4, "x": "a"}'])
+    assert backend_config(spelled, {}) == backend_config(alias, {}) == {"weight_bits": 4, "x": "a"}
+    both = parser.parse_args([*argv, "--backend-config", '{"weight_bits": 4}', "--backend-option", "weight_bits=2"])
+    assert backend_config(both, {"seed_like": 1}) == {"seed_like": 1, "weight_bits": 2}  # the pair wins
+    help_text = parser._subparsers._group_actions[0].choices[argv[0]].format_help()
+    if prog == "l2l":
+        help_text = parser._subparsers._group_actions[0].choices[argv[0]]._subparsers._group_actions[
+            0].choices[argv[1]].format_help()
+    assert "--backend-option KEY=VALUE" in help_text and "alias" in help_text
+
+
+@pytest.mark.parametrize("text,message", [("{", "not JSON"), ("[1]", "JSON object")])
+def test_a_bad_backend_config_is_one_clear_error(text, message):
+    from nmhw.cli.options import backend_config
+
+    args = _parser("nmhw").parse_args(["deploy", "--backend", "ideal", "--backend-config", text])
+    with pytest.raises(ConfigError, match=message):
+        backend_config(args, {})
+
+
+def test_maml_help_summary_names_every_subcommand(capsys):
+    with pytest.raises(SystemExit):
+        _parser("l2l").parse_args(["maml", "--help"])
+    summary = capsys.readouterr().out.split("positional arguments")[0]
+    for command in ("train", "evaluate", "info", "report"):
+        assert command in summary

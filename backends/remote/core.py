@@ -4,14 +4,15 @@ Creating the core is the only thing that connects: it asks the server what it ho
 the hosted core's shape, so ``describe()`` is the *server's* description (its backend, shape and
 bit widths) and the deploy stack plans against the real device. The server owns the core's
 state: ``state_dict()`` fetches it, ``load_state_dict()`` sends it, ``stats`` and ``time_s``
-are read from it, and randomness comes from the server's cores (the client's ``seed`` does not
-reseed them). Inputs are checked by the server's core; the client converts (and so checks) only
+are read from it, and randomness comes from the server's cores: the client's ``seed`` reseeds
+them only with ``fresh_session``, which starts the hosted core afresh with that seed. Inputs are checked by the server's core; the client converts (and so checks) only
 what does not travel as it is, so a float32 batch is not scanned twice.
 """
 
 from __future__ import annotations
 
 import re
+import secrets
 import threading
 import weakref
 from collections import Counter
@@ -51,6 +52,11 @@ class RemoteConfig(CoreConfig):
     )
     server_public_key_file: Path | None = Field(
         None, description="the server's CURVE public key file: encrypts the link (ZeroMQ's TLS)"
+    )
+    fresh_session: bool = Field(
+        False, description="start on a fresh hosted core seeded with this core's seed (sent in "
+        "hello): runs with the same seeds give the same figures however long the server has been "
+        "up, as local cores of the hosted backend would; what the hosted core held is discarded",
     )
 
     @field_validator("url")
@@ -92,11 +98,14 @@ class RemoteCore(MVMCore):
             retries=config.retries,
             server_public_key=None if key_file is None else load_curve_keys(key_file, secret=False)[0],
         )
+        seed = secrets.randbits(63) if seed is None else int(seed)
         try:
             self.server = Hello.model_validate(connection.call("hello"))
             index = _claim(config.url, config.core, self.server.cores)
             try:
                 self._description, config = self._fit(config, index, self.server)
+                if config.fresh_session:
+                    connection.call("hello", core=index, args={"seed": seed})
             except BaseException:
                 _release(config.url, index)
                 raise

@@ -1,4 +1,4 @@
-"""``l2l maml train | evaluate | report``."""
+"""``l2l maml train | evaluate | info | report``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from l2l.maml.quantize import ROUNDINGS
-from nmhw.cli.options import backend_spec
+from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -78,9 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--tasks", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cores", type=int, help="cores to deploy onto (default: the deploy default)")
-    e.add_argument(
-        "--backend-config", type=json.loads, default={}, help="JSON options for the backend"
-    )
+    add_backend_options(e)
     e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
@@ -175,7 +173,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         tasks=args.tasks,
         seed=args.seed,
         cores=args.cores,
-        backend_config={**options, **args.backend_config},
+        backend_config=backend_config(args, options),
         data_dir=args.data_dir,
         rounding=args.rounding,
     )

@@ -15,7 +15,7 @@ import json
 import torch
 from rich.console import Console
 
-from nmhw.cli.options import backend_options, backend_spec
+from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
@@ -40,13 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--backend", required=True,
                    help="registered backend (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
-    p.add_argument(
-        "--backend-option",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="backend configuration (repeatable; VALUE is read as JSON when it parses)",
-    )
+    add_backend_options(p)
     p.add_argument(
         "--cores",
         type=int,
@@ -150,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         calibration=calibration,
         calibrate_outputs=not args.no_output_calibration,
-        backend_config={**options, **backend_options(args.backend_option)},
+        backend_config=backend_config(args, options),
         progress=True,
         source=loaded.source,
     )

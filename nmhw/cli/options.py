@@ -2,11 +2,15 @@
 
 One syntax for every command that names a backend, so ``nmhw deploy --backend-option
 preset=pcmlike`` and ``l2l maml report --backends pcm:preset=pcmlike`` mean the same thing.
-Values are read as JSON when they parse (numbers, booleans), else kept as strings.
+Values are read as JSON when they parse (numbers, booleans), else kept as strings. Commands that
+take one backend take its options as ``--backend-option KEY=VALUE`` (repeatable, see
+:func:`add_backend_options`); ``--backend-config JSON``, an older spelling of ``nmhw serve`` and
+``l2l maml evaluate``, is kept as an alias for now.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Iterable
 from typing import Any
@@ -41,3 +45,35 @@ def format_backend_spec(name: str, config: dict[str, Any]) -> str:
     if not config:
         return name
     return name + ":" + ",".join(f"{k}={v}" for k, v in config.items())
+
+
+def add_backend_options(parser: argparse.ArgumentParser) -> None:
+    """``--backend-option KEY=VALUE`` (repeatable) and its alias ``--backend-config JSON``."""
+    parser.add_argument(
+        "--backend-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a backend configuration field (repeatable; VALUE is read as JSON when it parses); "
+        "adds to the options of --backend NAME:KEY=VALUE,...",
+    )
+    parser.add_argument(
+        "--backend-config",
+        metavar="JSON",
+        help="the same fields as one JSON object (an older spelling, kept as an alias for now)",
+    )
+
+
+def backend_config(args: argparse.Namespace, spec_options: dict[str, Any]) -> dict[str, Any]:
+    """The backend's configuration from a command line: the spec's options, then
+    ``--backend-config``, then each ``--backend-option`` (a later one wins)."""
+    config = dict(spec_options)
+    if args.backend_config is not None:
+        try:
+            given = json.loads(args.backend_config)
+        except ValueError as exc:
+            raise ConfigError(f"--backend-config is not JSON: {exc}") from None
+        if not isinstance(given, dict):
+            raise ConfigError("--backend-config must be a JSON object of the backend's config fields")
+        config.update(given)
+    return {**config, **backend_options(args.backend_option)}

@@ -9,13 +9,12 @@ restarted on the same directory serves the same weights. Stops on SIGINT or SIGT
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 from typing import Any
 
 import torch
 
-from nmhw.cli.options import backend_spec
+from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.errors import ConfigError
 from nmhw.registry import create_core
@@ -33,8 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", required=True,
                    help="registered backend to host (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
     p.add_argument("--cores", type=int, default=DEFAULT_CORES, help="number of cores (default: %(default)s)")
-    p.add_argument("--backend-config", default="{}", metavar="JSON",
-                   help='the backend\'s config as a JSON object, e.g. \'{"weight_bits": 4}\'')
+    add_backend_options(p)
     p.add_argument("--seed", type=int, default=None, help="core i gets seed SEED + i (default: random)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
@@ -54,16 +52,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _backend_config(text: str) -> dict[str, Any]:
-    try:
-        config = json.loads(text)
-    except ValueError as exc:
-        raise ConfigError(f"--backend-config is not JSON: {exc}") from None
-    if not isinstance(config, dict):
-        raise ConfigError("--backend-config must be a JSON object of the backend's config fields")
-    return config
-
-
 def run(args: argparse.Namespace) -> int:
     if args.cores < 1:
         raise ConfigError("--cores must be at least 1")
@@ -71,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)
     backend, options = backend_spec(args.backend)
-    config = {**options, **_backend_config(args.backend_config)}
+    config = backend_config(args, options)
     cores = [
         create_core(backend, seed=None if args.seed is None else args.seed + i, **config)
         for i in range(args.cores)

@@ -92,6 +92,17 @@ class HostedCores:
             log.warning("state_files_not_served", files=[str(path) for _, path in extra])
         return restored
 
+    def start_session(self, index: int | None, seed: int) -> None:
+        """Replace core ``index`` by a fresh core of its class and config seeded with ``seed``,
+        so a client's run is repeatable however long the server has been up (and persist it)."""
+        self._check_index("hello with a seed", index)
+        with self.locks[index]:
+            core = self.cores[index]
+            self.cores[index] = fresh = type(core)(core.config, seed=seed)
+            if self.state_dir is not None:
+                save_state(fresh.state_dict(), self.state_path(index))
+        log.info("session_started", core=index, seed=seed)
+
     def describe(self) -> list[dict[str, Any]]:
         """Each hosted core's description, as JSON values."""
         return [c.describe().model_dump(mode="json") for c in self.cores]
@@ -103,13 +114,7 @@ class HostedCores:
 
         ``wait=False`` returns :data:`BUSY` at once, without running anything, if another thread
         holds the core's lock."""
-        if index is None:
-            raise ProtocolError(f"{op!r} needs the index of a core in the header's 'core' field")
-        if index >= len(self.cores):
-            raise CoreInputError(
-                f"core {index} does not exist; this server hosts {len(self.cores)} "
-                f"core(s), indices 0..{len(self.cores) - 1}"
-            )
+        self._check_index(repr(op), index)
         parsed = validate(OP_ARGS[op], args, f"{op} arguments")
         core, lock = self.cores[index], self.locks[index]
         if not lock.acquire(blocking=wait):
@@ -121,6 +126,15 @@ class HostedCores:
         finally:
             lock.release()
         return result
+
+    def _check_index(self, what: str, index: int | None) -> None:
+        if index is None:
+            raise ProtocolError(f"{what} needs the index of a core in the header's 'core' field")
+        if index >= len(self.cores):
+            raise CoreInputError(
+                f"core {index} does not exist; this server hosts {len(self.cores)} "
+                f"core(s), indices 0..{len(self.cores) - 1}"
+            )
 
     # ------------------------------------------------------------------ operations
     @staticmethod

@@ -11,7 +11,9 @@ as ``{"$array": i}``. A request header::
 
 and its reply ``{"v": 1, "id": 7, "ok": true, "result": {"$array": 0}, "arrays": [...]}`` or
 ``{"v": 1, "id": 7, "ok": false, "error": {"code": "input", "message": "…"}}``.
-A peer that speaks another ``v`` gets a ``protocol`` error naming both versions.
+A peer that speaks another ``v`` gets a ``protocol`` error naming both versions. A ``hello``
+with ``args: {"seed": S}`` and a ``core`` starts a reproducible session on that core (a fresh core
+seeded ``S``); without arguments it only asks what the server hosts.
 """
 
 from __future__ import annotations
@@ -146,12 +148,20 @@ class NoArgs(_Strict):
     pass
 
 
+class HelloArgs(_Strict):
+    seed: int | None = Field(
+        None, ge=0, lt=2**63,
+        description="start a reproducible session: the header's core becomes a fresh core of "
+        "its backend and config with this seed (what it held is discarded)",
+    )
+
+
 class LoadStateArgs(_Strict):
     state: dict[str, Any]
 
 
 OP_ARGS: dict[str, type[_Strict]] = {
-    "hello": NoArgs,
+    "hello": HelloArgs,
     "program": ProgramArgs,
     "read": RegionArgs,
     "matvec": RegionArgs,

@@ -253,7 +253,11 @@ class CoreServer:
             op = request.op
             tensors = decode_arrays(request.arrays, views[1:])
             if op == "hello":
-                validate(OP_ARGS[op], request.args, "hello arguments")
+                seed = validate(OP_ARGS[op], request.args, "hello arguments").seed
+                if seed is not None:  # a session on a fresh core: a worker may wait for its lock
+                    if not wait:
+                        return None
+                    self.hosted.start_session(request.core, seed)
                 result = self.hello()
             elif not wait and op in MUTATING_OPS:
                 return None

@@ -66,3 +66,33 @@ def test_pcm_behind_the_server_calibrates_and_runs_as_local_pcm(model_and_images
         finally:
             chip.close()
             local.close()
+
+
+def test_a_fresh_session_makes_runs_against_a_long_lived_server_repeatable(model_and_images):
+    """With ``fresh_session`` each run starts the hosted cores afresh from the client's seeds
+    (sent in ``hello``): two runs against one server agree, and with a local pcm deployment of
+    the same seed; without it, the second run finds the cores the first one left behind."""
+    model, images = model_and_images
+
+    def run(server, **session):
+        config = {"url": server.url, "token": TOKEN, "timeout_s": 30.0, **session}
+        chip = deploy(model, backend="remote", cores=2, calibration=images, seed=3,
+                      backend_config=config)
+        try:
+            with torch.no_grad():
+                out = chip(images)
+            chip.advance_time(86_400)  # what a client leaves behind: a day of drift
+            return out
+        finally:
+            chip.close()
+
+    local = deploy(model, backend="pcm", cores=2, calibration=images, seed=3)
+    with torch.no_grad():
+        expected = local(images)
+    local.close()
+    with thread_server("pcm", seeds=[11, 12]) as server:
+        carried_on = [run(server), run(server)]
+        fresh = [run(server, fresh_session=True), run(server, fresh_session=True)]
+        assert [c.seed for c in server.hosted.cores] == core_seeds(3, 2)
+    assert not torch.equal(carried_on[0], carried_on[1])
+    assert torch.equal(fresh[0], fresh[1]) and torch.equal(fresh[0], expected)

@@ -33,3 +33,23 @@ def test_a_damaged_state_file_is_a_state_error_on_restore(tmp_path):
     with pytest.raises(StateError, match="cannot restore core 0 .*damaged ideal core state"):
         hosted(1, tmp_path).restore()
 
+
+
+def test_a_session_starts_a_fresh_core_of_the_same_config_and_persists_it(tmp_path):
+    import torch
+
+    from nmhw.errors import CoreInputError
+    from nmhw.remote.errors import ProtocolError
+
+    core = nmhw.create_core("quantized", seed=1, weight_bits=3)
+    core.program(torch.ones(4, 4))
+    hosted = HostedCores([core], state_dir=tmp_path)
+    hosted.start_session(0, 7)
+    fresh = hosted.cores[0]
+    assert fresh is not core and fresh.seed == 7 and fresh.config == core.config
+    assert fresh.stats["cells_programmed"] == 0 and not bool(fresh.programmed.any())
+    assert (tmp_path / "core-0.pt").is_file()
+    with pytest.raises(CoreInputError, match="does not exist"):
+        hosted.start_session(3, 7)
+    with pytest.raises(ProtocolError, match="index of a core"):
+        hosted.start_session(None, 7)
