@@ -13,8 +13,7 @@ from rich.table import Table
 
 import nmhw
 from nmhw.metrics import relative_error
-
-NEEDS_A_SERVER = {"remote"}
+from nmhw.registry import local_backends
 
 
 def main() -> None:
@@ -27,7 +26,7 @@ def main() -> None:
     table = Table(title=f"256 × 256 weights and 100 inputs uniform in [-1, 1], seed {args.seed}")
     for column in ("backend", "MVM rel. error", "after 1 day", "after drift_correct()", "devices programmed"):
         table.add_column(column, justify="right")
-    for name in sorted(set(nmhw.available_backends()) - NEEDS_A_SERVER):
+    for name in local_backends():
         core = nmhw.create_core(name, seed=args.seed)
         report = core.program(w)
         fresh = relative_error(core.matvec(x), x @ w)

@@ -69,9 +69,9 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
     for step in range(5):
         table.add_column(f"step {step}", justify="right")
     table.add_column("devices", justify="right")
-    for backend, r in rows.items():
+    for r in rows.values():
         cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
-        table.add_row(backend, *cells, f"{r['devices_per_update']:,}")
+        table.add_row(r["label"], *cells, f"{r['devices_per_update']:,}")
     first = next(iter(rows.values()))
     table.caption = (f"{first['tasks']} unseen tasks, bundled {first['model']} model; "
                      f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
@@ -82,12 +82,12 @@ def eprop_table(rows: dict[str, dict[str, Any]]) -> Table:
     table = Table(title="One-shot robot arm: RMSE after the single on-chip update (ω in rad/s)")
     for column in ("run", "ω base", "ω shoulder", "arm (cm)", "robot (cm)", "ω before", "devices"):
         table.add_column(column, justify="right")
-    for backend, s in rows.items():
+    for s in rows.values():
         by_arm = s["rmse_position_cm_by_arm"]
         physical = next((v["mean"] for a, v in by_arm.items() if a != "kinematic"), float("nan"))
         before = s["before_update"]["rmse_velocity"]
         table.add_row(
-            backend,
+            s["label"],
             f"{s['rmse_velocity'][0]:.3f}±{s['rmse_velocity_std'][0]:.3f}",
             f"{s['rmse_velocity'][1]:.3f}±{s['rmse_velocity_std'][1]:.3f}",
             f"{s['rmse_position_cm']:.2f}±{s['rmse_position_cm_std']:.2f}",

@@ -45,6 +45,11 @@ class BackendInfo(BaseModel):
             return "built-in"
         return f"{self.distribution} {self.version}"
 
+    @property
+    def local(self) -> bool:
+        """Whether a core can be made without options (``remote`` needs a server's url)."""
+        return not any(f.is_required() for f in self.core_class.Config.model_fields.values())
+
     def public(self) -> dict[str, Any]:
         """JSON-friendly fields."""
         return {
@@ -168,6 +173,11 @@ def default_registry() -> Registry:
 def available_backends() -> dict[str, BackendInfo]:
     """Installed backends by name."""
     return default_registry().backends()
+
+
+def local_backends() -> list[str]:
+    """Names of the installed backends whose cores need no options: what runs here by default."""
+    return [name for name, info in available_backends().items() if info.local]
 
 
 def create_core(name: str, *, seed: int | None = None, **config: Any) -> MVMCore:

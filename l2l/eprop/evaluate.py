@@ -25,7 +25,7 @@ from l2l.eprop.networks import Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
-from nmhw.cli.options import backend_spec
+from nmhw.cli.options import backend_spec, display_label
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -133,9 +133,10 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
             z2.append(run(1).z)
             chip.program_weights(LAYER, theta.T)  # restore θ for the next trajectory
         log.info("hardware_episode", backend=backend, trajectories=n_traj, stats=chip.stats())
+        computes_on = chip.cores[0].describe().backend  # a remote core names the hosted backend
     finally:
         chip.close()
-    return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after
+    return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after, computes_on
 
 
 def evaluate(
@@ -161,6 +162,7 @@ def evaluate(
     task_config = TaskConfig(**state["config"]["task"])
     trainee, lsg = networks_from(state)
     tasks = sample_tasks(trajectories, torch.Generator().manual_seed(seed), task_config)
+    extra: dict[str, Any] = {"label": backend}
     with torch.no_grad():
         if backend == SOFTWARE:
             dev = torch.device(device)
@@ -172,8 +174,10 @@ def evaluate(
         else:
             name, options = backend_spec(backend)
             learning_signal, _ = lsg(tasks.lsg_input)
-            z1, z2, devices, w0, w1 = _hardware_episode(trainee, learning_signal, name, seed,
-                                                        {**options, **(backend_config or {})}, progress)
+            config = {**options, **(backend_config or {})}
+            z1, z2, devices, w0, w1, computes_on = _hardware_episode(
+                trainee, learning_signal, name, seed, config, progress)
+            extra = {"computes_on": computes_on, "label": display_label(name, config, computes_on)}
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(
@@ -182,7 +186,7 @@ def evaluate(
         paths_before_m={n: a.execute(omega_before).end_effector_m for n, a in arms.items()},
         devices_reprogrammed=devices, weights_before=w0, weights_after=w1,
         encoding=task_config.encoding,
-        extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed},
+        extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed, **extra},
     )
 
 

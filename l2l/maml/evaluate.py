@@ -33,7 +33,7 @@ from l2l.maml.train import model_label, require_maml_checkpoint
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
-from nmhw.cli.options import format_backend_spec
+from nmhw.cli.options import display_label
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy
 from nmhw.errors import ConfigError
@@ -111,8 +111,10 @@ class EvaluationResult:
 
     @property
     def label(self) -> str:
-        """The backend with its options, as ``--backend`` takes it (``pcm:preset=pcmlike``)."""
-        return format_backend_spec(self.backend, self.extra.get("backend_config", {}))
+        """The backend with its options, as ``--backend`` takes it (``pcm:preset=pcmlike``); a
+        remote one as the hosted backend and its host (``pcm @ 127.0.0.1:5555``)."""
+        return display_label(self.backend, self.extra.get("backend_config", {}),
+                             self.extra.get("computes_on"))
 
     @property
     def accuracy(self) -> list[float]:
@@ -129,6 +131,7 @@ class EvaluationResult:
         devices = self.devices_per_update
         return {
             "backend": self.backend,
+            "label": self.label,
             "bits": self.bits,
             "tasks": self.tasks,
             "steps": list(range(self.per_task.shape[0])),
@@ -189,6 +192,7 @@ def evaluate_on_backend(
         calibration=calibration,
         backend_config=backend_config or {},
     )
+    computes_on = chip.cores[0].describe().backend  # a remote core names the hosted backend
     meta_head = model.get_submodule(HEAD).weight.detach().clone()
     accuracy = torch.zeros(inner_steps + 1, tasks.tasks)
     histograms = torch.zeros(inner_steps + 1, len(HISTOGRAM_EDGES) - 1)
@@ -212,6 +216,7 @@ def evaluate_on_backend(
     finally:
         chip.close()
     result = EvaluationResult(backend, bits, accuracy, devices, histograms, seed=seed)
+    result.extra["computes_on"] = computes_on
     if bits == 4:
         result.extra["rounding"] = rounding
     result.wall_s = time.perf_counter() - start

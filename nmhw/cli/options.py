@@ -47,6 +47,39 @@ def format_backend_spec(name: str, config: dict[str, Any]) -> str:
     return name + ":" + ",".join(f"{k}={v}" for k, v in config.items())
 
 
+def add_backend_list(parser: argparse.ArgumentParser) -> None:
+    """``--backend NAME[:KEY=VALUE,...]``, repeatable, for commands that compare backends; the
+    default, every registered local backend, is named in ``--help``."""
+    from nmhw.registry import local_backends
+
+    parser.add_argument(
+        "--backend",
+        action="append",
+        dest="backends",
+        metavar="NAME[:KEY=VALUE,...]",
+        help="a registered backend with its options, e.g. pcm:preset=pcmlike or "
+        "remote:url=127.0.0.1:5555,token_file=token (repeatable; default: every registered "
+        f"local backend, here {' '.join(local_backends())})",
+    )
+
+
+def backend_list(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
+    """The ``--backend`` specs of :func:`add_backend_list` as (name, options), in order."""
+    from nmhw.registry import local_backends
+
+    return [backend_spec(spec) for spec in args.backends or local_backends()]
+
+
+def display_label(name: str, config: dict[str, Any], computes_on: str | None = None) -> str:
+    """A backend's name for tables: its spec, or for one that reaches cores elsewhere
+    (``computes_on``, what its cores describe, differs from ``name``) the hosted backend and
+    the host, ``pcm @ 127.0.0.1:5555``, without tokens or file paths."""
+    if computes_on is None or computes_on == name:
+        return format_backend_spec(name, config)
+    host = str(config.get("url", "")).removeprefix("tcp://")
+    return f"{computes_on} @ {host}" if host else f"{computes_on} via {name}"
+
+
 def add_backend_options(parser: argparse.ArgumentParser) -> None:
     """``--backend-option KEY=VALUE`` (repeatable) and its alias ``--backend-config JSON``."""
     parser.add_argument(
