@@ -73,3 +73,27 @@ def test_maml_help_summary_names_every_subcommand(capsys):
     summary = capsys.readouterr().out.split("positional arguments")[0]
     for command in ("train", "evaluate", "info", "report"):
         assert command in summary
+
+
+def test_backend_lists_default_to_every_local_backend_and_keep_their_options():
+    import argparse
+
+    from nmhw.cli.options import add_backend_list, backend_list
+    from nmhw.registry import available_backends, local_backends
+
+    parser = argparse.ArgumentParser()
+    add_backend_list(parser)
+    assert "remote" in available_backends() and "remote" not in local_backends()
+    assert backend_list(parser.parse_args([])) == [(name, {}) for name in local_backends()]
+    assert " ".join(local_backends()) in parser.format_help().replace("\n", " ").replace("  ", " ")
+    given = parser.parse_args(["--backend", "pcm:preset=pcmlike", "--backend", "ideal"])
+    assert backend_list(given) == [("pcm", {"preset": "pcmlike"}), ("ideal", {})]
+
+
+def test_a_remote_backend_is_labelled_by_the_hosted_backend_and_host():
+    from nmhw.cli.options import display_label
+
+    config = {"url": "tcp://127.0.0.1:5555", "token_file": "/home/me/secret-token"}
+    assert display_label("remote", config, "pcm") == "pcm @ 127.0.0.1:5555"
+    assert display_label("pcm", {"preset": "pcmlike"}, "pcm") == "pcm:preset=pcmlike"
+    assert display_label("ideal", {}) == "ideal"
