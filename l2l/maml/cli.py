@@ -116,6 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--data-dir", type=Path)
     r.add_argument("--threads", type=int)
     r.add_argument("--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py")
+    r.add_argument("--replot", action="store_true",
+                   help="only redraw the figures drawn from OUT's saved numbers (accuracy, head "
+                   "histograms), evaluating nothing")
     r.set_defaults(func=run_report)
 
 
@@ -195,8 +198,12 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from l2l.maml.report import write_report
+    from l2l.maml.report import replot, write_report
 
+    if args.replot:
+        for path in replot(args.out):
+            print(f"wrote {path}")
+        return 0
     _threads(args)
     path = write_report(
         args.out,

@@ -22,7 +22,7 @@ from l2l.maml.evaluate import (
 from l2l.maml.train import model_label
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
-from nmhw.cli.options import backend_spec
+from nmhw.cli.options import backend_spec, display_label
 from nmhw.io import atomic_write_bytes, load_state
 from nmhw.registry import available_backends
 
@@ -132,25 +132,30 @@ def _plot_training(states: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
-def _plot_accuracy(results: dict[str, list[EvaluationResult]], path: Path) -> None:
+def _label(r: dict) -> str:
+    """A saved result's backend label (results saved before labels were saved have none)."""
+    return r.get("label") or display_label(r["backend"], r.get("backend_config") or {})
+
+
+def _plot_accuracy(results: dict[str, list[dict]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
     for ax, (label, rows) in zip(axes[0], results.items()):
         for r in rows:
-            steps = range(len(r.accuracy))
+            steps = range(len(r["accuracy"]))
             ax.errorbar(
                 steps,
-                [100 * a for a in r.accuracy],
-                yerr=[100 * c for c in r.ci95],
+                [100 * a for a in r["accuracy"]],
+                yerr=[100 * c for c in r["ci95"]],
                 marker="o",
                 capsize=3,
-                label=r.label,
+                label=_label(r),
             )
         ax.set(
             xlabel="on-chip updates",
             ylabel="query accuracy (%)",
-            title=f"{label} model, {rows[0].tasks} test tasks",
+            title=f"{label} model, {rows[0]['tasks']} test tasks",
         )
         ax.set_xticks(list(steps))
         ax.grid(alpha=0.3)
@@ -160,31 +165,63 @@ def _plot_accuracy(results: dict[str, list[EvaluationResult]], path: Path) -> No
     plt.close(fig)
 
 
-def _plot_histograms(results: dict[str, list[EvaluationResult]], path: Path) -> None:
+def _plot_histograms(results: dict[str, list[dict]], path: Path) -> None:
+    """One panel per model (rows) and backend (columns): the head's weights, normalised by
+    their largest magnitude, in five bins, one bar per number of on-chip updates."""
     import matplotlib.pyplot as plt
 
-    pairs = [(label, r) for label, rows in results.items() for r in rows]
+    models = list(results)
+    backends = list(dict.fromkeys(_label(r) for rows in results.values() for r in rows))
     fig, axes = plt.subplots(
-        1, len(pairs), figsize=(3.2 * len(pairs), 3.2), squeeze=False, sharey=True
+        len(models), len(backends), figsize=(2.6 * len(backends) + 1.2, 1.9 * len(models) + 1.0),
+        squeeze=False, sharex=True, sharey=True,
     )
-    centres = [-0.8, -0.4, 0.0, 0.4, 0.8]
-    for ax, (label, r) in zip(axes[0], pairs):
-        steps = r.histograms.shape[0]
-        width = 0.36 / steps
-        for s in range(steps):
-            ax.bar(
-                [c + (s - steps / 2) * width for c in centres],
-                (100 * r.histograms[s]).tolist(),
-                width=width,
-                label=f"after {s}",
-            )
-        ax.set(title=f"{label} on {r.label}", xlabel="weight / max|weight|")
-        ax.set_xticks(centres)
-    axes[0][0].set_ylabel("% of head weights")
-    axes[0][-1].legend(fontsize=7)
-    fig.tight_layout()
+    steps = len(next(iter(results.values()))[0]["head_weight_histograms"]["fractions"])
+    colours = plt.get_cmap("viridis")([s / max(steps - 1, 1) for s in range(steps)])
+    for i, model in enumerate(models):
+        by_backend = {_label(r): r for r in results[model]}
+        for j, backend in enumerate(backends):
+            ax = axes[i][j]
+            r = by_backend.get(backend)
+            if r is None:
+                ax.set_axis_off()
+                continue
+            edges = r["head_weight_histograms"]["edges"]
+            centres = [(a + b) / 2 for a, b in zip(edges, edges[1:])]
+            width = 0.8 * (edges[1] - edges[0]) / steps  # a bin's bars fill 80 % of its width
+            for s, fractions in enumerate(r["head_weight_histograms"]["fractions"]):
+                ax.bar([c + (s - (steps - 1) / 2) * width for c in centres],
+                       [100 * f for f in fractions], width=width, color=colours[s],
+                       label=f"after {s} update{'s' if s != 1 else ''}")
+            ax.set_xticks(centres, [f"{c:.1f}" for c in centres])
+            ax.grid(axis="y", alpha=0.3)
+            if i == 0:
+                ax.set_title(backend, fontsize=10)
+            if j == 0:
+                ax.set_ylabel(f"{model}\n% of weights", fontsize=8)
+            if i == len(models) - 1:
+                ax.set_xlabel("weight / max |weight|", fontsize=8)
+            ax.tick_params(labelsize=7)
+    fig.suptitle("Head weights as programmed, after 0 … 4 on-chip updates (mean over test tasks)")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=steps, frameon=False, fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def replot(out: str | os.PathLike[str] = "docs/results-maml.md") -> list[Path]:
+    """Redraw the figures drawn from the report's saved numbers (accuracy, head histograms)
+    from ``out``'s JSON, without evaluating anything."""
+    out = Path(out)
+    raw = json.loads(out.with_suffix(".json").read_text())
+    results = {label: rows for label, rows in raw.items() if label != "more_tasks"}
+    figures = out.parent / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    paths = [figures / "maml_accuracy.png", figures / "maml_head_histograms.png"]
+    _plot_accuracy(results, paths[0])
+    _plot_histograms(results, paths[1])
+    return paths
 
 
 def _pct(a: float, c: float) -> str:
@@ -262,10 +299,10 @@ def write_report(
                 )
                 larger.append((label, r))
 
-    _plot_training(states, figures / "maml_loss.png")
-    _plot_accuracy(results, figures / "maml_accuracy.png")
-    _plot_histograms(results, figures / "maml_head_histograms.png")
     raw = {label: [_public(r) for r in rows] for label, rows in results.items()}
+    _plot_training(states, figures / "maml_loss.png")
+    _plot_accuracy(raw, figures / "maml_accuracy.png")
+    _plot_histograms(raw, figures / "maml_head_histograms.png")
     raw["more_tasks"] = [dict(_public(r), model=label) for label, r in larger]
     atomic_write_bytes(out.with_suffix(".json"), json.dumps(raw, indent=1).encode())
 

@@ -96,3 +96,18 @@ def test_other_settings_on_resume_are_refused(run_dir, capsys):
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     assert main(["maml", "evaluate", "--checkpoint", str(tmp_path / "none.pt")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_report_replot_draws_the_histograms_as_a_readable_grid(tmp_path):
+    """From the saved numbers alone: one panel per model and backend, not one long row."""
+    import shutil
+    from pathlib import Path
+
+    from PIL import Image
+
+    docs = Path(__file__).resolve().parents[2] / "docs"
+    shutil.copy(docs / "results-maml.json", tmp_path / "results-maml.json")
+    assert main(["maml", "report", "--replot", "--out", str(tmp_path / "results-maml.md")]) == 0
+    width, height = Image.open(tmp_path / "figures" / "maml_head_histograms.png").size
+    assert width <= 2000 and 0.5 < height / width < 2
+    assert (tmp_path / "figures" / "maml_accuracy.png").is_file()
