@@ -18,6 +18,7 @@ from rich.table import Table
 
 from l2l.eprop import evaluate as eprop
 from l2l.maml import evaluate as maml
+from l2l.omniglot.data import DATA_DIR_HELP
 from nmhw.cli.options import backend_spec
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
@@ -32,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
     p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data-dir", help="Omniglot zips or folder (else $NMHW_DATA_DIR, cache, download)")
+    p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from l2l.maml.quantize import ROUNDINGS
+from l2l.omniglot.data import DATA_DIR_HELP
 from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.logs import get_logger
 
@@ -68,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="tasks per conv-body call (default: 4 on CPU, where it measured fastest "
         "(benchmarks/bench_maml.py); all at once on CUDA)",
     )
-    t.add_argument("--data-dir", type=Path, help="folder with the Omniglot zips or folders")
+    t.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=run_train)
 
@@ -82,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
-    e.add_argument("--data-dir", type=Path)
+    e.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
     e.set_defaults(func=run_evaluate)
@@ -113,7 +114,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--more-backends", nargs="+", default=["ideal", "pcm"], help="backend specs for --more-tasks"
     )
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--data-dir", type=Path)
+    r.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     r.add_argument("--threads", type=int)
     r.add_argument("--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py")
     r.add_argument("--replot", action="store_true",

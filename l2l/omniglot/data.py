@@ -1,14 +1,20 @@
 """Omniglot (Lake et al. 2015): find, verify, download, preprocess once, cache.
 
 The raw data is the standard pair ``images_background.zip`` / ``images_evaluation.zip`` (or the
-folders they extract to), looked for in ``--data-dir``, then ``$NMHW_DATA_DIR`` (or its
-``omniglot/`` subfolder), then the user cache ``$NMHW_CACHE_DIR`` (default ``~/.cache/nmhw``)
-``/omniglot``. Missing zips are downloaded from the official repository when a network is
-there, and every zip is checked against known digests before it is read.
+folders they extract to). ``--data-dir`` or else ``$NMHW_DATA_DIR`` names a folder that holds
+them, or the parent of an ``omniglot/`` folder that does (``shared/data`` and
+``shared/data/omniglot`` both work); a named folder without them is an error, never silently
+replaced by a cache. With no folder named they are looked for in the user cache
+``$NMHW_CACHE_DIR`` (default ``~/.cache/nmhw``) ``/omniglot``, and downloaded there from the
+official repository when missing. Every zip is checked against known digests before it is read,
+and the files used are logged (``omniglot_sources``).
 
 Preprocessing follows the authors' code (SPEC §3a): images in [0, 1], **not** inverted (stroke
 0, background 1), bilinear resize 105 → 28. The result — all 1,623 characters × 20 drawers as
-28 × 28 uint8 — is saved once as a tensor file in the cache directory (never in the repository).
+28 × 28 uint8 — is saved once as a tensor file in the cache directory (never in the repository),
+named after a digest of the source files it was made from (their sha256, or for extracted
+folders the PNGs' names, sizes and times), so other source files never reuse it. Only when no source
+is named or found does the newest cache file stand in for them, and the log says so.
 """
 
 from __future__ import annotations
@@ -36,6 +42,12 @@ DRAWERS = 20
 ZIP_NAMES = ("images_background", "images_evaluation")
 OFFICIAL_URL = "https://raw.githubusercontent.com/brendenlake/omniglot/master/python/{name}.zip"
 CACHE_FORMAT = "l2l.omniglot/1"
+DATA_DIR_HELP = (
+    "the folder holding images_background.zip and images_evaluation.zip (or their extracted "
+    "folders), or its parent with an omniglot/ subfolder (default: $NMHW_DATA_DIR, else the "
+    "user cache, downloading into it)"
+)
+"""What every command's ``--data-dir`` says (the accepted folders, as ``search_dirs`` has them)."""
 
 KNOWN_DIGESTS: dict[str, dict[str, frozenset[str]]] = {
     # sha256 of the re-packed zips in the project's shared data folder (same PNGs, new container);
@@ -82,14 +94,21 @@ def cache_dir() -> Path:
 
 
 def search_dirs(data_dir: str | os.PathLike[str] | None = None) -> list[Path]:
-    """Where raw Omniglot is looked for, in order."""
-    dirs: list[Path] = []
+    """Where raw Omniglot is looked for, in order: the named folder (``data_dir``, else
+    ``$NMHW_DATA_DIR``) and its ``omniglot/`` subfolder, or the cache's ``omniglot/``."""
+    named = data_dir if data_dir is not None else os.environ.get("NMHW_DATA_DIR") or None
+    if named is not None:
+        return [Path(named), Path(named) / "omniglot"]
+    return [cache_dir() / "omniglot"]
+
+
+def _named_folder(data_dir: str | os.PathLike[str] | None) -> str | None:
+    """How the user named the data folder (for messages), or None."""
     if data_dir is not None:
-        dirs += [Path(data_dir), Path(data_dir) / "omniglot"]
+        return f"--data-dir {data_dir}"
     if env := os.environ.get("NMHW_DATA_DIR"):
-        dirs += [Path(env), Path(env) / "omniglot"]
-    dirs.append(cache_dir() / "omniglot")
-    return dirs
+        return f"NMHW_DATA_DIR={env}"
+    return None
 
 
 def file_digest(path: Path, algorithm: str) -> str:
@@ -141,14 +160,44 @@ def download(name: str, target_dir: Path, fetch: Callable[[str], bytes] | None =
     return path
 
 
-def locate(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path:
-    """The zip or extracted folder of ``name``, downloading it into the cache if necessary."""
+def find(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path | None:
+    """The zip or extracted folder of ``name`` in the :func:`search_dirs`, or None."""
     for d in search_dirs(data_dir):
         if (d / f"{name}.zip").is_file():
             return d / f"{name}.zip"
         if (d / name).is_dir():
             return d / name
+    return None
+
+
+def locate(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path:
+    """The zip or extracted folder of ``name``; downloaded into the cache if no folder is named."""
+    found = find(name, data_dir)
+    if found is not None:
+        return found
+    named = _named_folder(data_dir)
+    if named is not None:
+        raise DataNotFoundError(
+            f"{named}: neither that folder nor its omniglot/ subfolder holds {name}.zip or "
+            f"{name}/ ({', '.join(map(str, search_dirs(data_dir)))}); name the folder that holds "
+            "images_background.zip and images_evaluation.zip (or their extracted folders), or its parent"
+        )
     return download(name, cache_dir() / "omniglot")
+
+
+def source_key(sources: dict[str, Path]) -> str:
+    """A digest of the source files: a zip's sha256, an extracted folder's PNG names, sizes and
+    modification times (reading every PNG would cost more than the cache saves)."""
+    h = hashlib.sha256()
+    for name, path in sorted(sources.items()):
+        h.update(name.encode())
+        if path.suffix == ".zip":
+            h.update(file_digest(path, "sha256").encode())
+        else:
+            for png in sorted(path.glob("*/*/*.png")):
+                stat = png.stat()
+                h.update(f"{png.relative_to(path)}:{stat.st_size}:{stat.st_mtime_ns};".encode())
+    return h.hexdigest()[:16]
 
 
 def _png_to_array(data: bytes) -> np.ndarray:
@@ -182,11 +231,11 @@ def _read_split(source: Path, name: str) -> dict[tuple[str, str], list[tuple[str
     return groups
 
 
-def preprocess(data_dir: str | os.PathLike[str] | None = None) -> Omniglot:
+def preprocess(sources: dict[str, Path]) -> Omniglot:
     """Decode and resize every image of both splits (≈ half a minute)."""
     images, alphabets, characters, background = [], [], [], []
     for name in ZIP_NAMES:
-        groups = _read_split(locate(name, data_dir), name)
+        groups = _read_split(sources[name], name)
         for (alphabet, character), files in sorted(groups.items()):
             if len(files) != DRAWERS:
                 raise StateError(
@@ -204,22 +253,30 @@ def preprocess(data_dir: str | os.PathLike[str] | None = None) -> Omniglot:
     )
 
 
+CACHE_PREFIX = f"omniglot-{IMAGE_SIZE}x{IMAGE_SIZE}"
+
+
 def load_omniglot(
     data_dir: str | os.PathLike[str] | None = None, *, refresh: bool = False
 ) -> Omniglot:
-    """The preprocessed dataset, from the cache file if present, else built and cached."""
-    path = cache_dir() / f"omniglot-{IMAGE_SIZE}x{IMAGE_SIZE}.pt"
-    if path.is_file() and not refresh:
-        state = load_state(path)
-        if state.get("format") == CACHE_FORMAT:
-            return Omniglot(
-                images=state["images"],
-                alphabets=tuple(state["alphabets"]),
-                characters=tuple(state["characters"]),
-                background=state["background"],
-            )
-        log.warning("omniglot_cache_stale", path=str(path))
-    data = preprocess(data_dir)
+    """The preprocessed dataset, from the cache file made from the same source files if there is
+    one, else built and cached (see the module doc for which folders are searched)."""
+    found = {name: find(name, data_dir) for name in ZIP_NAMES}
+    if None in found.values() and _named_folder(data_dir) is None and not refresh:
+        cached = sorted(cache_dir().glob(f"{CACHE_PREFIX}-*.pt"), key=lambda p: p.stat().st_mtime)
+        data = _read_cache(cached[-1]) if cached else None
+        if data is not None:  # nothing to check it against: say which file stands in for them
+            log.warning("omniglot_cache_used_without_sources", path=str(cached[-1]),
+                        searched=[str(d) for d in search_dirs()])
+            return data
+    sources = {name: path or locate(name, data_dir) for name, path in found.items()}
+    log.info("omniglot_sources", files={name: str(path) for name, path in sources.items()})
+    path = cache_dir() / f"{CACHE_PREFIX}-{source_key(sources)}.pt"
+    data = _read_cache(path) if path.is_file() and not refresh else None
+    if data is not None:
+        log.info("omniglot_cache_used", path=str(path))
+        return data
+    data = preprocess(sources)
     save_state(
         {
             "format": CACHE_FORMAT,
@@ -227,11 +284,26 @@ def load_omniglot(
             "alphabets": list(data.alphabets),
             "characters": list(data.characters),
             "background": data.background,
+            "sources": {name: str(p) for name, p in sources.items()},
         },
         path,
     )
     log.info("omniglot_cached", path=str(path), characters=len(data))
     return data
+
+
+def _read_cache(path: Path) -> Omniglot | None:
+    """The dataset in a cache file, or None (logged) for one of another format."""
+    state = load_state(path)
+    if not isinstance(state, dict) or state.get("format") != CACHE_FORMAT:
+        log.warning("omniglot_cache_stale", path=str(path))
+        return None
+    return Omniglot(
+        images=state["images"],
+        alphabets=tuple(state["alphabets"]),
+        characters=tuple(state["characters"]),
+        background=state["background"],
+    )
 
 
 SPLITS = ("background", "finn")

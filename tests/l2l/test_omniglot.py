@@ -72,9 +72,8 @@ def test_extracted_folder_is_preprocessed_and_cached(isolated):
     assert data.alphabets == ("Alpha", "Beta")
     assert data.images.float().mean() / 255 > 0.8  # not inverted: background stays 1
     assert data.images.min() < 128  # the stroke survives the resize
-    cached = og.cache_dir() / "omniglot-28x28.pt"
-    assert cached.is_file()
-    again = og.load_omniglot()  # raw data not needed any more
+    assert len(list(og.cache_dir().glob("omniglot-28x28-*.pt"))) == 1
+    again = og.load_omniglot()  # with no folder named nor found, the cache stands in (logged)
     assert torch.equal(again.images, data.images)
 
 
@@ -147,3 +146,51 @@ def test_sampler_rejects_impossible_tasks():
         TaskSampler(_identified_images(4), ways=5)
     with pytest.raises(og.ConfigError, match="images per class"):
         TaskSampler(_identified_images(), shots=15, queries=6)
+
+
+def _events(monkeypatch):
+    """What the loader logs (recorded at its logger: the CLI tests' configure_logging stops
+    records reaching caplog)."""
+    events = []
+    for level in ("info", "warning"):
+        monkeypatch.setattr(og.log, level, lambda event, **kw: events.append((event, kw)))
+    return events
+
+
+def test_a_named_folder_without_the_data_is_an_error_and_not_hidden_by_the_cache(
+    isolated, monkeypatch
+):
+    _fake_tree(isolated / "raw")
+    og.load_omniglot(isolated / "raw")  # a cache now exists
+    (isolated / "wrong").mkdir()
+    with pytest.raises(og.DataNotFoundError, match=r"--data-dir .*wrong: neither that folder nor "
+                       r"its omniglot/ subfolder holds images_background\.zip"):
+        og.load_omniglot(isolated / "wrong")
+    monkeypatch.setenv("NMHW_DATA_DIR", str(isolated / "wrong"))
+    with pytest.raises(og.DataNotFoundError, match="NMHW_DATA_DIR=.*wrong: .*or its parent"):
+        og.load_omniglot()
+
+
+def test_the_folder_of_the_zips_and_its_parent_are_both_accepted_and_the_files_logged(
+    isolated, monkeypatch
+):
+    _fake_tree(isolated / "data" / "omniglot")
+    events = _events(monkeypatch)
+    for named in (isolated / "data", isolated / "data" / "omniglot"):
+        monkeypatch.setenv("NMHW_DATA_DIR", str(named))
+        assert og.load_omniglot().images.shape == (2, 20, 28, 28)
+    sources = [kw["files"] for event, kw in events if event == "omniglot_sources"]
+    assert sources == [{n: str(isolated / "data" / "omniglot" / n) for n in og.ZIP_NAMES}] * 2
+    assert [e for e, _ in events if e.startswith("omniglot_cache")] == [
+        "omniglot_cached", "omniglot_cache_used"]  # the same files: the same cache
+
+
+def test_the_cache_is_keyed_on_the_source_files(isolated):
+    _fake_tree(isolated / "a")
+    _fake_tree(isolated / "b")
+    first = og.load_omniglot(isolated / "a")
+    png = next((isolated / "b").glob("images_background/*/*/*.png"))
+    Image.fromarray(np.zeros((105, 105), dtype=bool)).save(png)  # one image changed
+    second = og.load_omniglot(isolated / "b")
+    assert len(list(og.cache_dir().glob("omniglot-28x28-*.pt"))) == 2
+    assert not torch.equal(first.images, second.images)
