@@ -19,7 +19,7 @@ from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
-from nmhw.deploy.loading import LoadedModel
+from nmhw.deploy.loading import LoadedModel, exported_batch
 from nmhw.deploy.report import mapping_report, print_report
 from nmhw.errors import ConfigError
 from nmhw.io import load_state
@@ -70,7 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--batch",
         type=int,
         default=DEFAULT_BATCH,
-        help=f"default calibration batch size ({DEFAULT_BATCH})",
+        help="uniform [0, 1) inputs drawn for calibration, and again for --verify, of "
+        "--input-shape or an export archive's input shape (an archive exported at a static batch "
+        f"size N runs them N at a time, their number rounded up to a multiple of N; default "
+        f"{DEFAULT_BATCH}); unused with --calibration FILE, which serves both",
     )
     p.add_argument(
         "--no-output-calibration",
@@ -110,8 +113,10 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
             raise ConfigError(
                 f"--input-shape {args.input_shape!r}: write integers separated by commas, e.g. 1,28,28"
             ) from None
-    elif example is not None:  # an exported program runs at the batch size it was exported at
-        shape, batch = tuple(example.shape[1:]), example.shape[0]
+    elif example is not None:  # an archive exported at a static batch size runs whole pieces
+        shape, static = tuple(example.shape[1:]), exported_batch(loaded.model)
+        if static is not None and batch > 0:
+            batch = -(-batch // static) * static
     else:
         modules = loaded.model.modules() if isinstance(loaded.model, torch.nn.Module) else ()
         first = next(

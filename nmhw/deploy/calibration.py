@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from nmhw.core import MVMCore
+from nmhw.deploy.loading import batch_slices
 from nmhw.deploy.mapping import Fragment
 from nmhw.deploy.runtime import HardwareMVM, Mode
 from nmhw.errors import ConfigError
@@ -51,14 +52,21 @@ FINALISTS = 3
 
 
 def calibrate(
-    model: nn.Module, layers: Sequence[HardwareMVM], batch: torch.Tensor, *, record: bool = False
+    model: nn.Module,
+    layers: Sequence[HardwareMVM],
+    batch: torch.Tensor,
+    *,
+    record: bool = False,
+    static_batch: int | None = None,
 ) -> None:
     """Measure input ranges on ``batch`` and set every layer's input scales from them; with
     ``record``, the layers whose output gains are measured keep their inputs for
-    :func:`calibrate_output_gains` (``recorded=True``), which then needs no pass of its own."""
+    :func:`calibrate_output_gains` (``recorded=True``), which then needs no pass of its own.
+    A model of ``static_batch`` size runs the batch in pieces of that size."""
     for layer in layers:
         layer.ranges = torch.zeros(layer.layer.in_rows)
-    _run(model, dict.fromkeys(layers, "calibrate"), batch, _measured(layers) if record else [])
+    measured = _measured(layers) if record else []
+    _run(model, dict.fromkeys(layers, "calibrate"), batch, measured, static_batch)
     for layer in layers:
         layer.set_input_ranges(layer.ranges)
 
@@ -70,6 +78,7 @@ def calibrate_output_gains(
     *,
     recorded: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    static_batch: int | None = None,
 ) -> dict[str, list[float]]:
     """Set every fragment's output gain from ``batch`` (see the module doc); the gains chosen,
     per layer in fragment order (fragments on exact-output cores are left out). ``recorded``:
@@ -82,7 +91,7 @@ def calibrate_output_gains(
     if not measured:
         return {}
     if not recorded:
-        _run(model, dict.fromkeys(layers, "software"), batch, measured)
+        _run(model, dict.fromkeys(layers, "software"), batch, measured, static_batch)
     probes = []
     for hw in measured:
         inputs = torch.cat(hw.recorded or [torch.empty(0, hw.layer.in_rows)])
@@ -205,16 +214,19 @@ def _run(
     modes: Mapping[HardwareMVM, Mode],
     batch: torch.Tensor,
     record: Sequence[HardwareMVM] = (),
+    static_batch: int | None = None,
 ) -> None:
-    """Run ``batch`` through ``model``, each layer in its mode (all of them host modes); the
-    ``record`` layers keep their inputs in ``recorded``."""
+    """Run ``batch`` through ``model`` (in pieces of ``static_batch``), each layer in its mode
+    (all of them host modes); the ``record`` layers keep their inputs in ``recorded``."""
+    pieces = batch_slices(batch, static_batch)
     for layer, mode in modes.items():
         layer.mode = mode
     for layer in record:
         layer.recorded = []
     try:
         with torch.no_grad():
-            model(batch)
+            for piece in pieces:
+                model(piece)
     except (RuntimeError, ValueError, TypeError, IndexError) as exc:
         for layer in record:
             layer.recorded = None

@@ -26,7 +26,12 @@ from torch import nn
 from nmhw.constants import DEFAULT_CORES
 from nmhw.core import MVMCore
 from nmhw.deploy.calibration import calibrate, calibrate_output_gains
-from nmhw.deploy.loading import build_from_factory, exported_from_bytes, exported_to_bytes
+from nmhw.deploy.loading import (
+    build_from_factory,
+    exported_batch,
+    exported_from_bytes,
+    exported_to_bytes,
+)
 from nmhw.deploy.mapping import Mapping, plan_mapping
 from nmhw.deploy.parsing import convert
 from nmhw.deploy.runtime import Executor, HardwareMVM, LayerProgramReport
@@ -78,6 +83,9 @@ class DeployedChip:
         self._layers = {m.layer.name: m for m in layers}
         self._executor = executor
         self._exported = exported
+        self.static_batch = exported_batch(exported)
+        """The batch size an exported program runs at if static (calibration and verification
+        then take multiples of it), else None."""
 
     # ------------------------------------------------------------------ running
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
@@ -175,12 +183,13 @@ class DeployedChip:
     ) -> dict[str, list[float]]:
         layers = list(self._layers.values())
         if not progress:
-            gains = calibrate_output_gains(self.model, layers, batch, recorded=recorded)
+            gains = calibrate_output_gains(self.model, layers, batch, recorded=recorded,
+                                           static_batch=self.static_batch)
         else:
             with _progress_bar("column groups") as bar:
                 task = bar.add_task("calibrating output gains", total=None)
                 gains = calibrate_output_gains(
-                    self.model, layers, batch, recorded=recorded,
+                    self.model, layers, batch, recorded=recorded, static_batch=self.static_batch,
                     progress=lambda done, total: bar.update(task, completed=done, total=total),
                 )
         log.info("output_gains_calibrated", gains=gains)
@@ -207,7 +216,7 @@ class DeployedChip:
         self, reference: Callable[[torch.Tensor], torch.Tensor], batch: torch.Tensor
     ) -> VerifyReport:
         """Hardware against software outputs on ``batch``, at the output and per layer."""
-        return verify(self.model, self._layers, reference, batch)
+        return verify(self.model, self._layers, reference, batch, self.static_batch)
 
     def close(self) -> None:
         """Stop the worker threads and close the cores that hold a connection (remote ones)."""
@@ -342,7 +351,8 @@ def deploy(
     try:
         batch = None if calibration is None else torch.as_tensor(calibration, dtype=torch.float32)
         if batch is not None:  # the output gains' inputs are recorded in the same pass
-            calibrate(hw_model, layers, batch, record=calibrate_outputs)
+            calibrate(hw_model, layers, batch, record=calibrate_outputs,
+                      static_batch=chip.static_batch)
         reports = chip.program(progress=progress)
         if batch is not None and calibrate_outputs:
             chip._calibrate_output_gains(batch, progress, recorded=True)

@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from nmhw.deploy.errors import ModelLoadError
+from nmhw.errors import ConfigError
 
 PICKLE_HINT = (
     "pickles run arbitrary code when loaded: pass --trust-pickle (trust_pickle=True) only for a file "
@@ -53,6 +54,33 @@ class LoadedModel:
             if args and isinstance(args[0], torch.Tensor):
                 return args[0]
         return None
+
+
+def exported_batch(model: Any) -> int | None:
+    """The batch size a ``torch.export`` program was exported at if it is static (it then runs
+    on batches of exactly that size), else None (a dynamic batch, or not an exported program)."""
+    if not isinstance(model, torch.export.ExportedProgram):
+        return None
+    user_inputs = set(model.graph_signature.user_inputs)
+    for node in model.graph.nodes:
+        if node.op == "placeholder" and node.name in user_inputs:
+            value = node.meta.get("val")
+            dims = getattr(value, "shape", None)
+            return dims[0] if dims and type(dims[0]) is int else None
+    return None
+
+
+def batch_slices(batch: torch.Tensor, static: int | None) -> tuple[torch.Tensor, ...]:
+    """``batch`` as the pieces a model of ``static`` batch size (None: any) runs on."""
+    if static is None:
+        return (batch,)
+    if batch.shape[0] % static:
+        raise ConfigError(
+            f"the exported program runs on batches of exactly {static} inputs (a static batch "
+            f"size), so it takes multiples of {static}, not {batch.shape[0]}; or export it with "
+            "dynamic_shapes"
+        )
+    return batch.split(static)
 
 
 def import_factory(spec: str) -> Callable[[], nn.Module]:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import torch
 from pydantic import BaseModel, ConfigDict
 
+from nmhw.deploy.loading import batch_slices
 from nmhw.deploy.runtime import HardwareMVM
 from nmhw.metrics import relative_error
 
@@ -50,25 +51,31 @@ def verify(
     layers: dict[str, HardwareMVM],
     reference: Callable[[torch.Tensor], torch.Tensor],
     batch: torch.Tensor,
+    static_batch: int | None = None,
 ) -> VerifyReport:
-    """Compare the deployed ``model`` (MVM ``layers`` by name) with ``reference`` on ``batch``."""
-    captured: dict[str, dict[str, torch.Tensor]] = {"software": {}, "hardware": {}}
+    """Compare the deployed ``model`` (MVM ``layers`` by name) with ``reference`` on ``batch``
+    (in pieces of ``static_batch``, for a model exported at that batch size)."""
+    pieces = batch_slices(batch, static_batch)
+    captured: dict[str, dict[str, list[torch.Tensor]]] = {"software": {}, "hardware": {}}
     mode = {"now": "software"}
 
     def hook(name):
-        return lambda _m, _i, out: captured[mode["now"]].__setitem__(name, out.detach().clone())
+        return lambda _m, _i, out: captured[mode["now"]].setdefault(name, []).append(
+            out.detach().clone()
+        )
 
     handles = [m.register_forward_hook(hook(name)) for name, m in layers.items()]
     try:
         with torch.no_grad():
             for m in layers.values():
                 m.mode = "software"
-            model(batch)
+            for piece in pieces:
+                model(piece)
             for m in layers.values():
                 m.mode = "hardware"
             mode["now"] = "hardware"
-            out = model(batch)
-            expected = reference(batch)
+            out = torch.cat([model(piece) for piece in pieces])
+            expected = torch.cat([reference(piece) for piece in pieces])
     finally:
         for m in layers.values():
             m.mode = "hardware"
@@ -80,7 +87,7 @@ def verify(
         max_abs_error=at_output.max_abs_error,
         relative_error=at_output.relative_error,
         layers={
-            n: ErrorStats.between(captured["hardware"][n], captured["software"][n])
+            n: ErrorStats.between(torch.cat(captured["hardware"][n]), torch.cat(captured["software"][n]))
             for n in layers
             if n in captured["hardware"]
         },

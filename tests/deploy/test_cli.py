@@ -37,7 +37,8 @@ def test_exported_omniglot_report(capsys, exported, tmp_path):
     ]
     for layer in report["layers"][1:4]:
         assert sorted(f["core"] for f in layer["fragments"]) == [0, 1]
-    assert report["verify"]["relative_error"] < 1e-4 and report["verify"]["batch"] == 16
+    # --batch (default 32) inputs of the archive's shape, run 16 at a time as exported
+    assert report["verify"]["relative_error"] < 1e-4 and report["verify"]["batch"] == 32
     assert set(report["verify"]["layers"]) == {l["name"] for l in report["layers"]}
     assert saved.is_file() and report["saved"] == str(saved)
 
@@ -169,3 +170,23 @@ def test_bad_options(capsys):
     assert "calibration batch" in run_error(
         capsys, "--model", FACTORY, "--input-shape", "3,28,28", "--backend", "ideal"
     )
+
+
+@pytest.mark.parametrize("dynamic", [False, True], ids=["static batch", "dynamic batch"])
+def test_an_export_archive_verifies_on_batch_inputs_of_its_input_shape(capsys, omniglot, tmp_path,
+                                                                       dynamic):
+    path = tmp_path / "omniglot.pt2"
+    shapes = {"x": {0: torch.export.Dim("batch", min=2)}} if dynamic else None
+    torch.export.save(torch.export.export(omniglot, (torch.rand(4, 1, 28, 28),),
+                                          dynamic_shapes=shapes), path)
+    report = deploy_json(capsys, str(path), "--backend", "ideal", "--verify", "--batch", "10")
+    # a static archive runs 4 at a time: 10 inputs become 12
+    assert report["verify"]["batch"] == (10 if dynamic else 12)
+    assert report["verify"]["relative_error"] < 1e-4
+
+
+def test_batch_help_says_what_verification_uses(capsys):
+    with pytest.raises(SystemExit):
+        main(["deploy", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "export archive's input shape" in text and "again for --verify" in text
