@@ -6,8 +6,10 @@
 For each model — the study's Omniglot CNN (2 cores) and a VGG-style CNN (3 × 32 × 32 inputs,
 five 3×3 convs of 64–256 channels and a dense head: 557,898 cells on 11 cores) — it times
 ``nmhw.deploy`` on a batch of 32 uniform [0, 1) inputs (the ``nmhw deploy`` default) without and
-with output calibration, and measures the output's relative error against software on a
-held-out batch of 32. Each measurement runs in a fresh process, after an untimed warm-up
+with output calibration, then also the first forward pass of a held-out batch of 32 (a core's
+first MVMs set it up: ``pcm`` draws its read-noise table, which calibration otherwise pays), and
+measures the output's relative error against software on that batch. Ratios are medians of
+each process's with / without. Each measurement runs in a fresh process, after an untimed warm-up
 deployment (numba compiles its kernels once per process). With ``--baseline DIR``, a source tree
 of another revision (``git archive REV | tar -x -C DIR``), the same measurements run there too,
 the two trees taking turns, so load on the machine hits both alike; medians are printed.
@@ -68,6 +70,9 @@ def measure(model_name: str, backend: str, seed: int, threads: int) -> dict[str,
         chip = deploy(model, backend=backend, cores=cores, seed=seed, calibration=batch,
                       calibrate_outputs=gains)
         out[f"{label}_s"] = time.perf_counter() - start
+        with torch.no_grad():
+            chip(held_out)  # a core's first MVMs set it up (pcm: its read-noise table)
+        out[f"{label}_first_s"] = time.perf_counter() - start
         out[f"{label}_error"] = chip.verify(model, held_out).relative_error
         chip.close()
     return out
@@ -103,8 +108,9 @@ def main() -> None:
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s), "
           f"torch {torch.__version__}; backend {args.backend}, batch {BATCH}, seed {args.seed}, "
           f"{args.repeats} process(es) per row; medians")
-    print(f"{'model':9} {'tree':10} {'deploy without':>15} {'with gains':>11} {'ratio':>6} "
-          f"{'error without':>14} {'error with':>11}")
+    print(f"{'':20} {'deploy':^27} {'deploy + first forward':^27} {'output error':^24}")
+    print(f"{'model':9} {'tree':10} {'without':>9} {'with':>9} {'ratio':>7} "
+          f"{'without':>9} {'with':>9} {'ratio':>7} {'without':>11} {'with':>11}")
     for model in args.models:
         runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
         for _ in range(args.repeats):
@@ -112,9 +118,11 @@ def main() -> None:
                 runs[name].append(run_in(tree, model, args))
         for name, results in runs.items():
             m = {k: statistics.median(r[k] for r in results) for k in results[0]}
-            ratio = statistics.median(r["with_s"] / r["without_s"] for r in results)
-            print(f"{model:9} {name:10} {m['without_s']:14.2f}s {m['with_s']:10.2f}s {ratio:5.2f}x "
-                  f"{m['without_error']:14.4f} {m['with_error']:11.4f}")
+            ratio, first = (statistics.median(r[f"with{k}"] / r[f"without{k}"] for r in results)
+                            for k in ("_s", "_first_s"))
+            print(f"{model:9} {name:10} {m['without_s']:8.2f}s {m['with_s']:8.2f}s {ratio:6.2f}x "
+                  f"{m['without_first_s']:8.2f}s {m['with_first_s']:8.2f}s {first:6.2f}x "
+                  f"{m['without_error']:11.4f} {m['with_error']:11.4f}")
 
 
 if __name__ == "__main__":

@@ -237,6 +237,24 @@ class MVMCore(abc.ABC):
         across the network) overrides it to keep several batches in flight at once."""
         return [self.matvec(x, rows=rows, cols=cols) for x in xs]
 
+    def matvec_at_gains(
+        self, x: Any, gains: Iterable[float], *, rows: Region = None, cols: Region = None
+    ) -> list[torch.Tensor]:
+        """``matvec(x)`` with these columns' output gain set to each of ``gains`` in turn, one
+        result per gain; the columns keep their own gains. It is what output calibration
+        measures. This default sets each gain and runs ``matvec``; a backend whose converters
+        follow an analog product (``pcm``) overrides it to compute that product once."""
+        cs = self._region(cols, self.config.cols, "cols")
+        previous = self.output_gain[cs]
+        try:
+            out = []
+            for gain in gains:
+                self.set_output_gain(gain, cols=cs)
+                out.append(self.matvec(x, rows=rows, cols=cs))
+            return out
+        finally:
+            self.set_output_gain(previous, cols=cs)
+
     def set_output_gain(self, gain: Any, *, cols: Region = None) -> None:
         """Narrow the output converters' range of these columns by ``gain`` (> 1: finer steps
         that clip sooner; 1: the backend's own range), one value or one per column.

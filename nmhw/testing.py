@@ -113,6 +113,20 @@ class CoreConformance:
         for got, want in zip(many, looped):
             assert got.shape == want.shape and torch.equal(got, want)
 
+    def test_matvec_at_gains_gives_one_result_per_gain_and_keeps_the_gains(self, make_core):
+        """What output calibration measures: a matvec per gain, the columns' gains unchanged."""
+        w = self.weights(self.block_shape)
+        r, c = self.block_shape
+        x = self.weights((6, r), seed=12)
+        core = make_core(seed=13)
+        core.program(w)
+        core.set_output_gain(2.0, cols=(0, 1))
+        before = core.output_gain
+        ys = core.matvec_at_gains(x, [0.5, 1.0, 4.0], rows=(0, r), cols=(0, c))
+        assert len(ys) == 3 and all(y.shape == (6, c) for y in ys)
+        assert torch.equal(core.output_gain, before)
+        assert relative_error(ys[1], x @ w) <= self.rtol(core)  # gain 1: the backend's range
+
     def test_output_gain_is_checked_and_kept_in_the_state(self, make_core, tmp_path):
         core = make_core(seed=3)
         w = self.weights(core.shape)

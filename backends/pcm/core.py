@@ -53,6 +53,7 @@ from backends.pcm import cost, device, kernels
 from backends.pcm.config import PCMConfig
 from nmhw import MVMCore
 from nmhw.constants import ADC_BITS, DAC_BITS
+from nmhw.errors import CoreInputError
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -293,6 +294,36 @@ class PCMCore(MVMCore):
             self._readout(qq, rows, cols, gain, offset, in_scale, y[start : start + qq.shape[1]])
         self._count(**cost.mvm_counters(self.config.mvm_phases, x.shape[1], y.shape[1], x.shape[0]))
         return y
+
+    def matvec_at_gains(self, x, gains, *, rows=None, cols=None):
+        """The base class's results with one DAC pass and one array product for all gains:
+        the gain only narrows the ADC, so the product in ADC codes scales with it (its noise
+        variance with its square), and each gain's readout draws its own read noise, as a
+        separate ``matvec`` would. Counted as one MVM per gain, as the chip would run them."""
+        if not self._fused:
+            return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
+        rs = self._region(rows, self.config.rows, "rows")
+        cs = self._region(cols, self.config.cols, "cols")
+        xt, squeeze = self._as_batch(x, rs)
+        gains = [float(g) for g in gains]
+        if not all(g > 0 and g < float("inf") for g in gains):
+            raise CoreInputError(f"gains must be finite and positive, got {gains}")
+        out_device, xt = xt.device, xt.to(self.device)
+        eff, dtype = self._effective(), self._array_dtype(xt.shape[0])
+        ratios = [g / self._output_gain[cs] for g in gains]  # per column: new gain / current
+        ys = [torch.empty((xt.shape[0], cs.stop - cs.start), device=self.device) for _ in gains]
+        for start in range(0, xt.shape[0], MVM_CHUNK):
+            qq, in_scale = self._dac(xt[start : start + MVM_CHUNK], dtype)
+            products = torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float()
+            for y, r in zip(ys, ratios):
+                scale = torch.stack((r, r * r))[: qq.shape[0], None, :]
+                noise = self._standard_normal(tuple(products.shape[1:])) if qq.shape[0] == 2 else None
+                kernels.readout(products * scale, noise, eff.out_gain[cs] / r, eff.out_offset[cs],
+                                in_scale, out=y[start : start + qq.shape[1]])
+        n, vectors = len(gains), len(gains) * xt.shape[0]
+        self._count(mvms=vectors, matvec_calls=n,
+                    **cost.mvm_counters(self.config.mvm_phases, xt.shape[1], cs.stop - cs.start, vectors))
+        return [(y[0] if squeeze else y).to(out_device) for y in ys]
 
     # ------------------------------------------------------------------ drift compensation
     def _drift_correct(self):

@@ -167,41 +167,34 @@ def _column_groups(probes: list[_Probe]) -> list[tuple[MVMCore, tuple[int, int],
 
 def _best_gain(core: MVMCore, cols: tuple[int, int], probes: list[_Probe]) -> float:
     """The gain of ``OUTPUT_GAINS`` with the least summed relative squared error of the probes'
-    outputs (two rounds, see the module doc), set on ``cols``; the columns' previous gains if a
-    measurement fails."""
-    previous = core.output_gain[cols[0] : cols[1]]
+    outputs (two rounds, see the module doc), set on ``cols``. Measuring leaves the columns'
+    gains as they were (``MVMCore.matvec_at_gains``), so a failed measurement changes none."""
     first, rest = zip(*(p.split() for p in probes))
-    try:
-        errors = {g: _squared_errors(core, cols, g, first) for g in OUTPUT_GAINS}
-        if any(r is not None for r in rest):
-            finalists = sorted(OUTPUT_GAINS, key=lambda g: _relative(errors[g]))[:FINALISTS]
-            errors = {
-                g: errors[g] + _squared_errors(core, cols, g, rest)
-                for g in OUTPUT_GAINS  # in this order: the earliest of equals wins
-                if g in finalists
-            }
-    except BaseException:
-        core.set_output_gain(previous, cols=cols)
-        raise
+    errors = dict(zip(OUTPUT_GAINS, _squared_errors(core, OUTPUT_GAINS, first)))
+    if any(r is not None for r in rest):
+        best_first = sorted(OUTPUT_GAINS, key=lambda g: _relative(errors[g]))[:FINALISTS]
+        finalists = [g for g in OUTPUT_GAINS if g in best_first]  # the earliest of equals wins
+        more = _squared_errors(core, finalists, rest)
+        errors = {g: errors[g] + e for g, e in zip(finalists, more)}
     best = min(errors, key=lambda g: _relative(errors[g]))  # ties: the first, 1 before others
     core.set_output_gain(best, cols=cols)
     return best
 
 
 def _squared_errors(
-    core: MVMCore, cols: tuple[int, int], gain: float, probes: Sequence[_Probe | None]
-) -> torch.Tensor:
-    """Per probe, the summed squared error of its outputs at ``gain`` and the summed squared
+    core: MVMCore, gains: Sequence[float], probes: Sequence[_Probe | None]
+) -> list[torch.Tensor]:
+    """Per gain, per probe the summed squared error of its outputs and the summed squared
     exact products, (probes, 2) in float64; zeros for a missing probe."""
-    core.set_output_gain(gain, cols=cols)
-    sums = torch.zeros(len(probes), 2, dtype=torch.float64)
+    sums = torch.zeros(len(gains), len(probes), 2, dtype=torch.float64)
     for i, p in enumerate(probes):
         if p is not None:
             f = p.fragment
-            y = core.matvec(p.x, rows=f.core_rows, cols=f.core_cols).cpu()
-            sums[i, 0] = float((y - p.exact).square_().sum(dtype=torch.float64))
-            sums[i, 1] = p.exact_sq
-    return sums
+            outputs = core.matvec_at_gains(p.x, gains, rows=f.core_rows, cols=f.core_cols)
+            for k, y in enumerate(outputs):
+                sums[k, i, 0] = float((y.cpu() - p.exact).square_().sum(dtype=torch.float64))
+                sums[k, i, 1] = p.exact_sq
+    return list(sums)
 
 
 def _relative(sums: torch.Tensor) -> float:

@@ -295,3 +295,42 @@ def test_bad_config_is_refused():
         nmhw.create_core("pcm", preset="nope")
     with pytest.raises(nmhw.ConfigError):
         nmhw.create_core("pcm", adc_headroom=0)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["one product for all gains", "a matvec per gain"])
+def test_matvec_at_gains_is_matvec_at_each_gain_and_keeps_the_gains(fused, monkeypatch):
+    """The results match a matvec at each gain (error against the exact product alike), the
+    columns keep their gains, and a failure midway leaves them as they were."""
+    options = {} if fused else {"mvm_phases": 1, "one_phase_asymmetry": 0.01}  # the torch path
+    g = torch.Generator().manual_seed(0)
+    w, x = torch.randn(256, 256, generator=g) * 0.3, torch.rand(512, 256, generator=g) * 0.2
+    a, b = (nmhw.create_core("pcm", seed=5, **options) for _ in range(2))
+    for core in (a, b):
+        core.program(w)
+        core.set_output_gain(2.0, cols=(0, 128))
+    gains, region = [0.5, 1.0, 4.0, 8.0], {"rows": (0, 256), "cols": (0, 200)}
+    before = a.output_gain
+    mvms = a.stats["mvms"]
+    together = a.matvec_at_gains(x, gains, **region)
+    assert torch.equal(a.output_gain, before) and a.stats["mvms"] - mvms == 4 * 512
+    exact = x @ w[:, :200]
+    for gain, y in zip(gains, together):
+        b.set_output_gain(gain, cols=(0, 200))
+        alone = b.matvec(x, **region)
+        assert y.shape == alone.shape
+        e_together, e_alone = relative_error(y, exact), relative_error(alone, exact)
+        assert abs(e_together - e_alone) < 0.1 * e_alone + 1e-3
+    if not fused:
+        calls = {"n": 0}
+        matvec = type(a).matvec
+
+        def failing(self, *args, **kwargs):
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise RuntimeError("the link went down")
+            return matvec(self, *args, **kwargs)
+
+        monkeypatch.setattr(type(a), "matvec", failing)
+        with pytest.raises(RuntimeError, match="link went down"):
+            a.matvec_at_gains(x, gains, **region)
+        assert torch.equal(a.output_gain, before)

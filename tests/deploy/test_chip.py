@@ -225,15 +225,15 @@ def test_fragments_sharing_columns_share_one_gain_and_a_failed_measurement_is_un
     shared = gains[b.col : b.col + b.n_cols]
     assert bool((shared == shared[0]).all()) and bool((gains[a.col : a.col + a.n_cols] == shared[0]).all())
     calls = {"n": 0}
-    real = type(chip.cores[0]).matvec
+    real = type(chip.cores[0]).matvec_at_gains
 
     def failing(self, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 5:
+        if calls["n"] == 2:
             raise RuntimeError("the link went down")
         return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(type(chip.cores[0]), "matvec", failing)
+    monkeypatch.setattr(type(chip.cores[0]), "matvec_at_gains", failing)
     with pytest.raises(RuntimeError, match="link went down"):
         chip.calibrate_output_gains(x)
     assert torch.equal(chip.cores[0].output_gain, gains)
