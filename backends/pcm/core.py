@@ -298,8 +298,8 @@ class PCMCore(MVMCore):
     def matvec_at_gains(self, x, gains, *, rows=None, cols=None):
         """The base class's results with one DAC pass and one array product for all gains:
         the gain only narrows the ADC, so the product in ADC codes scales with it (its noise
-        variance with its square), and each gain's readout draws its own read noise, as a
-        separate ``matvec`` would. Counted as one MVM per gain, as the chip would run them."""
+        variance with its square), and each gain's readout draws its own read noise, the draws
+        of ``matvec`` at each gain in turn (results equal to those but for float rounding). Counted as one MVM per gain, as the chip would run them."""
         if not self._fused:
             return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
         rs = self._region(rows, self.config.rows, "rows")
@@ -311,15 +311,21 @@ class PCMCore(MVMCore):
         out_device, xt = xt.device, xt.to(self.device)
         eff, dtype = self._effective(), self._array_dtype(xt.shape[0])
         ratios = [g / self._output_gain[cs] for g in gains]  # per column: new gain / current
-        ys = [torch.empty((xt.shape[0], cs.stop - cs.start), device=self.device) for _ in gains]
+        chunks = []  # per chunk: its start, array products and input scale
         for start in range(0, xt.shape[0], MVM_CHUNK):
             qq, in_scale = self._dac(xt[start : start + MVM_CHUNK], dtype)
-            products = torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float()
-            for y, r in zip(ys, ratios):
-                scale = torch.stack((r, r * r))[: qq.shape[0], None, :]
-                noise = self._standard_normal(tuple(products.shape[1:])) if qq.shape[0] == 2 else None
-                kernels.readout(products * scale, noise, eff.out_gain[cs] / r, eff.out_offset[cs],
-                                in_scale, out=y[start : start + qq.shape[1]])
+            chunks.append((start, torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float(),
+                           in_scale))
+        ys = []
+        for r in ratios:  # gain by gain, chunk by chunk: the noise draws of matvecs in a loop
+            y = torch.empty((xt.shape[0], cs.stop - cs.start), device=self.device)
+            for start, products, in_scale in chunks:
+                noisy = products.shape[0] == 2
+                noise = self._standard_normal(tuple(products.shape[1:])) if noisy else None
+                scaled = products * torch.stack((r, r * r))[: products.shape[0], None, :]
+                kernels.readout(scaled, noise, eff.out_gain[cs] / r, eff.out_offset[cs], in_scale,
+                                out=y[start : start + products.shape[1]])
+            ys.append(y)
         n, vectors = len(gains), len(gains) * xt.shape[0]
         self._count(mvms=vectors, matvec_calls=n,
                     **cost.mvm_counters(self.config.mvm_phases, xt.shape[1], cs.stop - cs.start, vectors))

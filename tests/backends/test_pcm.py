@@ -334,3 +334,24 @@ def test_matvec_at_gains_is_matvec_at_each_gain_and_keeps_the_gains(fused, monke
         with pytest.raises(RuntimeError, match="link went down"):
             a.matvec_at_gains(x, gains, **region)
         assert torch.equal(a.output_gain, before)
+
+
+def test_matvec_at_gains_draws_what_matvecs_at_each_gain_draw():
+    """Two cores of one seed: one call for all gains, or a matvec per gain; the same noise
+    draws, so the results agree but for float rounding, and the cores stay in step."""
+    g = torch.Generator().manual_seed(1)
+    w, x = torch.randn(256, 256, generator=g) * 0.3, torch.rand(2500, 256, generator=g) * 0.2
+    a, b = (nmhw.create_core("pcm", seed=8) for _ in range(2))
+    for core in (a, b):
+        core.program(w)
+    gains = [1.0, 3.0, 0.75]
+    together = a.matvec_at_gains(x, gains)
+    alone = []
+    for gain in gains:
+        b.set_output_gain(gain)
+        alone.append(b.matvec(x))
+    b.set_output_gain(1.0)
+    for y, z in zip(together, alone):  # float rounding of the scales; rarely one ADC step
+        close = (y - z).abs() <= 1e-5 * z.abs() + 1e-7
+        assert close.float().mean() > 0.999
+    assert torch.equal(a.matvec(x[:5]), b.matvec(x[:5]))  # the generators stayed in step
