@@ -90,7 +90,9 @@ def run_in(tree: Path, model: str, args: argparse.Namespace) -> dict[str, float]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--models", nargs="+", choices=list(MODELS), default=list(MODELS))
     p.add_argument("--repeats", type=int, default=3, help="processes per model and tree")
     p.add_argument("--baseline", type=Path, help="source tree of the revision to compare with")

@@ -7,7 +7,8 @@ commands. Software runs first, as the reference. Backends are any registered one
 third-party plugin or a chip behind ``nmhw serve`` included:
 
     python examples/eprop_robot_arm.py [--trajectories 4] [--plot eprop_example.png]
-        [--backend NAME[:KEY=VALUE,...] ...]   e.g. --backend remote:url=127.0.0.1:5555,token_file=token
+        [--backend NAME[:KEY=VALUE,...] ...]
+        e.g. --backend noisy --backend remote:url=127.0.0.1:5555,token_file=token
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def plot_paths(results: list[EvaluationResult], path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
     last = results[-1]
     lines = [("target", results[0].tasks.position_m[0], {"color": "k", "lw": 2.5})]
-    lines += [(f"{r.extra['label']} (arm)", r.paths_m["kinematic"][0], {"lw": 1.3}) for r in results]
+    lines += [(f"{r.extra['label']} (arm)", r.paths_m["kinematic"][0], {"lw": 1.3})
+              for r in results]
     lines.append((f"{last.extra['label']} (simulated robot)", last.paths_m["physical"][0],
                   {"ls": ":", "lw": 1.8}))
     for ax, (j, view) in zip(axes, ((1, "seen from above"), (2, "seen from the side"))):

@@ -6,7 +6,8 @@ delta-rule updates, printing query accuracy after each update. Backends are any 
 ones, a third-party plugin or a chip behind ``nmhw serve`` included:
 
     python examples/maml_omniglot.py [--tasks 20] [--model 32bit-noise]
-        [--backend NAME[:KEY=VALUE,...] ...]   e.g. --backend remote:url=127.0.0.1:5555,token_file=token
+        [--backend NAME[:KEY=VALUE,...] ...]
+        e.g. --backend noisy --backend remote:url=127.0.0.1:5555,token_file=token
 """
 
 from __future__ import annotations

@@ -41,20 +41,29 @@ def _parser(prog):
     return build_parser()
 
 
-@pytest.mark.parametrize("prog,argv", COMMANDS_WITH_ONE_BACKEND, ids=lambda v: " ".join(v) if isinstance(v, list) else v)
+def _command(argv):
+    return " ".join(argv) if isinstance(argv, list) else argv
+
+
+@pytest.mark.parametrize("prog,argv", COMMANDS_WITH_ONE_BACKEND, ids=_command)
 def test_backend_option_is_the_spelling_and_backend_config_its_alias(prog, argv):
     from nmhw.cli.options import backend_config
 
     parser = _parser(prog)
-    spelled = parser.parse_args([*argv, "--backend-option", "weight_bits=4", "--backend-option", "x=a"])
+    spelled = parser.parse_args(
+        [*argv, "--backend-option", "weight_bits=4", "--backend-option", "x=a"]
+    )
     alias = parser.parse_args([*argv, "--backend-config", '{"weight_bits": 4, "x": "a"}'])
     assert backend_config(spelled, {}) == backend_config(alias, {}) == {"weight_bits": 4, "x": "a"}
-    both = parser.parse_args([*argv, "--backend-config", '{"weight_bits": 4}', "--backend-option", "weight_bits=2"])
-    assert backend_config(both, {"seed_like": 1}) == {"seed_like": 1, "weight_bits": 2}  # the pair wins
-    help_text = parser._subparsers._group_actions[0].choices[argv[0]].format_help()
+    both = parser.parse_args(
+        [*argv, "--backend-config", '{"weight_bits": 4}', "--backend-option", "weight_bits=2"]
+    )
+    # the spec's options first, then the JSON, then the pairs: the last word wins
+    assert backend_config(both, {"seed_like": 1}) == {"seed_like": 1, "weight_bits": 2}
+    command = parser._subparsers._group_actions[0].choices[argv[0]]
     if prog == "l2l":
-        help_text = parser._subparsers._group_actions[0].choices[argv[0]]._subparsers._group_actions[
-            0].choices[argv[1]].format_help()
+        command = command._subparsers._group_actions[0].choices[argv[1]]
+    help_text = command.format_help()
     assert "--backend-option KEY=VALUE" in help_text and "alias" in help_text
 
 

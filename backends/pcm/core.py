@@ -299,7 +299,8 @@ class PCMCore(MVMCore):
         """The base class's results with one DAC pass and one array product for all gains:
         the gain only narrows the ADC, so the product in ADC codes scales with it (its noise
         variance with its square), and each gain's readout draws its own read noise, the draws
-        of ``matvec`` at each gain in turn (results equal to those but for float rounding). Counted as one MVM per gain, as the chip would run them."""
+        of ``matvec`` at each gain in turn (results equal to those but for float rounding).
+        Counted as one MVM per gain, as the chip would run them."""
         if not self._fused:
             return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
         rs = self._region(rows, self.config.rows, "rows")
@@ -327,8 +328,10 @@ class PCMCore(MVMCore):
                                 out=y[start : start + products.shape[1]])
             ys.append(y)
         n, vectors = len(gains), len(gains) * xt.shape[0]
-        self._count(mvms=vectors, matvec_calls=n,
-                    **cost.mvm_counters(self.config.mvm_phases, xt.shape[1], cs.stop - cs.start, vectors))
+        counters = cost.mvm_counters(
+            self.config.mvm_phases, xt.shape[1], cs.stop - cs.start, vectors
+        )
+        self._count(mvms=vectors, matvec_calls=n, **counters)
         return [(y[0] if squeeze else y).to(out_device) for y in ys]
 
     # ------------------------------------------------------------------ drift compensation

@@ -5,8 +5,9 @@ the hosted core's shape, so ``describe()`` is the *server's* description (its ba
 bit widths) and the deploy stack plans against the real device. The server owns the core's
 state: ``state_dict()`` fetches it, ``load_state_dict()`` sends it, ``stats`` and ``time_s``
 are read from it, and randomness comes from the server's cores: the client's ``seed`` reseeds
-them only with ``fresh_session``, which starts the hosted core afresh with that seed. Inputs are checked by the server's core; the client converts (and so checks) only
-what does not travel as it is, so a float32 batch is not scanned twice.
+them only with ``fresh_session``, which starts the hosted core afresh with that seed. Inputs
+are checked by the server's core; the client converts (and so checks) only what does not
+travel as it is, so a float32 batch is not scanned twice.
 """
 
 from __future__ import annotations

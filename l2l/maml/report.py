@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import platform
@@ -187,7 +188,7 @@ def _plot_histograms(results: dict[str, list[dict]], path: Path) -> None:
                 ax.set_axis_off()
                 continue
             edges = r["head_weight_histograms"]["edges"]
-            centres = [(a + b) / 2 for a, b in zip(edges, edges[1:])]
+            centres = [(a + b) / 2 for a, b in itertools.pairwise(edges)]
             width = 0.8 * (edges[1] - edges[0]) / steps  # a bin's bars fill 80 % of its width
             for s, fractions in enumerate(r["head_weight_histograms"]["fractions"]):
                 ax.bar([c + (s - (steps - 1) / 2) * width for c in centres],

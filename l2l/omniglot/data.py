@@ -180,7 +180,8 @@ def locate(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path:
         raise DataNotFoundError(
             f"{named}: neither that folder nor its omniglot/ subfolder holds {name}.zip or "
             f"{name}/ ({', '.join(map(str, search_dirs(data_dir)))}); name the folder that holds "
-            "images_background.zip and images_evaluation.zip (or their extracted folders), or its parent"
+            "images_background.zip and images_evaluation.zip (or their extracted folders), "
+            "or its parent"
         )
     return download(name, cache_dir() / "omniglot")
 

@@ -107,6 +107,8 @@ def backend_config(args: argparse.Namespace, spec_options: dict[str, Any]) -> di
         except ValueError as exc:
             raise ConfigError(f"--backend-config is not JSON: {exc}") from None
         if not isinstance(given, dict):
-            raise ConfigError("--backend-config must be a JSON object of the backend's config fields")
+            raise ConfigError(
+                "--backend-config must be a JSON object of the backend's config fields"
+            )
         config.update(given)
     return {**config, **backend_options(args.backend_option)}

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-from typing import Any
 
 import torch
 

@@ -102,7 +102,8 @@ def calibrate_output_gains(
         for f in hw.plan.fragments:
             if hw.cores[f.core].describe().output_bits is not None:
                 x, _ = hw.fragment_inputs(f, inputs)
-                probes.append(_Probe.of(hw, f, x, x @ matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]))
+                block = matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]
+                probes.append(_Probe.of(hw, f, x, x @ block))
     groups = _column_groups(probes)
     if progress is not None:
         progress(0, len(groups))
@@ -125,7 +126,10 @@ def calibrate_output_gains(
 
 def _measured(layers: Sequence[HardwareMVM]) -> list[HardwareMVM]:
     """The layers with a fragment on a core that digitises its outputs."""
-    return [hw for hw in layers if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)]
+    return [
+        hw for hw in layers
+        if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)
+    ]
 
 
 class _Probe(NamedTuple):
@@ -138,7 +142,9 @@ class _Probe(NamedTuple):
     exact_sq: float  # the exact products' summed squares
 
     @classmethod
-    def of(cls, hw: HardwareMVM, fragment: Fragment, x: torch.Tensor, exact: torch.Tensor) -> _Probe:
+    def of(
+        cls, hw: HardwareMVM, fragment: Fragment, x: torch.Tensor, exact: torch.Tensor
+    ) -> _Probe:
         return cls(hw, fragment, x, exact, float(exact.square().sum(dtype=torch.float64)))
 
     def split(self) -> tuple[_Probe, _Probe | None]:

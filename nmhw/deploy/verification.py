@@ -87,7 +87,9 @@ def verify(
         max_abs_error=at_output.max_abs_error,
         relative_error=at_output.relative_error,
         layers={
-            n: ErrorStats.between(torch.cat(captured["hardware"][n]), torch.cat(captured["software"][n]))
+            n: ErrorStats.between(
+                torch.cat(captured["hardware"][n]), torch.cat(captured["software"][n])
+            )
             for n in layers
             if n in captured["hardware"]
         },

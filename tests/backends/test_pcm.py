@@ -297,7 +297,8 @@ def test_bad_config_is_refused():
         nmhw.create_core("pcm", adc_headroom=0)
 
 
-@pytest.mark.parametrize("fused", [True, False], ids=["one product for all gains", "a matvec per gain"])
+@pytest.mark.parametrize("fused", [True, False],
+                         ids=["one product for all gains", "a matvec per gain"])
 def test_matvec_at_gains_is_matvec_at_each_gain_and_keeps_the_gains(fused, monkeypatch):
     """The results match a matvec at each gain (error against the exact product alike), the
     columns keep their gains, and a failure midway leaves them as they were."""
