@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=args.json)
-    console.width = max(console.width, 100)  # the tables need 100 columns; pipes report 80
+    console.width = max(console.width, 110)  # the tables need 110 columns; pipes report 80
     started = time.perf_counter()
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
     for spec in dict.fromkeys(["ideal", args.backend]):
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
 def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
     table = Table(title="Few-shot Omniglot, 5-way 5-shot: query accuracy (%) after each on-chip update")
-    table.add_column("backend")
+    table.add_column("backend", no_wrap=True)
     for step in range(5):
         table.add_column(f"step {step}", justify="right")
     table.add_column("devices", justify="right")
@@ -82,7 +82,7 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
 def eprop_table(rows: dict[str, dict[str, Any]]) -> Table:
     table = Table(title="One-shot robot arm: RMSE after the single on-chip update (ω in rad/s)")
     for column in ("run", "ω base", "ω shoulder", "arm (cm)", "robot (cm)", "ω before", "devices"):
-        table.add_column(column, justify="right")
+        table.add_column(column, justify="right", no_wrap=column == "run")
     for s in rows.values():
         by_arm = s["rmse_position_cm_by_arm"]
         physical = next((v["mean"] for a, v in by_arm.items() if a != "kinematic"), float("nan"))
