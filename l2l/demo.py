@@ -18,6 +18,7 @@ from rich.table import Table
 
 from l2l.eprop import evaluate as eprop
 from l2l.maml import evaluate as maml
+from l2l.omniglot.data import DATA_DIR_HELP
 from nmhw.cli.options import backend_spec
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
@@ -32,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
     p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data-dir", help="Omniglot zips or folder (else $NMHW_DATA_DIR, cache, download)")
+    p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument("--maml-checkpoint",
                    help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -41,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     console = Console(stderr=args.json)
-    console.width = max(console.width, 100)  # the tables need 100 columns; pipes report 80
+    console.width = max(console.width, 110)  # the tables need 110 columns; pipes report 80
     started = time.perf_counter()
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
     for spec in dict.fromkeys(["ideal", args.backend]):
@@ -67,13 +68,13 @@ def run(args: argparse.Namespace) -> int:
 
 def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
     table = Table(title="Few-shot Omniglot, 5-way 5-shot: query accuracy (%) after each on-chip update")
-    table.add_column("backend")
+    table.add_column("backend", no_wrap=True)
     for step in range(5):
         table.add_column(f"step {step}", justify="right")
     table.add_column("devices", justify="right")
-    for backend, r in rows.items():
+    for r in rows.values():
         cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
-        table.add_row(backend, *cells, f"{r['devices_per_update']:,}")
+        table.add_row(r["label"], *cells, f"{r['devices_per_update']:,}")
     first = next(iter(rows.values()))
     table.caption = (f"{first['tasks']} unseen tasks, {first['model']} model; "
                      f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
@@ -83,13 +84,13 @@ def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
 def eprop_table(rows: dict[str, dict[str, Any]]) -> Table:
     table = Table(title="One-shot robot arm: RMSE after the single on-chip update (ω in rad/s)")
     for column in ("run", "ω base", "ω shoulder", "arm (cm)", "robot (cm)", "ω before", "devices"):
-        table.add_column(column, justify="right")
-    for backend, s in rows.items():
+        table.add_column(column, justify="right", no_wrap=column == "run")
+    for s in rows.values():
         by_arm = s["rmse_position_cm_by_arm"]
         physical = next((v["mean"] for a, v in by_arm.items() if a != "kinematic"), float("nan"))
         before = s["before_update"]["rmse_velocity"]
         table.add_row(
-            backend,
+            s["label"],
             f"{s['rmse_velocity'][0]:.3f}±{s['rmse_velocity_std'][0]:.3f}",
             f"{s['rmse_velocity'][1]:.3f}±{s['rmse_velocity_std'][1]:.3f}",
             f"{s['rmse_position_cm']:.2f}±{s['rmse_position_cm_std']:.2f}",

@@ -23,3 +23,86 @@ def test_spec_round_trips_through_its_label():
 def test_malformed_specs_say_how_to_write_them(bad):
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         backend_spec(bad)
+
+
+COMMANDS_WITH_ONE_BACKEND = [
+    ("nmhw", ["deploy", "--backend", "quantized"]),
+    ("nmhw", ["serve", "--backend", "quantized"]),
+    ("l2l", ["maml", "evaluate", "--backend", "quantized"]),
+    ("l2l", ["eprop", "evaluate", "--backend", "quantized"]),
+]
+
+
+def _parser(prog):
+    if prog == "nmhw":
+        from nmhw.cli import build_parser
+    else:
+        from l2l.cli import build_parser
+    return build_parser()
+
+
+def _command(argv):
+    return " ".join(argv) if isinstance(argv, list) else argv
+
+
+@pytest.mark.parametrize("prog,argv", COMMANDS_WITH_ONE_BACKEND, ids=_command)
+def test_backend_option_is_the_spelling_and_backend_config_its_alias(prog, argv):
+    from nmhw.cli.options import backend_config
+
+    parser = _parser(prog)
+    spelled = parser.parse_args(
+        [*argv, "--backend-option", "weight_bits=4", "--backend-option", "x=a"]
+    )
+    alias = parser.parse_args([*argv, "--backend-config", '{"weight_bits": 4, "x": "a"}'])
+    assert backend_config(spelled, {}) == backend_config(alias, {}) == {"weight_bits": 4, "x": "a"}
+    both = parser.parse_args(
+        [*argv, "--backend-config", '{"weight_bits": 4}', "--backend-option", "weight_bits=2"]
+    )
+    # the spec's options first, then the JSON, then the pairs: the last word wins
+    assert backend_config(both, {"seed_like": 1}) == {"seed_like": 1, "weight_bits": 2}
+    command = parser._subparsers._group_actions[0].choices[argv[0]]
+    if prog == "l2l":
+        command = command._subparsers._group_actions[0].choices[argv[1]]
+    help_text = command.format_help()
+    assert "--backend-option KEY=VALUE" in help_text and "alias" in help_text
+
+
+@pytest.mark.parametrize("text,message", [("{", "not JSON"), ("[1]", "JSON object")])
+def test_a_bad_backend_config_is_one_clear_error(text, message):
+    from nmhw.cli.options import backend_config
+
+    args = _parser("nmhw").parse_args(["deploy", "--backend", "ideal", "--backend-config", text])
+    with pytest.raises(ConfigError, match=message):
+        backend_config(args, {})
+
+
+def test_maml_help_summary_names_every_subcommand(capsys):
+    with pytest.raises(SystemExit):
+        _parser("l2l").parse_args(["maml", "--help"])
+    summary = capsys.readouterr().out.split("positional arguments")[0]
+    for command in ("train", "evaluate", "info", "report"):
+        assert command in summary
+
+
+def test_backend_lists_default_to_every_local_backend_and_keep_their_options():
+    import argparse
+
+    from nmhw.cli.options import add_backend_list, backend_list
+    from nmhw.registry import available_backends, local_backends
+
+    parser = argparse.ArgumentParser()
+    add_backend_list(parser)
+    assert "remote" in available_backends() and "remote" not in local_backends()
+    assert backend_list(parser.parse_args([])) == [(name, {}) for name in local_backends()]
+    assert " ".join(local_backends()) in parser.format_help().replace("\n", " ").replace("  ", " ")
+    given = parser.parse_args(["--backend", "pcm:preset=pcmlike", "--backend", "ideal"])
+    assert backend_list(given) == [("pcm", {"preset": "pcmlike"}), ("ideal", {})]
+
+
+def test_a_remote_backend_is_labelled_by_the_hosted_backend_and_host():
+    from nmhw.cli.options import display_label
+
+    config = {"url": "tcp://127.0.0.1:5555", "token_file": "/home/me/secret-token"}
+    assert display_label("remote", config, "pcm") == "pcm @ 127.0.0.1:5555"
+    assert display_label("pcm", {"preset": "pcmlike"}, "pcm") == "pcm:preset=pcmlike"
+    assert display_label("ideal", {}) == "ideal"

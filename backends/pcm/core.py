@@ -52,6 +52,7 @@ from backends.pcm import cost, device, kernels
 from backends.pcm.config import PCMConfig
 from nmhw import MVMCore
 from nmhw.constants import ADC_BITS, DAC_BITS
+from nmhw.errors import CoreInputError
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
 
@@ -70,10 +71,23 @@ bfloat16 setup outweighs what it saves)."""
 
 
 @dataclass(frozen=True)
-class _Effective:
-    """The array as it reads at one clock value, in DAC-code → ADC-code units."""
+class _Array:
+    """The devices as they read at one clock value, in weight units: what output gains leave alone
+    (so trying gains, as ``nmhw.deploy`` calibration does, recomputes none of the drift)."""
 
     key: tuple[float, int]
+    weights: torch.Tensor  # per cell
+    variance: torch.Tensor  # read-noise variance, weight units², per cell
+    pos: torch.Tensor | None  # positive-pair part of weights (1-phase asymmetry only)
+    neg: torch.Tensor | None
+    target_norm: torch.Tensor  # per column: the ADC's full scale at output gain 1 / headroom
+
+
+@dataclass(frozen=True)
+class _Effective:
+    """The array as it reads at one clock value and output gain, in DAC-code → ADC-code units."""
+
+    key: tuple[float, int, int]
     weights: torch.Tensor  # weight units, per cell
     variance: torch.Tensor  # read-noise variance, weight units², per cell
     codes: torch.Tensor  # (2, rows, cols): weights / (DAC_MAX · lsb) and variance / (DAC_MAX · lsb)²
@@ -111,7 +125,9 @@ class PCMCore(MVMCore):
         self.w_scale = torch.ones(self.shape, dtype=torch.float32, **kw)
         self.col_gain = torch.ones(self.config.cols, dtype=torch.float32, **kw)
         self.col_offset = torch.zeros(self.config.cols, dtype=torch.float32, **kw)
-        self._version = 0
+        self._version = 0  # bumped by whatever changes the devices or the column correction
+        self._gain_version = 0  # bumped by output gains
+        self._array: _Array | None = None
         self._cache: _Effective | None = None
         self._noise_table: torch.Tensor | None = None
         draws = self.config.read_noise_draws
@@ -152,13 +168,13 @@ class PCMCore(MVMCore):
 
     def _set_output_gain(self, gain, cols):
         super()._set_output_gain(gain, cols)
-        self._version += 1  # the ADC steps change
+        self._gain_version += 1  # the ADC steps change, the devices do not
 
     # ------------------------------------------------------------------ the array now
-    def _effective(self) -> _Effective:
+    def _array_now(self) -> _Array:
         key = (self.time_s, self._version)
-        if self._cache is not None and self._cache.key == key:
-            return self._cache
+        if self._array is not None and self._array.key == key:
+            return self._array
         p, cfg = self.preset, self.config
         age = (self.time_s - self.programmed_at_s).clamp_min(0.0)
         g_now = self.g_prog_uS * device.drift_factor(age, self.nu, p)
@@ -167,19 +183,32 @@ class PCMCore(MVMCore):
         sigma = device.read_sigma_uS(g_now, x_dev, age, p, cfg)
         to_w = self.w_scale / p.g_max_uS
         pos, neg = (g_now[0] + g_now[1]) * to_w, (g_now[2] + g_now[3]) * to_w
-        weights = pos - neg
-        variance = sigma.square().sum(0) * to_w.square()
-        full_scale = cfg.adc_headroom * torch.linalg.vector_norm(self.target, dim=0) / self._output_gain
+        asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0
+        self._array = _Array(
+            key=key,
+            weights=pos - neg,
+            variance=sigma.square().sum(0) * to_w.square(),
+            pos=pos if asym else None,
+            neg=neg if asym else None,
+            target_norm=torch.linalg.vector_norm(self.target, dim=0),
+        )
+        return self._array
+
+    def _effective(self) -> _Effective:
+        key = (self.time_s, self._version, self._gain_version)
+        if self._cache is not None and self._cache.key == key:
+            return self._cache
+        array = self._array_now()
+        full_scale = self.config.adc_headroom * array.target_norm / self._output_gain
         lsb = torch.where(full_scale > 0, full_scale, torch.ones_like(full_scale)) / ADC_MAX
         per_code = 1.0 / (DAC_MAX * lsb)
-        asym = cfg.mvm_phases == 1 and cfg.one_phase_asymmetry > 0
         self._cache = _Effective(
             key=key,
-            weights=weights,
-            variance=variance,
-            codes=torch.stack((weights * per_code, variance * per_code.square())),
-            pos_codes=pos * per_code if asym else None,
-            neg_codes=neg * per_code if asym else None,
+            weights=array.weights,
+            variance=array.variance,
+            codes=torch.stack((array.weights * per_code, array.variance * per_code.square())),
+            pos_codes=None if array.pos is None else array.pos * per_code,
+            neg_codes=None if array.neg is None else array.neg * per_code,
             lsb=lsb,
             out_gain=lsb * self.col_gain,
             out_offset=self.col_offset,
@@ -256,6 +285,45 @@ class PCMCore(MVMCore):
             self._readout(qq, rows, cols, gain, offset, in_scale, y[start : start + qq.shape[1]])
         self._count(**cost.mvm_counters(self.config.mvm_phases, x.shape[1], y.shape[1], x.shape[0]))
         return y
+
+    def matvec_at_gains(self, x, gains, *, rows=None, cols=None):
+        """The base class's results with one DAC pass and one array product for all gains:
+        the gain only narrows the ADC, so the product in ADC codes scales with it (its noise
+        variance with its square), and each gain's readout draws its own read noise, the draws
+        of ``matvec`` at each gain in turn (results equal to those but for float rounding).
+        Counted as one MVM per gain, as the chip would run them."""
+        if not self._fused:
+            return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
+        rs = self._region(rows, self.config.rows, "rows")
+        cs = self._region(cols, self.config.cols, "cols")
+        xt, squeeze = self._as_batch(x, rs)
+        gains = [float(g) for g in gains]
+        if not all(g > 0 and g < float("inf") for g in gains):
+            raise CoreInputError(f"gains must be finite and positive, got {gains}")
+        out_device, xt = xt.device, xt.to(self.device)
+        eff, dtype = self._effective(), self._array_dtype(xt.shape[0])
+        ratios = [g / self._output_gain[cs] for g in gains]  # per column: new gain / current
+        chunks = []  # per chunk: its start, array products and input scale
+        for start in range(0, xt.shape[0], MVM_CHUNK):
+            qq, in_scale = self._dac(xt[start : start + MVM_CHUNK], dtype)
+            chunks.append((start, torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float(),
+                           in_scale))
+        ys = []
+        for r in ratios:  # gain by gain, chunk by chunk: the noise draws of matvecs in a loop
+            y = torch.empty((xt.shape[0], cs.stop - cs.start), device=self.device)
+            for start, products, in_scale in chunks:
+                noisy = products.shape[0] == 2
+                noise = self._standard_normal(tuple(products.shape[1:])) if noisy else None
+                scaled = products * torch.stack((r, r * r))[: products.shape[0], None, :]
+                kernels.readout(scaled, noise, eff.out_gain[cs] / r, eff.out_offset[cs], in_scale,
+                                out=y[start : start + products.shape[1]])
+            ys.append(y)
+        n, vectors = len(gains), len(gains) * xt.shape[0]
+        counters = cost.mvm_counters(
+            self.config.mvm_phases, xt.shape[1], cs.stop - cs.start, vectors
+        )
+        self._count(mvms=vectors, matvec_calls=n, **counters)
+        return [(y[0] if squeeze else y).to(out_device) for y in ys]
 
     # ------------------------------------------------------------------ drift compensation
     def _drift_correct(self):

@@ -1,4 +1,4 @@
-"""``l2l maml train | evaluate | report``."""
+"""``l2l maml train | evaluate | info | report``."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ from pathlib import Path
 import torch
 
 from l2l.maml.quantize import ROUNDINGS
+from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS
-from nmhw.cli.options import backend_spec
+from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -69,7 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="tasks per conv-body call (default: 4 on CPU, where it measured fastest "
         "(benchmarks/bench_maml.py); all at once on CUDA)",
     )
-    t.add_argument("--data-dir", type=Path, help="folder with the Omniglot zips or folders")
+    t.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=run_train)
 
@@ -79,13 +80,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--tasks", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cores", type=int, help="cores to deploy onto (default: the deploy default)")
-    e.add_argument(
-        "--backend-config", type=json.loads, default={}, help="JSON options for the backend"
-    )
+    add_backend_options(e)
     e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
-    e.add_argument("--data-dir", type=Path)
+    e.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     e.add_argument("--draw", choices=DRAWS, default="distinct",
                    help="test tasks of distinct classes and images (default), or drawn as the "
                    "authors' evaluation does, to compare with their figures (SPEC §3a)")
@@ -128,9 +127,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--more-backends", nargs="+", default=["ideal", "pcm"], help="backend specs for --more-tasks"
     )
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--data-dir", type=Path)
+    r.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     r.add_argument("--threads", type=int)
     r.add_argument("--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py")
+    r.add_argument("--replot", action="store_true",
+                   help="only redraw the figures drawn from OUT's saved numbers (accuracy, head "
+                   "histograms), evaluating nothing")
     r.set_defaults(func=run_report)
 
 
@@ -195,7 +197,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         tasks=args.tasks,
         seed=args.seed,
         cores=args.cores,
-        backend_config={**options, **args.backend_config},
+        backend_config=backend_config(args, options),
         data_dir=args.data_dir,
         rounding=args.rounding,
         draw=args.draw,
@@ -231,8 +233,12 @@ def run_import(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from l2l.maml.report import write_report
+    from l2l.maml.report import replot, write_report
 
+    if args.replot:
+        for path in replot(args.out):
+            print(f"wrote {path}")
+        return 0
     _threads(args)
     path = write_report(
         args.out,

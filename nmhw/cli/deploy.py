@@ -15,11 +15,11 @@ import json
 import torch
 from rich.console import Console
 
-from nmhw.cli.options import backend_options, backend_spec
+from nmhw.cli.options import add_backend_options, backend_config, backend_spec
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
-from nmhw.deploy.loading import LoadedModel
+from nmhw.deploy.loading import LoadedModel, exported_batch
 from nmhw.deploy.report import mapping_report, print_report
 from nmhw.errors import ConfigError
 from nmhw.io import load_state
@@ -40,13 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--backend", required=True,
                    help="registered backend (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
-    p.add_argument(
-        "--backend-option",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="backend configuration (repeatable; VALUE is read as JSON when it parses)",
-    )
+    add_backend_options(p)
     p.add_argument(
         "--cores",
         type=int,
@@ -76,7 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--batch",
         type=int,
         default=DEFAULT_BATCH,
-        help=f"default calibration batch size ({DEFAULT_BATCH})",
+        help="uniform [0, 1) inputs drawn for calibration, and again for --verify, of "
+        "--input-shape or an export archive's input shape (an archive exported at a static batch "
+        f"size N runs them N at a time, their number rounded up to a multiple of N; default "
+        f"{DEFAULT_BATCH}); unused with --calibration FILE, which serves both",
     )
     p.add_argument(
         "--no-output-calibration",
@@ -116,8 +113,10 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
             raise ConfigError(
                 f"--input-shape {args.input_shape!r}: write integers separated by commas, e.g. 1,28,28"
             ) from None
-    elif example is not None:  # an exported program runs at the batch size it was exported at
-        shape, batch = tuple(example.shape[1:]), example.shape[0]
+    elif example is not None:  # an archive exported at a static batch size runs whole pieces
+        shape, static = tuple(example.shape[1:]), exported_batch(loaded.model)
+        if static is not None and batch > 0:
+            batch = -(-batch // static) * static
     else:
         modules = loaded.model.modules() if isinstance(loaded.model, torch.nn.Module) else ()
         first = next(
@@ -150,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         calibration=calibration,
         calibrate_outputs=not args.no_output_calibration,
-        backend_config={**options, **backend_options(args.backend_option)},
+        backend_config=backend_config(args, options),
         progress=True,
         source=loaded.source,
     )
