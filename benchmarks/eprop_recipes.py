@@ -35,6 +35,8 @@ CANDIDATES: dict[str, dict] = {
                               "task": TaskConfig(steps=250, encoding="binary")},
     "the authors' recipe": {"task": AUTHORS_TASK},
     "the authors' recipe, lr 5e-4": {"task": AUTHORS_TASK, "lr": 5e-4},
+    "the authors' recipe, angles clamped in the loss": {"task": AUTHORS_TASK, "clamp_angles_in_loss": True},
+    "the authors' recipe, normal LSG readout": {"task": AUTHORS_TASK, "lsg_readout_init": "normal"},
 }
 
 

@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument("--maml-checkpoint",
                    help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one")
+    p.add_argument("--eprop-checkpoint",
+                   help="an e-prop checkpoint or bundle (`l2l eprop train` or `import`), not the bundled one")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 
@@ -54,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
         name, config = backend_spec(spec)
         console.print(f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …")
-        r = eprop.evaluate(name, backend_config=config, trajectories=args.trajectories, seed=1234 + args.seed)
+        r = eprop.evaluate(name, backend_config=config, checkpoint=args.eprop_checkpoint,
+                           trajectories=args.trajectories, seed=1234 + args.seed)
         results["eprop"][spec] = r.summary()
     results["wall_s"] = round(time.perf_counter() - started, 1)
     if args.json:
