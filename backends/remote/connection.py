@@ -5,6 +5,11 @@ with that id. After a timeout the socket is closed and a new one made — whatev
 restarted server left queued is dropped — and idempotent operations (``IDEMPOTENT_OPS``) are sent
 again, up to ``retries`` times; one that changes the core is never resent, since the server may
 have applied it. libzmq reconnects on its own, so a restarted server is reached by the next try.
+
+The token is also the handshake's credential (:mod:`nmhw.remote.zap`): the PLAIN password, or
+with CURVE a key pair derived from it. Until a socket's handshake has succeeded, its replies are
+awaited together with its monitor's events, so a refused token is an
+:class:`~nmhw.remote.errors.AuthenticationError` at once rather than a timeout.
 """
 
 from __future__ import annotations
@@ -17,9 +22,11 @@ from collections.abc import Sequence
 from typing import Any
 
 import zmq
+import zmq.utils.monitor
 
 from nmhw.logs import get_logger
-from nmhw.remote.errors import ProtocolError, RemoteTimeoutError
+from nmhw.remote.errors import AuthenticationError, ProtocolError, RemoteTimeoutError
+from nmhw.remote.keys import PLAIN_USERNAME, token_curve_keypair
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -56,14 +63,20 @@ class Connection:
         self.timeout_s = timeout_s
         self.retries = retries
         self.max_message_bytes = max_message_bytes
+        if not token:
+            raise AuthenticationError(
+                f"no bearer token for {url}: give the server's token (token or token_file)"
+            )
         self._token = token
         self._server_public_key = server_public_key
         self._context = zmq.Context.instance()
         self._ids = itertools.count(secrets.randbelow(1 << 31))
         self._lock = threading.Lock()
+        self._monitor: zmq.Socket | None = None
         self._socket: zmq.Socket | None = self._new_socket()
 
     def _new_socket(self) -> zmq.Socket:
+        self._close_monitor()
         sock = self._context.socket(zmq.DEALER)
         sock.linger = 0
         sock.copy_threshold = COPY_BELOW_BYTES
@@ -72,10 +85,42 @@ class Connection:
             sock.ipv6 = True
         if self._server_public_key is not None:
             sock.curve_serverkey = self._server_public_key
-            sock.curve_publickey, sock.curve_secretkey = zmq.curve_keypair()
+            sock.curve_publickey, sock.curve_secretkey = token_curve_keypair(self._token)
+        else:
+            sock.plain_username, sock.plain_password = PLAIN_USERNAME, self._token.encode("utf-8")
         sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
+        self._monitor = sock.get_monitor_socket(
+            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+        )
         sock.connect(self.url)
         return sock
+
+    def _close_monitor(self) -> None:
+        if self._monitor is not None:
+            self._monitor.close()
+            self._monitor = None
+
+    def _handshake_done(self, sock: zmq.Socket, deadline: float) -> bool:
+        """Wait until the socket's handshake succeeded or a reply is ready; False on a timeout.
+        Raises :class:`AuthenticationError` if the server refused the token at the handshake."""
+        poller = zmq.Poller()
+        for s in (sock, self._monitor):
+            poller.register(s, zmq.POLLIN)
+        while self._monitor is not None:
+            ready = dict(poller.poll(max(0, int((deadline - time.monotonic()) * 1000))))
+            if not ready:
+                return False
+            if self._monitor not in ready:
+                return True  # a reply: the handshake went through
+            event = zmq.utils.monitor.recv_monitor_message(self._monitor)["event"]
+            if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+                raise AuthenticationError(
+                    f"{self.url} refused the bearer token at the handshake; pass the token the "
+                    "server was started with"
+                )
+            sock.disable_monitor()
+            self._close_monitor()
+        return True
 
     def call(self, op: str, *, core: int | None = None, args: dict[str, Any] | None = None,
              arrays: tuple[Any, ...] = ()) -> Any:
@@ -152,6 +197,8 @@ class Connection:
                         return False
                     waiting.add(rid)
                     sent += 1
+                if self._monitor is not None and not self._handshake_done(sock, deadline):
+                    return False
                 try:
                     views = check_frames(sock.recv_multipart(copy=False), self.max_message_bytes)
                 except zmq.Again:
@@ -188,6 +235,7 @@ class Connection:
 
     def close(self) -> None:
         with self._lock:
+            self._close_monitor()
             if self._socket is not None:
                 self._socket.close()
                 self._socket = None

@@ -3,12 +3,15 @@
 ZeroMQ has no TLS; its CURVE mechanism (CurveZMQ: Curve25519 key exchange, encrypted and
 authenticated frames) plays that role. The server holds a key pair in a ZeroMQ certificate file
 (``zmq.auth.create_certificates`` writes one; the file is parsed as text, never executed), clients
-hold the server's public key and make an ephemeral key pair of their own. Who may use the cores is
-decided by the bearer token, compared in constant time.
+hold the server's public key. Who may use the cores is decided by the bearer token, compared in
+constant time, and already at the ZeroMQ handshake (:mod:`nmhw.remote.zap`): without CURVE the
+token is the PLAIN mechanism's password; with CURVE the client's key pair is derived from the
+token (:func:`token_curve_keypair`), so the server knows the one client key to accept.
 """
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import os
 import secrets
@@ -16,6 +19,7 @@ from pathlib import Path
 
 import zmq
 import zmq.auth
+import zmq.utils.z85
 
 from nmhw.errors import ConfigError
 
@@ -42,6 +46,19 @@ def token_matches(given: object, expected: str) -> bool:
     if not isinstance(given, str):
         return False
     return hmac.compare_digest(given.encode("utf-8"), expected.encode("utf-8"))
+
+
+PLAIN_USERNAME = b"nmhw"
+"""The PLAIN mechanism's user name; the password is the bearer token."""
+
+
+def token_curve_keypair(token: str) -> tuple[bytes, bytes]:
+    """``(public, secret)`` Z85 CURVE keys derived from ``token``: every holder of the token makes
+    the same pair, and the server accepts only its public key at the handshake. The client's
+    long-term key travels encrypted, and each session still has its own short-term keys."""
+    seed = hashlib.blake2b(token.encode("utf-8"), digest_size=32, person=b"nmhw-curve-key").digest()
+    secret = zmq.utils.z85.encode(seed)
+    return zmq.curve_public(secret), secret
 
 
 def load_curve_keys(path: str | os.PathLike[str], *, secret: bool) -> tuple[bytes, bytes | None]:

@@ -11,6 +11,11 @@ socket's thread over an in-process socket. Every operation runs through
 :class:`~nmhw.remote.hosting.HostedCores`, under its core's lock. Whatever goes wrong becomes an
 error reply; no request can stop the server.
 Oversized frames never reach Python: libzmq's ``MAXMSGSIZE`` drops the sending connection.
+
+What a peer can make the server hold is bounded (``docs/remote.md``, "Threat model and limits"):
+a peer without the token is refused at the handshake (:mod:`nmhw.remote.zap`) and dropped if it
+does not finish one within ``HANDSHAKE_TIMEOUT_MS``; a peer that stops answering heartbeats is
+dropped; and replies a peer does not read are capped per connection (:class:`_UnreadReplies`).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from nmhw.logs import get_logger
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import load_curve_keys, token_matches
+from nmhw.remote.zap import ZAP_DOMAIN, ZAP_ENDPOINT, TokenAuthenticator
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -69,6 +75,40 @@ waking a sleeping thread is one of the dearest steps of a loopback round trip (`
 a client in a loop sends again well within 2 ms, and an idle server still sleeps."""
 
 
+HANDSHAKE_TIMEOUT_MS = 5000
+"""A connection that has not authenticated within this long is closed (libzmq's default is 30 s):
+idle strangers must not hold the server's file descriptors."""
+HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS = 10_000, 30_000
+"""The server pings every connection this often and closes one that has not answered in time."""
+SMALL_REPLIES_QUEUED = 64
+"""Per connection, at most this many replies wait in libzmq for a peer that does not read (more
+are dropped); a client's own I/O thread reads replies as they come, so a live client never
+reaches it. Replies smaller than ``COPY_BELOW_BYTES`` are bounded by this count alone."""
+
+
+class _UnreadReplies:
+    """Per peer, the bytes of large replies that libzmq still holds (sent, not yet written to
+    the peer's TCP connection), known from pyzmq's message trackers. A reply that would take a
+    peer over ``limit`` is dropped, unless nothing of that peer's is pending: one reply of any
+    allowed size always goes out, and a peer that does not read holds at most ``limit`` bytes."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._pending: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
+
+    def admit(self, peer: bytes, size: int) -> bool:
+        """Whether a reply of ``size`` bytes to ``peer`` may be queued now."""
+        pending = [p for p in self._pending.get(peer, ()) if not p[0].done]
+        if pending:
+            self._pending[peer] = pending
+        else:
+            self._pending.pop(peer, None)
+        return not pending or sum(n for _, n in pending) + size <= self.limit
+
+    def sent(self, peer: bytes, tracker: zmq.MessageTracker, size: int) -> None:
+        self._pending.setdefault(peer, []).append((tracker, size))
+
+
 class CoreServer:
     """Serve ``hosted`` cores at ``tcp://host:port`` (``port=0``: an ephemeral port)."""
 
@@ -97,6 +137,8 @@ class CoreServer:
             None if curve_secret_key_file is None else load_curve_keys(curve_secret_key_file, secret=True)
         )
         self._token = token
+        self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
+        self._unread = _UnreadReplies(self.max_message_bytes)
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
@@ -112,14 +154,24 @@ class CoreServer:
             raise RuntimeError("server already started")
         ctx = self._context = zmq.Context()
         name = f"inproc://nmhw-serve-{os.getpid()}-{next(_instances)}"
+        zap = ctx.socket(zmq.REP)  # bound before the frontend: libzmq asks it about every peer
+        zap.linger = 0
+        zap.bind(ZAP_ENDPOINT)
         frontend = ctx.socket(zmq.ROUTER)
         frontend.linger = 0
         frontend.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
+        frontend.handshake_ivl = HANDSHAKE_TIMEOUT_MS
+        frontend.heartbeat_ivl, frontend.heartbeat_timeout = HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS
+        frontend.heartbeat_ttl = HEARTBEAT_TIMEOUT_MS
+        frontend.sndhwm = SMALL_REPLIES_QUEUED
+        frontend.zap_domain = ZAP_DOMAIN.encode()
         if ":" in self.host:
             frontend.ipv6 = True
         if self.curve_keys is not None:
             frontend.curve_publickey, frontend.curve_secretkey = self.curve_keys
             frontend.curve_server = True
+        else:
+            frontend.plain_server = True
         host = f"[{self.host}]" if ":" in self.host else self.host
         try:
             if self.port == 0:
@@ -128,6 +180,7 @@ class CoreServer:
                 frontend.bind(f"tcp://{host}:{self.port}")
         except zmq.ZMQError as exc:
             frontend.close()
+            zap.close()
             ctx.term()
             self._context = None
             raise ConfigError(f"cannot listen on {host}:{self.port}: {exc}") from None
@@ -142,7 +195,7 @@ class CoreServer:
         control.bind(f"{name}-control")
         self._control = ctx.socket(zmq.PAIR)
         self._control.connect(f"{name}-control")
-        self._frontend = threading.Thread(target=self._serve, args=(frontend, replies, control), daemon=True)
+        self._frontend = threading.Thread(target=self._serve, args=(frontend, replies, control, zap), daemon=True)
         self._threads = [
             threading.Thread(target=self._work, args=(f"{name}-replies",), daemon=True)
             for _ in range(self.workers)
@@ -180,12 +233,14 @@ class CoreServer:
         self.stop()
 
     # ------------------------------------------------------------------ threads
-    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket) -> None:
-        """The socket's thread: answers what it can at once, queues the rest for the workers.
+    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket,
+               zap: zmq.Socket) -> None:
+        """The socket's thread: answers what it can at once, queues the rest for the workers,
+        and answers libzmq's questions about connecting peers (ZAP).
         For ``busy_poll_s`` after each message it polls without sleeping: a client that sends
         its next request within that time does not wait for this thread to be woken."""
         poller = zmq.Poller()
-        for sock in (frontend, replies, control):
+        for sock in (frontend, replies, control, zap):
             poller.register(sock, zmq.POLLIN)
         last = -math.inf
         try:
@@ -196,19 +251,39 @@ class CoreServer:
                     continue
                 if control in ready:
                     return
+                if zap in ready:
+                    self._authenticator.answer(zap)
                 if replies in ready:
-                    frontend.send_multipart(replies.recv_multipart(copy=False), copy=False)
+                    self._reply(frontend, replies.recv_multipart(copy=False))
                 if frontend in ready:
                     frames = frontend.recv_multipart(copy=False)
                     reply = self.handle(frames[1:], wait=False)
                     if reply is None:
                         self._jobs.put(frames)
                     else:
-                        frontend.send_multipart([frames[0], *reply], copy=False)
+                        self._reply(frontend, [frames[0], *reply])
                 last = time.perf_counter()
         finally:
-            for sock in (frontend, replies, control):
+            for sock in (frontend, replies, control, zap):
                 sock.close()
+
+    def _reply(self, frontend: zmq.Socket, frames: list[Any]) -> None:
+        """Send a reply (the peer's routing id, then its frames); a large one is tracked until
+        libzmq has written it, and dropped if the peer has not taken ``max_message_bytes`` of
+        earlier replies yet (it is not reading; a client that is resends after its timeout)."""
+        size = 0
+        for f in frames[1:]:
+            size += memoryview(f).nbytes
+        if size < COPY_BELOW_BYTES:
+            frontend.send_multipart(frames, copy=False)
+            return
+        peer = bytes(frames[0])
+        if not self._unread.admit(peer, size):
+            log.info("reply_dropped_unread", bytes=size, limit=self._unread.limit)
+            return
+        tracked = [zmq.Frame(f.buffer if isinstance(f, zmq.Frame) else f, track=True) for f in frames[1:]]
+        frontend.send_multipart([frames[0], *tracked], copy=False)
+        self._unread.sent(peer, zmq.MessageTracker(*tracked), size)
 
     def _work(self, address: str) -> None:
         """A worker: runs queued requests, which may wait for their core or write to disk."""

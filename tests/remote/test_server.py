@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import socket
 import threading
@@ -23,6 +24,8 @@ from nmhw.remote import (
     RemoteTimeoutError,
 )
 from nmhw.remote.hosting import BUSY
+from nmhw.remote.keys import PLAIN_USERNAME
+from nmhw.remote.zap import ZAP_ENDPOINT, TokenAuthenticator
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
 
 from .conftest import TOKEN, remote, thread_server
@@ -30,10 +33,14 @@ from .conftest import TOKEN, remote, thread_server
 REPLY_WAIT_MS = 5000
 
 
-def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS) -> dict | None:
-    """Send arbitrary frames from a fresh socket; the reply header, or None if none came."""
+def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS,
+                password: str | None = TOKEN) -> dict | None:
+    """Send arbitrary frames from a fresh socket that authenticates at the handshake with
+    ``password`` (None: not at all); the reply header, or None if none came."""
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.linger = 0
+    if password is not None:
+        sock.plain_username, sock.plain_password = PLAIN_USERNAME, password.encode()
     sock.connect(url)
     try:
         sock.send_multipart(frames)
@@ -42,6 +49,36 @@ def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS) -> dict | 
         return json.loads(sock.recv_multipart()[0])
     finally:
         sock.close()
+
+
+@contextlib.contextmanager
+def fake_router():
+    """A bare ROUTER socket that lets in clients with TOKEN, as the server does (its own
+    context, with a ZAP handler in a thread)."""
+    ctx = zmq.Context()
+    zap = ctx.socket(zmq.REP)
+    zap.linger = 0
+    zap.bind(ZAP_ENDPOINT)
+    authenticator, stop = TokenAuthenticator(TOKEN, curve=False), threading.Event()
+
+    def answer() -> None:
+        while not stop.is_set():
+            if zap.poll(50):
+                authenticator.answer(zap)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    router = ctx.socket(zmq.ROUTER)
+    router.linger = 0
+    router.plain_server = True
+    try:
+        yield router
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        zap.close()
+        router.close()
+        ctx.term()
 
 
 def request(op: str, *, token: str | None = TOKEN, arrays=(), **fields) -> list:
@@ -64,11 +101,16 @@ def assert_still_serving(server, core: int = 0) -> None:
 @pytest.mark.parametrize("token", [None, "", "wrong", TOKEN + "x", TOKEN[:-1]])
 def test_missing_or_wrong_token_is_refused(server, token):
     config = {} if token is None else {"token": token}
+    start = time.monotonic()
     with pytest.raises(AuthenticationError, match="bearer token"):
         nmhw.create_core("remote", url=server.url, timeout_s=5.0, **config)
+    assert time.monotonic() - start < 2.0  # refused at the handshake, not by a timeout
+    # A peer with the token at the handshake but another one in its header is refused too.
     reply = raw_request(server.url, request("read", token=token))
     assert reply["ok"] is False and reply["error"]["code"] == "auth"
     assert "result" not in reply
+    # Without the token at the handshake nothing is answered at all.
+    assert raw_request(server.url, request("read"), 1000, password=token or None) is None
     assert_still_serving(server)
 
 
@@ -235,10 +277,10 @@ def test_no_server_means_a_bounded_timeout():
 
 
 def test_stale_replies_are_dropped_and_the_deadline_still_holds():
+    stack = contextlib.ExitStack()
     """A reply to an earlier request is skipped; a peer that sends only such replies cannot keep
     the client waiting past its timeout."""
-    router = zmq.Context.instance().socket(zmq.ROUTER)
-    router.linger = 0
+    router = stack.enter_context(fake_router())
     port = router.bind_to_random_port("tcp://127.0.0.1")
 
     def reply(peer: bytes, rid: int, result: str) -> None:
@@ -266,7 +308,7 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds():
     finally:
         connection.close()
         thread.join(timeout=10)
-        router.close()
+        stack.close()
 
 
 def test_client_reconnects_after_a_server_restart(tmp_path):
@@ -390,10 +432,10 @@ def test_only_operations_that_change_nothing_may_overlap(server):
 
 
 def test_after_a_timeout_only_the_unanswered_requests_are_resent():
+    stack = contextlib.ExitStack()
     """A peer answers two of four pipelined requests, then goes quiet; the client's next socket
     sends only the other two."""
-    router = zmq.Context.instance().socket(zmq.ROUTER)
-    router.linger = 0
+    router = stack.enter_context(fake_router())
     port = router.bind_to_random_port("tcp://127.0.0.1")
     seen: list[list[int]] = [[], []]
 
@@ -418,7 +460,7 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent():
     finally:
         connection.close()
         thread.join(timeout=10)
-        router.close()
+        stack.close()
 
 
 def test_a_slow_write_holds_up_only_its_own_core():
