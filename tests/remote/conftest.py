@@ -9,6 +9,7 @@ import contextlib
 import os
 import queue
 import re
+import resource
 import signal
 import subprocess
 import sys
@@ -58,11 +59,15 @@ def remote(server_or_url, core: int = 0, **config) -> nmhw.MVMCore:
 class ServeProcess:
     """`nmhw serve` in a subprocess; ``url`` once it printed it."""
 
-    def __init__(self, *args: str, token_file: Path) -> None:
+    def __init__(self, *args: str, token_file: Path, max_open_files: int | None = None) -> None:
         cmd = [sys.executable, "-c", "import sys; from nmhw.cli import main; sys.exit(main())",
                "serve", "--host", "127.0.0.1", "--token-file", str(token_file), *args]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        limit = None if max_open_files is None else (
+            lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (max_open_files, max_open_files))
+        )
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env=env, preexec_fn=limit)
         self.lines: list[str] = []
         lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()

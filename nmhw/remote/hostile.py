@@ -1,0 +1,104 @@
+"""Hostile peers: the probes the server's limits are tested and measured with.
+
+Each speaks just enough ZMTP 3.0 over a plain TCP socket (RFC 23) to do what a well-behaved
+libzmq peer never would — finish a NULL handshake and then never end a message, hold
+connections open doing nothing — or uses a real DEALER that never reads its replies. They are
+bounded in bytes and time, and meant for loopback tests of one's own server only
+(``tests/remote/test_hostile_peers.py``, ``benchmarks/bench_hostile_peers.py``).
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from pathlib import Path
+
+import torch
+import zmq
+
+from nmhw.remote.keys import PLAIN_USERNAME
+from nmhw.remote.protocol import PROTOCOL_VERSION, pack
+
+FRAME_BYTES = 1 << 20
+"""Each frame of the unfinished message: well under any ``MAXMSGSIZE``."""
+
+
+def greeting(mechanism: bytes) -> bytes:
+    """A ZMTP 3.0 greeting of a client that speaks ``mechanism``."""
+    return b"\xff" + b"\0" * 8 + b"\x7f" + b"\x03\x00" + mechanism.ljust(20, b"\0") + b"\0" * 32
+
+
+def command(name: bytes, body: bytes) -> bytes:
+    data = bytes([len(name)]) + name + body
+    return (b"\x04" + bytes([len(data)]) if len(data) < 256 else b"\x06" + struct.pack(">Q", len(data))) + data
+
+
+def null_handshake() -> bytes:
+    """What a DEALER sends to finish a NULL handshake: its greeting and READY."""
+    prop = bytes([11]) + b"Socket-Type" + struct.pack(">I", 6) + b"DEALER"
+    return greeting(b"NULL") + command(b"READY", prop)
+
+
+def plain_handshake(password: bytes) -> bytes:
+    """A PLAIN greeting and HELLO with ``password`` (sent without waiting for the server)."""
+    body = bytes([len(PLAIN_USERNAME)]) + PLAIN_USERNAME + bytes([len(password)]) + password
+    return greeting(b"PLAIN") + command(b"HELLO", body)
+
+
+def more_frame(size: int = FRAME_BYTES) -> bytes:
+    """One message frame with MORE set (the message never ends)."""
+    return b"\x03" + struct.pack(">Q", size) + b"\0" * size
+
+
+def flood_unfinished_message(host: str, port: int, handshake: bytes, total_bytes: int,
+                             max_seconds: float) -> int:
+    """Send ``handshake``, then frames with MORE set and never a last one, reconnecting whenever
+    the server closes the connection, until ``total_bytes`` are accepted by the kernel or
+    ``max_seconds`` pass; returns the bytes sent after handshakes."""
+    frame, sent = more_frame(), 0
+    deadline = time.monotonic() + max_seconds
+    while sent < total_bytes and time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=2.0) as s:
+                s.sendall(handshake)
+                while sent < total_bytes and time.monotonic() < deadline:
+                    s.sendall(frame)
+                    sent += len(frame)
+        except OSError:  # refused, reset or timed out: try again on a new connection
+            time.sleep(0.01)
+    return sent
+
+
+def idle_connections(host: str, port: int, count: int, handshake: bytes = b"") -> list[socket.socket]:
+    """``count`` connections that send ``handshake`` (nothing by default) and then sit idle."""
+    out = []
+    for _ in range(count):
+        s = socket.create_connection((host, port), timeout=2.0)
+        if handshake:
+            s.sendall(handshake)
+        out.append(s)
+    return out
+
+
+def unread_replies(url: str, token: str, count: int, batch: int, cols: int = 256) -> zmq.Socket:
+    """A DEALER with the token that sends ``count`` matvecs of ``batch`` × ``cols`` and never
+    reads a reply; it takes in as little as libzmq allows. Close the socket to end it."""
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.linger = 0
+    sock.rcvhwm, sock.rcvbuf = 1, 4096
+    sock.plain_username, sock.plain_password = PLAIN_USERNAME, token.encode()
+    sock.connect(url)
+    x = torch.zeros(batch, cols)
+    for i in range(count):
+        header = {"v": PROTOCOL_VERSION, "id": i, "op": "matvec", "token": token, "core": 0}
+        sock.send_multipart(pack(header, arrays=(x,), args={}), copy=False)
+    return sock
+
+
+def rss_bytes(pid: int) -> int:
+    """The resident set size of process ``pid`` (Linux)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise OSError(f"no VmRSS for process {pid}")
