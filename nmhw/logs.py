@@ -32,16 +32,24 @@ def get_logger(name: str) -> structlog.stdlib.BoundLogger:
 
 
 def configure_logging(level: str = "warning", *, json: bool = False) -> None:
-    """Send ``nmhw``/``l2l`` logs to stderr, human-readable or one JSON object per line."""
-    renderer = (
-        structlog.processors.JSONRenderer()
+    """Send ``nmhw``/``l2l`` logs to stderr, human-readable or one JSON object per line.
+
+    Tracebacks are plain text under both renderers, with the exception's message but never the
+    local variables of its frames (a server's frames hold its bearer token); JSON puts the
+    traceback in the ``exception`` field."""
+    renderers = (
+        [structlog.processors.format_exc_info, structlog.processors.JSONRenderer()]
         if json
-        else structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
+        else [
+            structlog.dev.ConsoleRenderer(
+                colors=sys.stderr.isatty(), exception_formatter=structlog.dev.plain_traceback
+            )
+        ]
     )
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(
         structlog.stdlib.ProcessorFormatter(
-            processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, renderer]
+            processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, *renderers]
         )
     )
     numeric = getattr(logging, level.upper(), None)

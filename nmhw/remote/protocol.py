@@ -36,6 +36,9 @@ MAX_HEADER_BYTES = 1 << 20
 MAX_ARRAYS = 64
 MAX_NDIM = 8
 MAX_TREE_DEPTH = 16
+MAX_DIM = (1 << 31) - 1
+"""Largest length of one array dimension: a declared shape is checked before it is used, so
+even an empty frame cannot declare a dimension that numpy or torch cannot make."""
 DEFAULT_MAX_MESSAGE_BYTES = 64 << 20
 """Default bound on one message (all frames): a 256 × 256 float32 block is 256 KiB."""
 ARRAY_KEY = "$array"
@@ -76,7 +79,7 @@ class _Strict(BaseModel):
 
 class ArraySpec(_Strict):
     dtype: DtypeName
-    shape: Annotated[list[NonNegativeInt], Field(max_length=MAX_NDIM)]
+    shape: Annotated[list[Annotated[int, Field(ge=0, le=MAX_DIM)]], Field(max_length=MAX_NDIM)]
 
 
 class _Header(_Strict):

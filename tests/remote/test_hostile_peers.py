@@ -4,7 +4,6 @@ with the server's memory printed, are ``benchmarks/bench_hostile_peers.py``."""
 
 from __future__ import annotations
 
-import logging
 import os
 import socket
 import time
@@ -12,6 +11,7 @@ import time
 import pytest
 import torch
 
+from nmhw.remote import server as server_module
 from nmhw.remote.hostile import (
     flood_unfinished_message,
     idle_connections,
@@ -70,16 +70,17 @@ def test_a_stranger_is_disconnected_at_the_handshake(handshake):
         assert_served(server.url)
 
 
-def test_replies_a_client_does_not_read_are_dropped_over_the_cap(caplog):
+def test_replies_a_client_does_not_read_are_dropped_over_the_cap(monkeypatch):
     """Before: every reply was queued for a peer however much of them it left unread."""
-    caplog.set_level(logging.INFO, logger="nmhw.remote.server")
+    dropped = []  # recorded at the logger: the CLI tests' configure_logging stops caplog's records
+    monkeypatch.setattr(server_module.log, "info", lambda event, **kw: dropped.append(event))
     with thread_server(cores=1, max_message_bytes=2 << 20) as server:
         hog = unread_replies(server.url, TOKEN, 12, 1024)  # 1 MiB replies, over a 2 MiB cap
         try:
             deadline = time.monotonic() + 20
             while server.hosted.cores[0].stats["mvms"] < 12 * 1024 and time.monotonic() < deadline:
                 time.sleep(0.05)
-            assert any("reply_dropped_unread" in str(r.msg) for r in caplog.records)
+            assert "reply_dropped_unread" in dropped
             assert_served(server.url)
         finally:
             hog.close()

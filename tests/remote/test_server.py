@@ -534,3 +534,13 @@ def test_serves_whether_or_not_it_busy_polls(busy_poll_us):
 def test_busy_poll_out_of_range_is_refused():
     with pytest.raises(ConfigError, match="busy_poll_us"):
         CoreServer(HostedCores([nmhw.create_core("ideal")]), token=TOKEN, busy_poll_us=-1)
+
+
+@pytest.mark.parametrize("shape", [[0, 10**30], [0, 1 << 40], [2**31, 0]])
+def test_a_huge_declared_shape_is_a_protocol_error(server, shape):
+    """Before: an empty frame declared as [0, 10**30] failed inside numpy, as `internal`."""
+    header = {"v": PROTOCOL_VERSION, "id": 1, "op": "matvec", "token": TOKEN, "core": 0,
+              "args": {}, "arrays": [{"dtype": "float32", "shape": shape}]}
+    reply = raw_request(server.url, [json.dumps(header).encode(), b""])
+    assert reply["error"]["code"] == "protocol", reply
+    assert_still_serving(server)
