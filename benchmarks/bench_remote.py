@@ -29,6 +29,7 @@ import argparse
 import os
 import platform
 import re
+import resource
 import subprocess
 import sys
 import tempfile
@@ -51,12 +52,16 @@ from nmhw.remote.server import DEFAULT_BUSY_POLL_US
 URL_LINE = re.compile(r"at (tcp://127\.0\.0\.1:\d+)")
 
 
-def start_server(token_file: Path, threads: int, cores: int, busy_poll_us: float) -> tuple[subprocess.Popen, str]:
+def start_server(token_file: Path, threads: int, cores: int, busy_poll_us: float,
+                 max_open_files: int | None = None) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-c", "import sys; from nmhw.cli import main; sys.exit(main())", "serve",
            "--backend", "ideal", "--cores", str(cores), "--port", "0", "--token-file", str(token_file),
            "--busy-poll-us", str(busy_poll_us)]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    limit = None if max_open_files is None else (
+        lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (max_open_files, max_open_files))
+    )
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env, preexec_fn=limit)
     for line in proc.stdout:  # the server prints its URL once it listens
         if m := URL_LINE.search(line):
             return proc, m.group(1)

@@ -80,6 +80,9 @@ HANDSHAKE_TIMEOUT_MS = 5000
 idle strangers must not hold the server's file descriptors."""
 HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS = 10_000, 30_000
 """The server pings every connection this often and closes one that has not answered in time."""
+REQUESTS_QUEUED = 8
+"""Per connection, at most this many requests wait in libzmq for the socket's thread; then
+libzmq stops reading that peer's connection (TCP pushes back; nothing is dropped)."""
 SMALL_REPLIES_QUEUED = 64
 """Per connection, at most this many replies wait in libzmq for a peer that does not read (more
 are dropped); a client's own I/O thread reads replies as they come, so a live client never
@@ -163,7 +166,7 @@ class CoreServer:
         frontend.handshake_ivl = HANDSHAKE_TIMEOUT_MS
         frontend.heartbeat_ivl, frontend.heartbeat_timeout = HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS
         frontend.heartbeat_ttl = HEARTBEAT_TIMEOUT_MS
-        frontend.sndhwm = SMALL_REPLIES_QUEUED
+        frontend.sndhwm, frontend.rcvhwm = SMALL_REPLIES_QUEUED, REQUESTS_QUEUED
         frontend.zap_domain = ZAP_DOMAIN.encode()
         if ":" in self.host:
             frontend.ipv6 = True
