@@ -279,6 +279,11 @@ class MVMCore(abc.ABC):
         seconds = float(seconds)
         if not np.isfinite(seconds) or seconds < 0:
             raise CoreInputError(f"advance_time needs a finite number of seconds >= 0, got {seconds}")
+        if not np.isfinite(self._time_s + seconds):
+            raise CoreInputError(
+                f"advance_time({seconds:g}) would take the clock past the largest finite time "
+                f"(now {self._time_s:g} s); the clock is unchanged"
+            )
         self._time_s += seconds
 
     # ------------------------------------------------------------------ state
@@ -325,6 +330,8 @@ class MVMCore(abc.ABC):
                 f"damaged {self.name} core state, or one from another nmhw version "
                 f"({type(exc).__name__}: {exc})"
             ) from None
+        if not (np.isfinite(time_s) and time_s >= 0):
+            raise StateError(f"state entry 'time_s' must be finite and >= 0, got {time_s}")
         shape = (config.rows, config.cols)
         arrays = (target, programmed)
         if not all(isinstance(t, torch.Tensor) and tuple(t.shape) == shape for t in arrays):

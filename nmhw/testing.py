@@ -253,6 +253,20 @@ class CoreConformance:
         core.matvec(torch.zeros(core.shape[0]))
         assert core.stats["mvms"] == stats["mvms"] + 8
 
+    def test_the_clock_stays_finite(self, make_core):
+        """Any finite age is legal: outputs stay finite, and a total past the largest float is
+        refused with the clock unchanged."""
+        core = make_core()
+        core.program(self.weights(core.shape))
+        core.advance_time(1e308)
+        with pytest.raises(CoreInputError, match="largest finite"):
+            core.advance_time(1e308)
+        assert core.time_s == 1e308
+        x = self.weights((8, core.shape[0]), seed=8)
+        assert bool(torch.isfinite(core.matvec(x)).all()) and bool(torch.isfinite(core.read()).all())
+        core.drift_correct()
+        assert bool(torch.isfinite(core.matvec(x)).all())
+
     def test_time_and_drift_correction(self, make_core):
         core = make_core()
         w = self.weights(core.shape)
