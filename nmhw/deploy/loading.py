@@ -105,6 +105,7 @@ def load_model(
         raise ModelLoadError(f"{path}: the file is empty")
     if zipfile.is_zipfile(io.BytesIO(data)):
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            _check_zip_sizes(path, zf, len(data))
             names = zf.namelist()
             is_export = any(
                 n.rsplit("/", 1)[-1] in ("archive_format", "serialized_exported_program.json")
@@ -158,6 +159,7 @@ def exported_from_bytes(
 ) -> torch.export.ExportedProgram:
     """An exported program from archive bytes, with the same safety check as a file."""
     with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        _check_zip_sizes(Path(what), zf, len(data))
         _check_export_archive(Path(what), zf)
     return _load_export(Path(what), data)
 
@@ -184,6 +186,24 @@ def _unpickle(path: Path, data: bytes) -> Any:
     except Exception as exc:  # noqa: BLE001 - unpickling can raise anything
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelLoadError(f"{path}: cannot unpickle it ({first[:200]})") from None
+
+
+MAX_INFLATION = 10
+"""A model archive may unpack to at most this many times its size (plus ``INFLATION_SLACK_BYTES``):
+``torch.save`` and ``torch.export.save`` store tensors uncompressed, so a real one stays near 1."""
+INFLATION_SLACK_BYTES = 64 << 20
+
+
+def _check_zip_sizes(path: Path, zf: zipfile.ZipFile, size: int) -> None:
+    """Refuse a decompression bomb from the zip directory alone, before any member is read
+    (``zipfile`` never inflates a member past the size the directory declares for it)."""
+    declared = sum(info.file_size for info in zf.infolist())
+    if declared > MAX_INFLATION * size + INFLATION_SLACK_BYTES:
+        raise ModelLoadError(
+            f"{path}: its members would inflate to {declared / 2**20:.0f} MiB from a "
+            f"{size / 2**20:.1f} MiB file (over {MAX_INFLATION} times); refused unread as a "
+            "decompression bomb"
+        )
 
 
 def _check_export_archive(path: Path, zf: zipfile.ZipFile) -> None:

@@ -1,5 +1,9 @@
 import io
 import json
+import resource
+import subprocess
+import sys
+import time
 import zipfile
 
 import pytest
@@ -102,3 +106,39 @@ def test_export_archive_with_a_pickled_payload_is_refused(exported, tmp_path):
             dst.writestr(item, data)
     with pytest.raises(ModelLoadError, match="as a pickled object.*--trust-pickle"):
         load_model(tampered)
+
+
+def _bomb(path, exported, mib: int):
+    """The real archive plus one deflated member of ``mib`` MiB of zeros (about 1 KiB per MiB)."""
+    with zipfile.ZipFile(exported) as src, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            dst.writestr(item, src.read(item.filename))
+        with dst.open("model/data/constants/bomb.pt", "w", force_zip64=True) as member:
+            chunk = bytes(1 << 20)
+            for _ in range(mib):
+                member.write(chunk)
+    return path
+
+
+def test_a_decompression_bomb_is_refused_unread(exported, tmp_path, monkeypatch):
+    """Before: the member was inflated (and then refused as 'pickled objects')."""
+    bomb = _bomb(tmp_path / "bomb.pt2", exported, 128)
+    assert bomb.stat().st_size < 8 << 20
+    monkeypatch.setattr(zipfile.ZipFile, "read", lambda *a, **k: pytest.fail("a member was read"))
+    with pytest.raises(ModelLoadError, match="decompression bomb"):
+        load_model(bomb)
+
+
+@pytest.mark.slow
+def test_a_2_gib_bomb_is_refused_by_nmhw_deploy_in_seconds_and_under_1_gb(exported, tmp_path):
+    """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s)."""
+    bomb = _bomb(tmp_path / "bomb.pt2", exported, 2048)
+    start = time.monotonic()
+    run = subprocess.run([sys.executable, "-m", "nmhw", "deploy", str(bomb), "--backend", "ideal"],
+                         capture_output=True, text=True, timeout=120)
+    seconds = time.monotonic() - start
+    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    assert run.returncode == 1 and "decompression bomb" in run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1
+    print(f"refused in {seconds:.2f} s (process start included), peak RSS {peak_kib / 1024:.0f} MiB")
+    assert peak_kib < 1_000_000 and seconds < 10
