@@ -47,6 +47,20 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     return path
 
 
+def check_writable(path: str | os.PathLike[str], what: str = "the output file") -> Path:
+    """``path`` if :func:`atomic_write_bytes` could write it, checked before any work is done;
+    else a one-line :class:`StateError` (a directory, a parent that is a file, no permission)."""
+    path = Path(path)
+    if path.is_dir():
+        raise StateError(f"{path} is a directory; give {what} a file name, e.g. {path / 'chip.pt'}")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise StateError(f"cannot write {path}: {parent} is not a writable directory")
+    return path
+
+
 def save_state(obj: Any, path: str | os.PathLike[str]) -> Path:
     """Atomically save a tree of tensors and plain values."""
     buffer = io.BytesIO()

@@ -22,7 +22,7 @@ from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel
 from nmhw.deploy.report import mapping_report, print_report
 from nmhw.errors import ConfigError
-from nmhw.io import load_state
+from nmhw.io import check_writable, load_state
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -139,6 +139,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.save:
+        check_writable(args.save, "--save")  # before any core is programmed
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
     loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
     calibration, check = _batches(args, loaded)

@@ -15,12 +15,15 @@ Anything else — empty, truncated, or of an unknown kind — is a one-line :cla
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import io
 import json
+import os
+import sys
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,17 +58,35 @@ class LoadedModel:
         return None
 
 
+@contextlib.contextmanager
+def _importable_from_cwd() -> Iterator[None]:
+    """Modules in the working directory importable while loading, as under ``python -m``; an
+    installed ``nmhw`` script has only its own directory on ``sys.path``."""
+    cwd = os.getcwd()
+    added = cwd not in sys.path and "" not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
+    try:
+        yield
+    finally:
+        if added:
+            sys.path.remove(cwd)
+
+
 def import_factory(spec: str) -> Callable[[], nn.Module]:
-    """The callable named by ``package.module:factory``."""
+    """The callable named by ``package.module:factory`` (also looked for in the working directory)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         raise ModelLoadError(f"--model {spec!r}: write the factory as package.module:function")
     try:
-        obj: Any = importlib.import_module(module_name)
+        with _importable_from_cwd():
+            obj: Any = importlib.import_module(module_name)
         for part in attr.split("."):
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as exc:
-        raise ModelLoadError(f"--model {spec!r}: cannot import it ({exc})") from None
+        raise ModelLoadError(
+            f"--model {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})"
+        ) from None
     if not callable(obj):
         raise ModelLoadError(f"--model {spec!r} is not callable")
     return obj
@@ -182,7 +203,8 @@ def _load_export(path: Path, data: bytes) -> torch.export.ExportedProgram:
 
 def _unpickle(path: Path, data: bytes) -> Any:
     try:
-        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+        with _importable_from_cwd():  # the pickled classes' modules
+            return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - unpickling can raise anything
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelLoadError(f"{path}: cannot unpickle it ({first[:200]})") from None

@@ -274,11 +274,12 @@ def convert(
     op in its graph becomes a call of the built module.
     """
     if isinstance(model, torch.export.ExportedProgram):
+        _refuse_training_mode(model)
         with warnings.catch_warnings():  # torch-internal deprecation noise
             warnings.simplefilter("ignore", FutureWarning)
             root: nn.Module = torch.export.unflatten(model)
     elif isinstance(model, nn.Module):
-        root = copy.deepcopy(model)
+        root = copy.deepcopy(model).eval()  # a chip runs inference: Dropout off, BatchNorm frozen
     else:
         raise UnsupportedLayerError(
             f"cannot deploy a {type(model).__name__}; pass a torch.nn.Module or a torch.export.ExportedProgram"
@@ -308,6 +309,26 @@ def convert(
             f"the model has no MVM layer to deploy (supported: {SUPPORTED})"
         )
     return root, layers
+
+
+TRAINING_ARGUMENTS = ("train", "training")
+"""The argument by which an ATen op (dropout, batch norm, ...) says it runs in training mode."""
+
+
+def _refuse_training_mode(program: torch.export.ExportedProgram) -> None:
+    """An exported graph keeps the mode it was exported in and cannot be switched to eval as a
+    module can; one exported in training mode is refused rather than deployed with Dropout on."""
+    for node in program.graph.nodes:
+        schema = getattr(node.target, "_schema", None) if node.op == "call_function" else None
+        for i, arg in enumerate(schema.arguments if schema is not None else ()):
+            if arg.name in TRAINING_ARGUMENTS:
+                value = node.args[i] if i < len(node.args) else node.kwargs.get(arg.name)
+                if value is True:
+                    raise UnsupportedLayerError(
+                        f"{node.name} ({node.target}) runs in training mode: the program was "
+                        "exported from a model in training mode; call model.eval() before "
+                        "torch.export.export"
+                    )
 
 
 def _rewrite_graph(

@@ -59,7 +59,10 @@ def verify(
         return lambda _m, _i, out: captured[mode["now"]].__setitem__(name, out.detach().clone())
 
     handles = [m.register_forward_hook(hook(name)) for name, m in layers.items()]
+    training = isinstance(reference, torch.nn.Module) and reference.training
     try:
+        if training:  # compared in eval mode, as deployed (parsing.convert), then restored
+            reference.eval()
         with torch.no_grad():
             for m in layers.values():
                 m.mode = "software"
@@ -70,6 +73,8 @@ def verify(
             out = model(batch)
             expected = reference(batch)
     finally:
+        if training:
+            reference.train()
         for m in layers.values():
             m.mode = "hardware"
         for h in handles:

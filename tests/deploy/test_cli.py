@@ -1,9 +1,11 @@
 import json
+import sys
 
 import pytest
 import torch
 from torch import nn
 
+from nmhw.cli import deploy as deploy_cli
 from nmhw.cli import main
 
 FACTORY = "l2l.models:omniglot_cnn"
@@ -169,3 +171,45 @@ def test_bad_options(capsys):
     assert "calibration batch" in run_error(
         capsys, "--model", FACTORY, "--input-shape", "3,28,28", "--backend", "ideal"
     )
+
+
+@pytest.mark.parametrize("where", ["directory", "under-a-file"])
+def test_save_to_an_unwritable_path_is_refused_before_programming(where, capsys, exported, tmp_path,
+                                                                  monkeypatch):
+    """Before: a traceback, after every core had been programmed."""
+    (tmp_path / "file").write_text("")
+    target = tmp_path if where == "directory" else tmp_path / "file" / "chip.pt"
+    monkeypatch.setattr(deploy_cli, "deploy", lambda *a, **k: pytest.fail("cores were programmed"))
+    assert main(["deploy", str(exported), "--backend", "ideal", "--save", str(target)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(target) in err, err
+
+
+DROPOUT_FACTORY = """
+import torch
+from torch import nn
+
+
+def build():
+    torch.manual_seed(0)
+    return nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Dropout(0.5), nn.Linear(16, 4))
+"""
+
+
+def test_a_factory_in_the_working_directory_is_found_and_deployed_in_eval_mode(capsys, tmp_path,
+                                                                               monkeypatch):
+    """Before: `--model mymodels:build` was not found from the working directory (the installed
+    script's sys.path lacks it), and a factory's model was deployed with Dropout active."""
+    (tmp_path / "mymodels_wd.py").write_text(DROPOUT_FACTORY)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    report = deploy_json(capsys, "--model", "mymodels_wd:build", "--input-shape", "8",
+                         "--backend", "ideal", "--verify")
+    assert report["verify"]["relative_error"] < 1e-4
+    assert str(tmp_path) not in sys.path
+
+
+def test_a_factory_that_is_nowhere_says_where_it_was_looked_for(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["deploy", "--model", "nonesuch_mod:build", "--backend", "ideal"]) == 1
+    assert str(tmp_path) in capsys.readouterr().err

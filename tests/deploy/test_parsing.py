@@ -2,7 +2,7 @@ import pytest
 import torch
 from torch import nn
 
-from nmhw.deploy import UnsupportedLayerError
+from nmhw.deploy import UnsupportedLayerError, deploy
 from nmhw.deploy.parsing import convert
 
 
@@ -138,3 +138,33 @@ def test_graph_matmul_with_stored_weights_is_refused():
     x = torch.randn(2, 4, 4)
     with pytest.raises(UnsupportedLayerError, match="multiplies by stored weights"):
         convert(torch.export.export(_Attention(), (x, True)), lambda layer: _Exact(layer))
+
+
+def _dropout_model() -> nn.Module:
+    torch.manual_seed(0)
+    return nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Dropout(0.5), nn.Linear(16, 4))
+
+
+def test_a_model_in_training_mode_is_deployed_with_its_eval_semantics():
+    """Before: Dropout stayed active on the chip (error 0.7-1.15 against eval)."""
+    model = _dropout_model()
+    assert model.training
+    x = torch.rand(32, 8, generator=torch.Generator().manual_seed(1))
+    chip = deploy(model, backend="ideal", cores=1)
+    try:
+        y = chip(x)
+        assert torch.equal(y, chip(x))
+        assert model.training  # the caller's model is left as it was
+        report = chip.verify(model, x)
+        assert report.relative_error < 1e-4 and model.training
+        with torch.no_grad():
+            assert torch.allclose(y, model.eval()(x), atol=1e-4)
+    finally:
+        chip.close()
+
+
+def test_a_program_exported_in_training_mode_is_refused():
+    model = _dropout_model()
+    program = torch.export.export(model, (torch.rand(4, 8),))
+    with pytest.raises(UnsupportedLayerError, match=r"training mode.*model\.eval\(\)"):
+        deploy(program, backend="ideal", cores=1)
