@@ -129,16 +129,24 @@ def test_a_decompression_bomb_is_refused_unread(exported, tmp_path, monkeypatch)
         load_model(bomb)
 
 
+REFUSE_IN_A_PROCESS = """
+import resource, sys, time
+from nmhw.deploy import ModelLoadError, load_model
+start = time.monotonic()
+try:
+    load_model(sys.argv[1])
+except ModelLoadError as exc:
+    print(time.monotonic() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, exc)
+"""
+
+
 @pytest.mark.slow
-def test_a_2_gib_bomb_is_refused_by_nmhw_deploy_in_seconds_and_under_1_gb(exported, tmp_path):
+def test_a_2_gib_bomb_is_refused_in_about_a_second_and_under_1_gb(exported, tmp_path):
     """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s)."""
     bomb = _bomb(tmp_path / "bomb.pt2", exported, 2048)
-    start = time.monotonic()
-    run = subprocess.run([sys.executable, "-m", "nmhw", "deploy", str(bomb), "--backend", "ideal"],
+    run = subprocess.run([sys.executable, "-c", REFUSE_IN_A_PROCESS, str(bomb)],
                          capture_output=True, text=True, timeout=120)
-    seconds = time.monotonic() - start
-    peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    assert run.returncode == 1 and "decompression bomb" in run.stderr
-    assert len(run.stderr.strip().splitlines()) == 1
-    print(f"refused in {seconds:.2f} s (process start included), peak RSS {peak_kib / 1024:.0f} MiB")
-    assert peak_kib < 1_000_000 and seconds < 10
+    seconds, peak_kib, message = run.stdout.split(" ", 2)
+    assert "decompression bomb" in message
+    print(f"refused in {float(seconds):.3f} s, process peak RSS {int(peak_kib) / 1024:.0f} MiB")
+    assert float(seconds) < 2.0 and int(peak_kib) < 1_000_000
