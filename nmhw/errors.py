@@ -1,5 +1,9 @@
 """Exceptions users can catch; each message says what to do."""
 
+from __future__ import annotations
+
+from pydantic import BaseModel, ValidationError
+
 
 class NmhwError(Exception):
     """Base of every error nmhw raises on purpose."""
@@ -26,3 +30,24 @@ class StateError(NmhwError):
 
 class ConfigError(NmhwError, ValueError):
     """A configuration value is invalid; the message lists which and why."""
+
+    @classmethod
+    def from_validation(cls, exc: ValidationError, what: str,
+                        model: type[BaseModel] | None = None) -> ConfigError:
+        """One line from pydantic's several: each field, the value given, and what is allowed
+        (for an unknown field, the ``model``'s fields)."""
+        return cls(f"{what}: {validation_summary(exc, model)}")
+
+
+def validation_summary(exc: ValidationError, model: type[BaseModel] | None = None) -> str:
+    """``field=value: what is allowed`` for each error of ``exc``, joined by ``; ``."""
+    parts = []
+    for error in exc.errors(include_url=False):
+        field = ".".join(str(p) for p in error["loc"]) or "value"
+        given = f"={error['input']!r}" if "input" in error and error["loc"] else ""
+        if error["type"] == "extra_forbidden" and model is not None:
+            allowed = f"not an option (allowed: {', '.join(sorted(model.model_fields))})"
+        else:
+            allowed = error["msg"][0].lower() + error["msg"][1:]
+        parts.append(f"{field}{given}: {allowed}")
+    return "; ".join(parts)

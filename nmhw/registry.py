@@ -155,7 +155,9 @@ class Registry:
         try:
             cfg = core_class.Config(**config)
         except ValidationError as exc:
-            raise ConfigError(f"invalid configuration for backend {name!r}:\n{exc}") from None
+            raise ConfigError.from_validation(
+                exc, f"invalid configuration for backend {name!r}", core_class.Config
+            ) from None
         return core_class(cfg, seed=seed)
 
 

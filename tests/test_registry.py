@@ -51,7 +51,7 @@ def test_create_core_validates_config():
     assert core.describe().weight_bits == 3 and core.shape == (8, 4)
     with pytest.raises(nmhw.ConfigError, match="weight_bits"):
         nmhw.create_core("quantized", weight_bits=1)
-    with pytest.raises(nmhw.ConfigError, match="Extra inputs"):
+    with pytest.raises(nmhw.ConfigError, match="g_max_uS=25.0: not an option"):
         nmhw.create_core("ideal", g_max_uS=25.0)
 
 

@@ -12,7 +12,9 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from nmhw.errors import NmhwError
+from pydantic import ValidationError
+
+from nmhw.errors import NmhwError, validation_summary
 from nmhw.logs import configure_logging
 
 
@@ -46,6 +48,10 @@ def run(
     configure_logging(level, json=args.log_json)
     try:
         return int(args.func(args) or 0)
+    except ValidationError as exc:  # a command's options checked by a pydantic model
+        print(f"{parser.prog} {args.command}: error: invalid {exc.title}: {validation_summary(exc)}",
+              file=sys.stderr)
+        return 1
     except expected as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return 1
