@@ -24,7 +24,7 @@ import torch
 import torch.distributed as dist
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from nmhw.io import load_state, save_state
+from nmhw.io import load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -119,6 +119,8 @@ class Checkpointer:
     def __init__(self, path: str | os.PathLike[str], ctx: DistributedContext = DistributedContext()) -> None:
         self.path = Path(path)
         self.ctx = ctx
+        if ctx.is_main and (orphans := remove_orphans(self.path)):  # from a run killed mid-write
+            log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
 
     def exists(self) -> bool:
         return self.path.is_file()

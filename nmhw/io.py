@@ -8,6 +8,7 @@ renamed over it — a crash leaves the old file or the new one, never half of on
 
 from __future__ import annotations
 
+import glob
 import io
 import os
 import tempfile
@@ -45,6 +46,17 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     finally:
         os.close(dir_fd)
     return path
+
+
+def remove_orphans(path: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporary files that writes of ``path`` killed midway left beside it (see
+    :func:`atomic_write_bytes`); returns them. Call it where no other writer of ``path`` runs,
+    at the start of the program that owns the file."""
+    path = Path(path)
+    orphans = sorted(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
+    for orphan in orphans:
+        orphan.unlink(missing_ok=True)
+    return orphans
 
 
 def check_writable(path: str | os.PathLike[str], what: str = "the output file") -> Path:

@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import os
+import signal
 import stat
+import subprocess
+import sys
 
+import pytest
+
+import nmhw
+from l2l.training import Checkpointer
 from nmhw import io
+from nmhw.remote import HostedCores
 
 
 def test_atomic_write_keeps_the_umask_mode_and_never_sets_the_umask(tmp_path, monkeypatch):
@@ -16,3 +24,49 @@ def test_atomic_write_keeps_the_umask_mode_and_never_sets_the_umask(tmp_path, mo
     assert path.read_bytes() == b"data"
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io._UMASK
 
+
+
+WRITE_THEN_HANG = """
+import os, sys, time
+from nmhw import io
+def hang(fd):
+    print("writing", flush=True)
+    time.sleep(60)
+io.os.fsync = hang
+io.save_state({"x": 1}, sys.argv[1])
+"""
+
+
+def kill_during_write(path) -> list:
+    """SIGKILL a real process in the middle of ``save_state(..., path)``; the temp files it left."""
+    proc = subprocess.Popen([sys.executable, "-c", WRITE_THEN_HANG, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "writing\n"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    return sorted(path.parent.glob(f".{path.name}.*.tmp"))
+
+
+def test_orphan_temp_files_are_removed_by_their_owner_at_start(tmp_path):
+    (tmp_path / ".checkpoint.pt.abc123.tmp").write_text("half")
+    (tmp_path / ".core-0.pt.def456.tmp").write_text("half")
+    (tmp_path / ".core-0.pt.keep").write_text("")  # not a temp file of ours: left alone
+    Checkpointer(tmp_path / "checkpoint.pt")
+    assert HostedCores([nmhw.create_core("ideal")], state_dir=tmp_path).restore() == []
+    assert [p.name for p in tmp_path.iterdir()] == [".core-0.pt.keep"]
+
+
+@pytest.mark.slow
+def test_a_write_killed_midway_leaves_a_temp_file_that_the_owner_removes_at_start(tmp_path):
+    """Before: `.checkpoint.pt.*.tmp` and `.core-0.pt.*.tmp` stayed for good."""
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    assert len(kill_during_write(checkpoint)) == 1
+    Checkpointer(checkpoint)  # a training run starting in that directory
+    assert not list(checkpoint.parent.iterdir())
+
+    state_dir = tmp_path / "state"
+    assert len(kill_during_write(state_dir / "core-0.pt")) == 1
+    (state_dir / ".core-0.pt.keep").write_text("")  # not a temp file of ours: left alone
+    assert HostedCores([nmhw.create_core("ideal")], state_dir=state_dir).restore() == []
+    assert [p.name for p in state_dir.iterdir()] == [".core-0.pt.keep"]

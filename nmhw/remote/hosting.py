@@ -21,7 +21,7 @@ import torch
 
 from nmhw.core import MVMCore
 from nmhw.errors import CoreInputError, StateError
-from nmhw.io import load_state, save_state
+from nmhw.io import load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.protocol import (
@@ -74,6 +74,8 @@ class HostedCores:
         restored = []
         for i, core in enumerate(self.cores):
             path = self.state_path(i)
+            if orphans := remove_orphans(path):  # a server killed while writing left them
+                log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
             if path.exists():
                 try:
                     core.load_state_dict(load_state(path))
