@@ -103,9 +103,11 @@ def train(
                 "commands": commands,
                 "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
                 "optimizer": optimizer.state_dict(), "iteration": iteration, "wall_time_s": wall,
-                "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size}
+                "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size,
+                "history_pending": pending}
 
-    pending: dict[str, list[float]] = {}
+    # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
+    pending: dict[str, list[float]] = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     last_save = time.monotonic()
     with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
         task_id = bar.add_task("e-prop meta-training", total=config.iterations, completed=iteration, metrics="")

@@ -35,7 +35,7 @@ def _return_large_buffers() -> None:
     """Make glibc give every buffer of ``MMAP_THRESHOLD_BYTES`` or more back when it is freed.
     By default glibc raises that threshold as large blocks are freed (up to 32 MiB) and then
     keeps them in its heap: a burst of 16 MiB messages would leave the server hundreds of MB
-    larger for good (measured: ``tests/remote/test_hostile_peers.py``). Not glibc: nothing."""
+    larger for good (``docs/remote.md``, "Threat model and limits"). Not glibc: nothing."""
     libc = ctypes.util.find_library("c")
     mallopt = getattr(ctypes.CDLL(libc), "mallopt", None) if libc else None
     if mallopt is not None:
