@@ -29,7 +29,6 @@ import argparse
 import os
 import platform
 import re
-import resource
 import subprocess
 import sys
 import tempfile
@@ -54,14 +53,15 @@ URL_LINE = re.compile(r"at (tcp://127\.0\.0\.1:\d+)")
 
 def start_server(token_file: Path, threads: int, cores: int, busy_poll_us: float,
                  max_open_files: int | None = None) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-c", "import sys; from nmhw.cli import main; sys.exit(main())", "serve",
-           "--backend", "ideal", "--cores", str(cores), "--port", "0", "--token-file", str(token_file),
-           "--busy-poll-us", str(busy_poll_us)]
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    limit = None if max_open_files is None else (
-        lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (max_open_files, max_open_files))
+    limit = "" if max_open_files is None else (  # as `ulimit -n` would
+        "import resource; "
+        f"resource.setrlimit(resource.RLIMIT_NOFILE, ({max_open_files},) * 2); "
     )
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env, preexec_fn=limit)
+    cmd = [sys.executable, "-c", f"{limit}import sys; from nmhw.cli import main; sys.exit(main())",
+           "serve", "--backend", "ideal", "--cores", str(cores), "--port", "0",
+           "--token-file", str(token_file), "--busy-poll-us", str(busy_poll_us)]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     for line in proc.stdout:  # the server prints its URL once it listens
         if m := URL_LINE.search(line):
             return proc, m.group(1)

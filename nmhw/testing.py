@@ -263,7 +263,8 @@ class CoreConformance:
             core.advance_time(1e308)
         assert core.time_s == 1e308
         x = self.weights((8, core.shape[0]), seed=8)
-        assert bool(torch.isfinite(core.matvec(x)).all()) and bool(torch.isfinite(core.read()).all())
+        assert bool(torch.isfinite(core.matvec(x)).all())
+        assert bool(torch.isfinite(core.read()).all())
         core.drift_correct()
         assert bool(torch.isfinite(core.matvec(x)).all())
 

@@ -4,7 +4,6 @@ import pytest
 
 from l2l.cli import main as l2l_main
 from nmhw.cli import main as nmhw_main
-
 from nmhw.cli.options import backend_options, backend_spec, format_backend_spec
 from nmhw.errors import ConfigError
 
@@ -34,7 +33,8 @@ def test_malformed_specs_say_how_to_write_them(bad):
         ("nmhw", ["deploy", "--model", "l2l.models:omniglot_cnn", "--input-shape", "1,28,28",
                   "--backend", "pcm:bogus=1"], ["bogus=1", "not an option (allowed: adc_headroom"]),
         ("nmhw", ["deploy", "--model", "l2l.models:omniglot_cnn", "--input-shape", "1,28,28",
-                  "--backend", "quantized:weight_bits=99"], ["weight_bits=99", "less than or equal to 16"]),
+                  "--backend", "quantized:weight_bits=99"],
+         ["weight_bits=99", "less than or equal to 16"]),
         ("nmhw", ["serve", "--port", "0", "--backend", "ideal:rows=0"], ["rows=0", "greater than"]),
         ("l2l", ["eprop", "train", "--checkpoint-every-s", "0", "--run-dir", "{tmp}"],
          ["checkpoint_every_s=0.0", "greater than 0"]),

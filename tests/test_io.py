@@ -39,7 +39,8 @@ io.save_state({"x": 1}, sys.argv[1])
 
 def kill_during_write(path) -> list:
     """SIGKILL a real process in the middle of ``save_state(..., path)``; the temp files it left."""
-    proc = subprocess.Popen([sys.executable, "-c", WRITE_THEN_HANG, str(path)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-c", WRITE_THEN_HANG, str(path)],
+                            stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline() == "writing\n"
     finally:

@@ -44,5 +44,6 @@ def test_a_failed_request_logs_its_exception_but_not_the_token(as_json, capsys, 
     assert SECRET not in err
     assert "RuntimeError: boom in the core" in err
     if as_json:
-        record = next(r for r in map(json.loads, err.splitlines()) if r["event"] == "request_failed")
+        records = [json.loads(line) for line in err.splitlines()]
+        record = next(r for r in records if r["event"] == "request_failed")
         assert "boom in the core" in record["exception"]

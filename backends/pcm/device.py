@@ -84,5 +84,6 @@ def read_sigma_uS(
     """Per-device 1/f read-noise σ at the current age (fresh on every read)."""
     t = age_s + preset.t0_s
     # log(a) − log(b), not log(a / b): the quotient overflows for ages near the clock's limit.
-    growth = (torch.log(t + preset.t_read_s) - math.log(2.0 * preset.t_read_s)).sqrt().to(g_now_uS.dtype)
+    growth = torch.log(t + preset.t_read_s) - math.log(2.0 * preset.t_read_s)
+    growth = growth.sqrt().to(g_now_uS.dtype)
     return (_SQRT2 * cfg.read_noise_scale) * preset.read_q(x_prog) * g_now_uS * growth

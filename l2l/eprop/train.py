@@ -107,7 +107,7 @@ def train(
                 "history_pending": pending}
 
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
-    pending: dict[str, list[float]] = {k: list(v) for k, v in state.get("history_pending", {}).items()}
+    pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     last_save = time.monotonic()
     with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
         task_id = bar.add_task("e-prop meta-training", total=config.iterations, completed=iteration, metrics="")

@@ -49,8 +49,8 @@ def run(
     try:
         return int(args.func(args) or 0)
     except ValidationError as exc:  # a command's options checked by a pydantic model
-        print(f"{parser.prog} {args.command}: error: invalid {exc.title}: {validation_summary(exc)}",
-              file=sys.stderr)
+        message = f"invalid {exc.title}: {validation_summary(exc)}"
+        print(f"{parser.prog} {args.command}: error: {message}", file=sys.stderr)
         return 1
     except expected as exc:
         print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)

@@ -74,7 +74,8 @@ def _importable_from_cwd() -> Iterator[None]:
 
 
 def import_factory(spec: str) -> Callable[[], nn.Module]:
-    """The callable named by ``package.module:factory`` (also looked for in the working directory)."""
+    """The callable named by ``package.module:factory`` (also looked for in the working
+    directory)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         raise ModelLoadError(f"--model {spec!r}: write the factory as package.module:function")

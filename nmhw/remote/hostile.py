@@ -31,7 +31,9 @@ def greeting(mechanism: bytes) -> bytes:
 
 def command(name: bytes, body: bytes) -> bytes:
     data = bytes([len(name)]) + name + body
-    return (b"\x04" + bytes([len(data)]) if len(data) < 256 else b"\x06" + struct.pack(">Q", len(data))) + data
+    if len(data) < 256:
+        return b"\x04" + bytes([len(data)]) + data
+    return b"\x06" + struct.pack(">Q", len(data)) + data
 
 
 def null_handshake() -> bytes:
@@ -70,7 +72,8 @@ def flood_unfinished_message(host: str, port: int, handshake: bytes, total_bytes
     return sent
 
 
-def idle_connections(host: str, port: int, count: int, handshake: bytes = b"") -> list[socket.socket]:
+def idle_connections(host: str, port: int, count: int,
+                     handshake: bytes = b"") -> list[socket.socket]:
     """``count`` connections that send ``handshake`` (nothing by default) and then sit idle."""
     out = []
     for _ in range(count):

@@ -37,7 +37,6 @@ from nmhw.logs import get_logger
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import load_curve_keys, token_matches
-from nmhw.remote.zap import ZAP_DOMAIN, ZAP_ENDPOINT, TokenAuthenticator
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -54,6 +53,7 @@ from nmhw.remote.protocol import (
     read_header,
     validate,
 )
+from nmhw.remote.zap import ZAP_DOMAIN, ZAP_ENDPOINT, TokenAuthenticator
 
 log = get_logger(__name__)
 
@@ -198,7 +198,9 @@ class CoreServer:
         control.bind(f"{name}-control")
         self._control = ctx.socket(zmq.PAIR)
         self._control.connect(f"{name}-control")
-        self._frontend = threading.Thread(target=self._serve, args=(frontend, replies, control, zap), daemon=True)
+        self._frontend = threading.Thread(
+            target=self._serve, args=(frontend, replies, control, zap), daemon=True
+        )
         self._threads = [
             threading.Thread(target=self._work, args=(f"{name}-replies",), daemon=True)
             for _ in range(self.workers)
@@ -284,7 +286,9 @@ class CoreServer:
         if not self._unread.admit(peer, size):
             log.info("reply_dropped_unread", bytes=size, limit=self._unread.limit)
             return
-        tracked = [zmq.Frame(f.buffer if isinstance(f, zmq.Frame) else f, track=True) for f in frames[1:]]
+        tracked = [
+            zmq.Frame(f.buffer if isinstance(f, zmq.Frame) else f, track=True) for f in frames[1:]
+        ]
         frontend.send_multipart([frames[0], *tracked], copy=False)
         self._unread.sent(peer, zmq.MessageTracker(*tracked), size)
 

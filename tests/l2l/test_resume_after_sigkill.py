@@ -114,7 +114,8 @@ def test_a_sigkilled_run_resumes_bitwise_like_an_uninterrupted_one(kind, tmp_pat
 
     run(kind, tmp_path / "writing", hang_at_save=killed + 1)  # killed writing the next one
     temps = list((tmp_path / "writing").glob(".checkpoint.pt.*.tmp"))
-    assert len(temps) == 1 and load_state(tmp_path / "writing" / "checkpoint.pt")["iteration"] == killed
+    assert len(temps) == 1
+    assert load_state(tmp_path / "writing" / "checkpoint.pt")["iteration"] == killed
     run(kind, tmp_path / "writing")
     assert_bitwise_equal(reference, load_state(tmp_path / "writing" / "checkpoint.pt"))
     assert not list((tmp_path / "writing").glob(".checkpoint.pt.*.tmp"))

@@ -9,7 +9,6 @@ import contextlib
 import os
 import queue
 import re
-import resource
 import signal
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import torch
 
 import nmhw
 from nmhw.remote import CoreServer, HostedCores
@@ -56,18 +56,31 @@ def remote(server_or_url, core: int = 0, **config) -> nmhw.MVMCore:
     return nmhw.create_core("remote", url=url, core=core, **config)
 
 
+def assert_still_serving(server_or_url, core: int = 0, **config) -> None:
+    """A fresh client programs a block and reads it back."""
+    c = remote(server_or_url, core=core, **config)
+    try:
+        w = torch.rand(8, 8)
+        c.program(w)
+        assert torch.equal(c.read(rows=(0, 8), cols=(0, 8)), w)
+    finally:
+        c.close()
+
+
 class ServeProcess:
     """`nmhw serve` in a subprocess; ``url`` once it printed it."""
 
     def __init__(self, *args: str, token_file: Path, max_open_files: int | None = None) -> None:
-        cmd = [sys.executable, "-c", "import sys; from nmhw.cli import main; sys.exit(main())",
-               "serve", "--host", "127.0.0.1", "--token-file", str(token_file), *args]
-        env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        limit = None if max_open_files is None else (
-            lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (max_open_files, max_open_files))
+        limit = "" if max_open_files is None else (  # as `ulimit -n` would
+            "import resource; "
+            f"resource.setrlimit(resource.RLIMIT_NOFILE, ({max_open_files},) * 2); "
         )
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     env=env, preexec_fn=limit)
+        code = f"{limit}import sys; from nmhw.cli import main; sys.exit(main())"
+        cmd = [sys.executable, "-c", code, "serve", "--host", "127.0.0.1",
+               "--token-file", str(token_file), *args]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, env=env)
         self.lines: list[str] = []
         lines: queue.Queue[str] = queue.Queue()
         threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()

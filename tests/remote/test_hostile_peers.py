@@ -9,7 +9,6 @@ import socket
 import time
 
 import pytest
-import torch
 
 from nmhw.remote import server as server_module
 from nmhw.remote.hostile import (
@@ -22,20 +21,10 @@ from nmhw.remote.hostile import (
     unread_replies,
 )
 
-from .conftest import TOKEN, ServeProcess, remote, thread_server
+from .conftest import TOKEN, ServeProcess, assert_still_serving, remote, thread_server
 
 MB = 10**6
 MAX_OPEN_FILES = 128
-
-
-def assert_served(url: str, **config) -> None:
-    core = remote(url, **config)
-    try:
-        w = torch.rand(16, 16)
-        core.program(w)
-        assert torch.equal(core.read(rows=(0, 16), cols=(0, 16)), w)
-    finally:
-        core.close()
 
 
 @pytest.fixture
@@ -67,7 +56,7 @@ def test_a_stranger_is_disconnected_at_the_handshake(handshake):
                 while True:  # the server's greeting, then the end
                     if not s.recv(65536):
                         raise EOFError
-        assert_served(server.url)
+        assert_still_serving(server.url)
 
 
 def test_replies_a_client_does_not_read_are_dropped_over_the_cap(monkeypatch):
@@ -81,7 +70,7 @@ def test_replies_a_client_does_not_read_are_dropped_over_the_cap(monkeypatch):
             while server.hosted.cores[0].stats["mvms"] < 12 * 1024 and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert "reply_dropped_unread" in dropped
-            assert_served(server.url)
+            assert_still_serving(server.url)
         finally:
             hog.close()
 
@@ -95,7 +84,7 @@ def test_a_stranger_that_never_ends_a_message_is_not_buffered(serve, handshake):
     sent = flood_unfinished_message("127.0.0.1", server.port, handshake, 300 << 20, max_seconds=15)
     grown = rss_bytes(server.proc.pid) - before
     assert grown < 100 * MB, f"the server grew by {grown / MB:.0f} MB after {sent / MB:.0f} MB sent"
-    assert_served(server.url)
+    assert_still_serving(server.url)
 
 
 @pytest.mark.slow
@@ -114,7 +103,7 @@ def test_replies_a_client_does_not_read_are_capped(serve):
         probe.close()
         grown = rss_bytes(server.proc.pid) - before
         assert grown < 100 * MB, f"the server grew by {grown / MB:.0f} MB"
-        assert_served(server.url)
+        assert_still_serving(server.url)
     finally:
         hog.close()
 
@@ -134,7 +123,7 @@ def test_idle_connections_do_not_lock_out_a_client(serve):
         try:
             time.sleep(0.5)
             start = time.monotonic()
-            assert_served(server.url, timeout_s=3.0, retries=3)
+            assert_still_serving(server.url, timeout_s=3.0, retries=3)
             assert time.monotonic() - start < 12.0
         finally:
             for s in idle:

@@ -25,10 +25,10 @@ from nmhw.remote import (
 )
 from nmhw.remote.hosting import BUSY
 from nmhw.remote.keys import PLAIN_USERNAME
-from nmhw.remote.zap import ZAP_ENDPOINT, TokenAuthenticator
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
+from nmhw.remote.zap import ZAP_ENDPOINT, TokenAuthenticator
 
-from .conftest import TOKEN, remote, thread_server
+from .conftest import TOKEN, assert_still_serving, remote, thread_server
 
 REPLY_WAIT_MS = 5000
 
@@ -85,16 +85,6 @@ def request(op: str, *, token: str | None = TOKEN, arrays=(), **fields) -> list:
     header = {"v": PROTOCOL_VERSION, "id": 1, "op": op, "token": token, "core": 0}
     header.update({k: v for k, v in fields.items() if k != "args"})
     return [bytes(f) for f in pack(header, arrays=arrays, args=fields.get("args", {}))]
-
-
-def assert_still_serving(server, core: int = 0) -> None:
-    c = remote(server, core=core)
-    try:
-        w = torch.rand(8, 8)
-        c.program(w)
-        assert torch.equal(c.read(rows=(0, 8), cols=(0, 8)), w)
-    finally:
-        c.close()
 
 
 # ---------------------------------------------------------------------- authentication
