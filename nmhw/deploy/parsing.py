@@ -317,18 +317,19 @@ TRAINING_ARGUMENTS = ("train", "training")
 
 def _refuse_training_mode(program: torch.export.ExportedProgram) -> None:
     """An exported graph keeps the mode it was exported in and cannot be switched to eval as a
-    module can; one exported in training mode is refused rather than deployed with Dropout on."""
+    module can; one exported in training mode is refused rather than deployed with Dropout on.
+    A batch norm without running statistics uses the batch's in both modes: it passes."""
     for node in program.graph.nodes:
         schema = getattr(node.target, "_schema", None) if node.op == "call_function" else None
-        for i, arg in enumerate(schema.arguments if schema is not None else ()):
-            if arg.name in TRAINING_ARGUMENTS:
-                value = node.args[i] if i < len(node.args) else node.kwargs.get(arg.name)
-                if value is True:
-                    raise UnsupportedLayerError(
-                        f"{node.name} ({node.target}) runs in training mode: the program was "
-                        "exported from a model in training mode; call model.eval() before "
-                        "torch.export.export"
-                    )
+        if schema is None:
+            continue
+        given = dict(zip((a.name for a in schema.arguments), node.args)) | node.kwargs
+        training = any(given.get(name) is True for name in TRAINING_ARGUMENTS)
+        if training and given.get("running_mean", ...) is not None:
+            raise UnsupportedLayerError(
+                f"{node.name} ({node.target}) runs in training mode: the program was exported "
+                "from a model in training mode; call model.eval() before torch.export.export"
+            )
 
 
 def _rewrite_graph(

@@ -45,6 +45,18 @@ class VerifyReport(BaseModel):
     layers: dict[str, ErrorStats]
 
 
+def _to_eval(reference: Callable[[torch.Tensor], torch.Tensor]) -> bool:
+    """Put a module in training mode into eval mode, as it is deployed (``parsing.convert``);
+    whether it was switched (and is to be switched back)."""
+    if not (isinstance(reference, torch.nn.Module) and reference.training):
+        return False
+    try:
+        reference.eval()
+    except NotImplementedError:  # a torch.export program's module keeps its exported mode
+        return False
+    return True
+
+
 def verify(
     model: torch.nn.Module,
     layers: dict[str, HardwareMVM],
@@ -59,10 +71,8 @@ def verify(
         return lambda _m, _i, out: captured[mode["now"]].__setitem__(name, out.detach().clone())
 
     handles = [m.register_forward_hook(hook(name)) for name, m in layers.items()]
-    training = isinstance(reference, torch.nn.Module) and reference.training
+    training = _to_eval(reference)
     try:
-        if training:  # compared in eval mode, as deployed (parsing.convert), then restored
-            reference.eval()
         with torch.no_grad():
             for m in layers.values():
                 m.mode = "software"

@@ -51,8 +51,8 @@ def test_a_stranger_is_disconnected_at_the_handshake(handshake):
     """Before: a NULL handshake was accepted, and the connection stayed open for its frames."""
     with thread_server(cores=1) as server:
         with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as s:
-            s.sendall(handshake + more_frame())
             with pytest.raises((ConnectionError, EOFError)):  # not a timeout: the server closes
+                s.sendall(handshake + more_frame())  # (it may close while the frame is sent)
                 while True:  # the server's greeting, then the end
                     if not s.recv(65536):
                         raise EOFError
