@@ -100,12 +100,14 @@ class _UnreadReplies:
         self._pending: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
 
     def admit(self, peer: bytes, size: int) -> bool:
-        """Whether a reply of ``size`` bytes to ``peer`` may be queued now."""
-        pending = [p for p in self._pending.get(peer, ()) if not p[0].done]
-        if pending:
-            self._pending[peer] = pending
-        else:
-            self._pending.pop(peer, None)
+        """Whether a reply of ``size`` bytes to ``peer`` may be queued now. Forgets every reply
+        libzmq has let go of, so peers that left (their replies are dropped) are forgotten too."""
+        for who, replies in list(self._pending.items()):
+            if still := [r for r in replies if not r[0].done]:
+                self._pending[who] = still
+            else:
+                del self._pending[who]
+        pending = self._pending.get(peer, ())
         return not pending or sum(n for _, n in pending) + size <= self.limit
 
     def sent(self, peer: bytes, tracker: zmq.MessageTracker, size: int) -> None:

@@ -9,6 +9,7 @@ import socket
 import time
 
 import pytest
+import zmq
 
 from nmhw.remote import server as server_module
 from nmhw.remote.hostile import (
@@ -50,12 +51,14 @@ STRANGERS = pytest.mark.parametrize(
 def test_a_stranger_is_disconnected_at_the_handshake(handshake):
     """Before: a NULL handshake was accepted, and the connection stayed open for its frames."""
     with thread_server(cores=1) as server:
-        with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as s:
-            with pytest.raises((ConnectionError, EOFError)):  # not a timeout: the server closes
-                s.sendall(handshake + more_frame())  # (it may close while the frame is sent)
-                while True:  # the server's greeting, then the end
-                    if not s.recv(65536):
-                        raise EOFError
+        with (
+            socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as s,
+            pytest.raises((ConnectionError, EOFError)),  # not a timeout: the server closes
+        ):
+            s.sendall(handshake + more_frame())  # (it may close while the frame is sent)
+            while True:  # the server's greeting, then the end
+                if not s.recv(65536):
+                    raise EOFError
         assert_still_serving(server.url)
 
 
@@ -128,3 +131,10 @@ def test_idle_connections_do_not_lock_out_a_client(serve):
         finally:
             for s in idle:
                 s.close()
+
+
+def test_the_unread_reply_count_forgets_replies_written_and_peers_gone():
+    tracker = zmq.MessageTracker()  # no frames to wait for: done
+    unread = server_module._UnreadReplies(limit=100)
+    unread.sent(b"gone", tracker, 90)
+    assert unread.admit(b"other", 100) and not unread._pending

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import socket
 import threading
@@ -51,8 +50,8 @@ def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS,
         sock.close()
 
 
-@contextlib.contextmanager
-def fake_router():
+@pytest.fixture
+def router():
     """A bare ROUTER socket that lets in clients with TOKEN, as the server does (its own
     context, with a ZAP handler in a thread)."""
     ctx = zmq.Context()
@@ -266,11 +265,9 @@ def test_no_server_means_a_bounded_timeout():
     assert time.monotonic() - start < 5
 
 
-def test_stale_replies_are_dropped_and_the_deadline_still_holds():
-    stack = contextlib.ExitStack()
+def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
     """A reply to an earlier request is skipped; a peer that sends only such replies cannot keep
     the client waiting past its timeout."""
-    router = stack.enter_context(fake_router())
     port = router.bind_to_random_port("tcp://127.0.0.1")
 
     def reply(peer: bytes, rid: int, result: str) -> None:
@@ -298,7 +295,6 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds():
     finally:
         connection.close()
         thread.join(timeout=10)
-        stack.close()
 
 
 def test_client_reconnects_after_a_server_restart(tmp_path):
@@ -421,11 +417,9 @@ def test_only_operations_that_change_nothing_may_overlap(server):
         connection.close()
 
 
-def test_after_a_timeout_only_the_unanswered_requests_are_resent():
-    stack = contextlib.ExitStack()
+def test_after_a_timeout_only_the_unanswered_requests_are_resent(router):
     """A peer answers two of four pipelined requests, then goes quiet; the client's next socket
     sends only the other two."""
-    router = stack.enter_context(fake_router())
     port = router.bind_to_random_port("tcp://127.0.0.1")
     seen: list[list[int]] = [[], []]
 
@@ -450,7 +444,6 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent():
     finally:
         connection.close()
         thread.join(timeout=10)
-        stack.close()
 
 
 def test_a_slow_write_holds_up_only_its_own_core():
