@@ -496,6 +496,8 @@ def test_curve_encrypted_link(tmp_path):
             remote(server, server_public_key_file=other, timeout_s=0.5, retries=0)
         with pytest.raises(RemoteTimeoutError):  # nor does a plain-text client
             remote(server, timeout_s=0.5, retries=0)
+        with pytest.raises(AuthenticationError, match="at the handshake"):  # nor another token
+            remote(server, server_public_key_file=public, token=TOKEN + "x", timeout_s=5.0)
     with pytest.raises(ConfigError, match="only a public key"), thread_server(curve_secret_key_file=public):
         pass
 
