@@ -9,8 +9,6 @@ restarted on the same directory serves the same weights. Stops on SIGINT or SIGT
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
 import json
 import signal
 from typing import Any
@@ -27,19 +25,6 @@ from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
 from nmhw.remote.server import DEFAULT_BUSY_POLL_US, CoreServer, is_loopback
 
 DEFAULT_PORT = 5555
-MMAP_THRESHOLD_BYTES = 1 << 20
-"""Buffers this large get pages of their own, returned to the system when freed."""
-
-
-def _return_large_buffers() -> None:
-    """Make glibc give every buffer of ``MMAP_THRESHOLD_BYTES`` or more back when it is freed.
-    By default glibc raises that threshold as large blocks are freed (up to 32 MiB) and then
-    keeps them in its heap: a burst of 16 MiB messages would leave the server hundreds of MB
-    larger for good (``docs/remote.md``, "Threat model and limits"). Not glibc: nothing."""
-    libc = ctypes.util.find_library("c")
-    mallopt = getattr(ctypes.CDLL(libc), "mallopt", None) if libc else None
-    if mallopt is not None:
-        mallopt(-3, MMAP_THRESHOLD_BYTES)  # M_MMAP_THRESHOLD: fixed, so no longer adjusted
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -85,7 +70,6 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)
-    _return_large_buffers()
     backend, options = backend_spec(args.backend)
     config = {**options, **_backend_config(args.backend_config)}
     cores = [

@@ -20,6 +20,8 @@ dropped; and replies a peer does not read are capped per connection (:class:`_Un
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import ipaddress
 import itertools
 import math
@@ -27,6 +29,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import zmq
@@ -89,6 +92,19 @@ are dropped); a client's own I/O thread reads replies as they come, so a live cl
 reaches it. Replies smaller than ``COPY_BELOW_BYTES`` are bounded by this count alone."""
 
 
+def _glibc_malloc_trim() -> Callable[[int], int] | None:
+    libc = ctypes.util.find_library("c")
+    return getattr(ctypes.CDLL(libc), "malloc_trim", None) if libc else None
+
+
+_MALLOC_TRIM = _glibc_malloc_trim()
+"""glibc's ``malloc_trim``, or None elsewhere. Freed large blocks stay in glibc's heaps (it
+raises its mmap threshold as they are freed), so after a burst of large messages the server
+would stay hundreds of MB larger for good; the socket's thread trims when it next goes idle."""
+TRIM_AFTER_BYTES = 1 << 20
+"""A message at least this large (a request or a reply) makes the next idle moment trim."""
+
+
 class _UnreadReplies:
     """Per peer, the bytes of large replies that libzmq still holds (sent, not yet written to
     the peer's TCP connection), known from pyzmq's message trackers. A reply that would take a
@@ -144,6 +160,7 @@ class CoreServer:
         self._token = token
         self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
         self._unread = _UnreadReplies(self.max_message_bytes)
+        self._large_since_trim = False
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
@@ -253,6 +270,9 @@ class CoreServer:
         try:
             while True:
                 spinning = time.perf_counter() - last < self.busy_poll_s
+                if not spinning and self._large_since_trim and _MALLOC_TRIM is not None:
+                    _MALLOC_TRIM(0)  # idle: give back what large messages left in the heaps
+                    self._large_since_trim = False
                 ready = dict(poller.poll(0 if spinning else None))
                 if not ready:
                     continue
@@ -263,16 +283,22 @@ class CoreServer:
                 if replies in ready:
                     self._reply(frontend, replies.recv_multipart(copy=False))
                 if frontend in ready:
-                    frames = frontend.recv_multipart(copy=False)
-                    reply = self.handle(frames[1:], wait=False)
-                    if reply is None:
-                        self._jobs.put(frames)
-                    else:
-                        self._reply(frontend, [frames[0], *reply])
+                    self._request(frontend)
                 last = time.perf_counter()
         finally:
             for sock in (frontend, replies, control, zap):
                 sock.close()
+
+    def _request(self, frontend: zmq.Socket) -> None:
+        """Answer one request, or queue it for a worker (its frames are freed on return)."""
+        frames = frontend.recv_multipart(copy=False)
+        if len(frames) > 1 and memoryview(frames[-1]).nbytes >= TRIM_AFTER_BYTES:
+            self._large_since_trim = True
+        reply = self.handle(frames[1:], wait=False)
+        if reply is None:
+            self._jobs.put(frames)
+        else:
+            self._reply(frontend, [frames[0], *reply])
 
     def _reply(self, frontend: zmq.Socket, frames: list[Any]) -> None:
         """Send a reply (the peer's routing id, then its frames); a large one is tracked until
@@ -284,6 +310,7 @@ class CoreServer:
         if size < COPY_BELOW_BYTES:
             frontend.send_multipart(frames, copy=False)
             return
+        self._large_since_trim = self._large_since_trim or size >= TRIM_AFTER_BYTES
         peer = bytes(frames[0])
         if not self._unread.admit(peer, size):
             log.info("reply_dropped_unread", bytes=size, limit=self._unread.limit)
