@@ -2,7 +2,9 @@
 
 The client side is the ``remote`` backend (a plugin like any other); this package holds what
 both sides share (:mod:`~nmhw.remote.protocol`, :mod:`~nmhw.remote.keys`, the errors) and the
-server (:mod:`~nmhw.remote.hosting`, :mod:`~nmhw.remote.server`).
+server (:mod:`~nmhw.remote.hosting`, :mod:`~nmhw.remote.server`, the handshake's authenticator
+:mod:`~nmhw.remote.zap`), and the hostile peers its limits are tested with
+(:mod:`~nmhw.remote.hostile`).
 """
 
 from nmhw.remote.errors import (
