@@ -48,6 +48,27 @@ def plain_handshake(password: bytes) -> bytes:
     return greeting(b"PLAIN") + command(b"HELLO", body)
 
 
+def authenticated_silent_peer(host: str, port: int, token: str) -> socket.socket:
+    """A raw connection that finishes a PLAIN handshake with the token and then neither sends
+    nor answers anything (libzmq's heartbeats included), like a client that hung."""
+    s = socket.create_connection((host, port), timeout=5.0)
+    s.sendall(plain_handshake(token.encode()))
+    _read_command(s, b"WELCOME", skip=64)  # after the server's greeting
+    prop = bytes([11]) + b"Socket-Type" + struct.pack(">I", 6) + b"DEALER"
+    s.sendall(command(b"INITIATE", prop))
+    _read_command(s, b"READY")
+    return s
+
+
+def _read_command(s: socket.socket, name: bytes, skip: int = 0) -> None:
+    data = b""
+    while bytes([len(name)]) + name not in data[skip:]:
+        chunk = s.recv(4096)
+        if not chunk:
+            raise ConnectionError(f"closed before {name.decode()}")
+        data += chunk
+
+
 def more_frame(size: int = FRAME_BYTES) -> bytes:
     """One message frame with MORE set (the message never ends)."""
     return b"\x03" + struct.pack(">Q", size) + b"\0" * size

@@ -13,6 +13,7 @@ import zmq
 
 from nmhw.remote import server as server_module
 from nmhw.remote.hostile import (
+    authenticated_silent_peer,
     flood_unfinished_message,
     idle_connections,
     more_frame,
@@ -138,3 +139,21 @@ def test_the_unread_reply_count_forgets_replies_written_and_peers_gone():
     unread = server_module._UnreadReplies(limit=100)
     unread.sent(b"gone", tracker, 90)
     assert unread.admit(b"other", 100) and not unread._pending
+
+
+def test_an_authenticated_peer_that_stops_answering_is_dropped(monkeypatch):
+    """Heartbeats: a connection that answers nothing is closed; a live client, idle as long,
+    is still served."""
+    monkeypatch.setattr(server_module, "HEARTBEAT_IVL_MS", 100)
+    monkeypatch.setattr(server_module, "HEARTBEAT_TIMEOUT_MS", 500)
+    with thread_server(cores=1) as server:
+        live = remote(server.url)
+        hung = authenticated_silent_peer("127.0.0.1", server.port, TOKEN)
+        start = time.monotonic()
+        with hung, pytest.raises((ConnectionError, EOFError)):
+            while time.monotonic() - start < 5.0:
+                if not hung.recv(4096):  # the server's PINGs, then the end
+                    raise EOFError
+        assert time.monotonic() - start < 3.0
+        assert live.describe().rows == 256 and live.time_s == 0.0
+        live.close()
