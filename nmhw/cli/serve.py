@@ -25,6 +25,7 @@ from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
 from nmhw.remote.server import DEFAULT_BUSY_POLL_US, CoreServer, is_loopback
 
 DEFAULT_PORT = 5555
+SIGNAL_CHECK_S = 0.5
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -100,5 +101,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"nmhw serve: token {token}", flush=True)
     if not is_loopback(args.host) and args.curve_secret_key_file is None:
         print("nmhw serve: warning: listening beyond loopback without CURVE encryption", flush=True)
-    server.wait()
+    # Wake now and then: a SIGTERM that lands on another thread only flags the Python handler,
+    # which runs once the main thread does (a wait without timeout could miss it for good).
+    while not server.wait(SIGNAL_CHECK_S):
+        pass
     return 0

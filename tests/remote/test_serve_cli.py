@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import ctypes
+import os
+import platform
 import signal
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -58,3 +63,21 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
 def test_bad_options_are_refused_before_serving(argv, message, capsys):
     assert main(["serve", "--port", "0", *argv]) == 1
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(platform.machine() != "x86_64" or sys.platform != "linux",
+                    reason="tgkill by its x86-64 Linux number")
+def test_sigterm_delivered_to_another_thread_still_stops_the_server(token_file):
+    """Before: the main thread waited without a timeout, so a SIGTERM that the kernel handed to a
+    worker thread only flagged the handler, and the server ran on (seen once under load)."""
+    server = ServeProcess("--backend", "ideal", "--cores", "1", "--port", "0", token_file=token_file)
+    try:
+        pid = server.proc.pid
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
+        workers = [t for t in tids if Path(f"/proc/{pid}/task/{t}/comm").read_text().strip() == "python"]
+        tgkill = 234  # a signal to one thread: the kernel would pick any
+        assert ctypes.CDLL(None, use_errno=True).syscall(tgkill, pid, workers[0], signal.SIGTERM) == 0
+        assert server.proc.wait(timeout=10) == 0
+    finally:
+        server.kill()
