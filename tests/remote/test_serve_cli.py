@@ -71,13 +71,16 @@ def test_bad_options_are_refused_before_serving(argv, message, capsys):
 def test_sigterm_delivered_to_another_thread_still_stops_the_server(token_file):
     """Before: the main thread waited without a timeout, so a SIGTERM that the kernel handed to a
     worker thread only flagged the handler, and the server ran on (seen once under load)."""
-    server = ServeProcess("--backend", "ideal", "--cores", "1", "--port", "0", token_file=token_file)
+    server = ServeProcess("--backend", "ideal", "--cores", "1", "--port", "0",
+                          token_file=token_file)
     try:
         pid = server.proc.pid
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]
-        workers = [t for t in tids if Path(f"/proc/{pid}/task/{t}/comm").read_text().strip() == "python"]
+        comm = {t: Path(f"/proc/{pid}/task/{t}/comm").read_text().strip() for t in tids}
+        workers = [t for t, name in comm.items() if name == "python"]
         tgkill = 234  # a signal to one thread: the kernel would pick any
-        assert ctypes.CDLL(None, use_errno=True).syscall(tgkill, pid, workers[0], signal.SIGTERM) == 0
+        libc = ctypes.CDLL(None, use_errno=True)
+        assert libc.syscall(tgkill, pid, workers[0], signal.SIGTERM) == 0
         assert server.proc.wait(timeout=10) == 0
     finally:
         server.kill()
