@@ -150,9 +150,11 @@ def train(
                 "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
                 "optimizer": optimizer_state(), "iteration": iteration, "wall_time_s": wall,
                 "lr": optimizer.param_groups[0]["lr"],
-                "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size}
+                "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size,
+                "history_pending": pending}
 
-    pending: dict[str, list[float]] = {}
+    # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
+    pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     last_save = time.monotonic()
     with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
         task_id = bar.add_task("e-prop meta-training", total=config.iterations, completed=iteration, metrics="")

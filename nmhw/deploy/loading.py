@@ -15,12 +15,15 @@ Anything else — empty, truncated, or of an unknown kind — is a one-line :cla
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import io
 import json
+import os
+import sys
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,17 +86,36 @@ def batch_slices(batch: torch.Tensor, static: int | None) -> tuple[torch.Tensor,
     return batch.split(static)
 
 
+@contextlib.contextmanager
+def _importable_from_cwd() -> Iterator[None]:
+    """Modules in the working directory importable while loading, as under ``python -m``; an
+    installed ``nmhw`` script has only its own directory on ``sys.path``."""
+    cwd = os.getcwd()
+    added = cwd not in sys.path and "" not in sys.path
+    if added:
+        sys.path.insert(0, cwd)
+    try:
+        yield
+    finally:
+        if added:
+            sys.path.remove(cwd)
+
+
 def import_factory(spec: str) -> Callable[[], nn.Module]:
-    """The callable named by ``package.module:factory``."""
+    """The callable named by ``package.module:factory`` (also looked for in the working
+    directory)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
         raise ModelLoadError(f"--model {spec!r}: write the factory as package.module:function")
     try:
-        obj: Any = importlib.import_module(module_name)
+        with _importable_from_cwd():
+            obj: Any = importlib.import_module(module_name)
         for part in attr.split("."):
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as exc:
-        raise ModelLoadError(f"--model {spec!r}: cannot import it ({exc})") from None
+        raise ModelLoadError(
+            f"--model {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})"
+        ) from None
     if not callable(obj):
         raise ModelLoadError(f"--model {spec!r} is not callable")
     return obj
@@ -133,6 +155,7 @@ def load_model(
         raise ModelLoadError(f"{path}: the file is empty")
     if zipfile.is_zipfile(io.BytesIO(data)):
         with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            _check_zip_sizes(path, zf, len(data))
             names = zf.namelist()
             is_export = any(
                 n.rsplit("/", 1)[-1] in ("archive_format", "serialized_exported_program.json")
@@ -186,6 +209,7 @@ def exported_from_bytes(
 ) -> torch.export.ExportedProgram:
     """An exported program from archive bytes, with the same safety check as a file."""
     with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        _check_zip_sizes(Path(what), zf, len(data))
         _check_export_archive(Path(what), zf)
     return _load_export(Path(what), data)
 
@@ -208,10 +232,29 @@ def _load_export(path: Path, data: bytes) -> torch.export.ExportedProgram:
 
 def _unpickle(path: Path, data: bytes) -> Any:
     try:
-        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+        with _importable_from_cwd():  # the pickled classes' modules
+            return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
     except Exception as exc:  # noqa: BLE001 - unpickling can raise anything
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelLoadError(f"{path}: cannot unpickle it ({first[:200]})") from None
+
+
+MAX_INFLATION = 10
+"""A model archive may unpack to at most this many times its size (plus ``INFLATION_SLACK_BYTES``):
+``torch.save`` and ``torch.export.save`` store tensors uncompressed, so a real one stays near 1."""
+INFLATION_SLACK_BYTES = 64 << 20
+
+
+def _check_zip_sizes(path: Path, zf: zipfile.ZipFile, size: int) -> None:
+    """Refuse a decompression bomb from the zip directory alone, before any member is read
+    (``zipfile`` never inflates a member past the size the directory declares for it)."""
+    declared = sum(info.file_size for info in zf.infolist())
+    if declared > MAX_INFLATION * size + INFLATION_SLACK_BYTES:
+        raise ModelLoadError(
+            f"{path}: its members would inflate to {declared / 2**20:.0f} MiB from a "
+            f"{size / 2**20:.1f} MiB file (over {MAX_INFLATION} times); refused unread as a "
+            "decompression bomb"
+        )
 
 
 def _check_export_archive(path: Path, zf: zipfile.ZipFile) -> None:

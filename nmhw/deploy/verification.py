@@ -46,6 +46,18 @@ class VerifyReport(BaseModel):
     layers: dict[str, ErrorStats]
 
 
+def _to_eval(reference: Callable[[torch.Tensor], torch.Tensor]) -> bool:
+    """Put a module in training mode into eval mode, as it is deployed (``parsing.convert``);
+    whether it was switched (and is to be switched back)."""
+    if not (isinstance(reference, torch.nn.Module) and reference.training):
+        return False
+    try:
+        reference.eval()
+    except NotImplementedError:  # a torch.export program's module keeps its exported mode
+        return False
+    return True
+
+
 def verify(
     model: torch.nn.Module,
     layers: dict[str, HardwareMVM],
@@ -65,6 +77,7 @@ def verify(
         )
 
     handles = [m.register_forward_hook(hook(name)) for name, m in layers.items()]
+    training = _to_eval(reference)
     try:
         with torch.no_grad():
             for m in layers.values():
@@ -77,6 +90,8 @@ def verify(
             out = torch.cat([model(piece) for piece in pieces])
             expected = torch.cat([reference(piece) for piece in pieces])
     finally:
+        if training:
+            reference.train()
         for m in layers.values():
             m.mode = "hardware"
         for h in handles:

@@ -11,10 +11,17 @@ socket's thread over an in-process socket. Every operation runs through
 :class:`~nmhw.remote.hosting.HostedCores`, under its core's lock. Whatever goes wrong becomes an
 error reply; no request can stop the server.
 Oversized frames never reach Python: libzmq's ``MAXMSGSIZE`` drops the sending connection.
+
+What a peer can make the server hold is bounded (``docs/remote.md``, "Threat model and limits"):
+a peer without the token is refused at the handshake (:mod:`nmhw.remote.zap`) and dropped if it
+does not finish one within ``HANDSHAKE_TIMEOUT_MS``; a peer that stops answering heartbeats is
+dropped; and replies a peer does not read are capped per connection (:class:`_UnreadReplies`).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import ipaddress
 import itertools
 import math
@@ -22,6 +29,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import zmq
@@ -48,6 +56,7 @@ from nmhw.remote.protocol import (
     read_header,
     validate,
 )
+from nmhw.remote.zap import ZAP_DOMAIN, ZAP_ENDPOINT, TokenAuthenticator
 
 log = get_logger(__name__)
 
@@ -67,6 +76,58 @@ DEFAULT_BUSY_POLL_US = 2000.0
 """How long the socket thread keeps polling after a message before it sleeps. On a small VM
 waking a sleeping thread is one of the dearest steps of a loopback round trip (``docs/remote.md``);
 a client in a loop sends again well within 2 ms, and an idle server still sleeps."""
+
+
+HANDSHAKE_TIMEOUT_MS = 5000
+"""A connection that has not authenticated within this long is closed (libzmq's default is 30 s):
+idle strangers must not hold the server's file descriptors."""
+HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS = 10_000, 30_000
+"""The server pings every connection this often and closes one that has not answered in time."""
+REQUESTS_QUEUED = 8
+"""Per connection, at most this many requests wait in libzmq for the socket's thread; then
+libzmq stops reading that peer's connection (TCP pushes back; nothing is dropped)."""
+SMALL_REPLIES_QUEUED = 64
+"""Per connection, at most this many replies wait in libzmq for a peer that does not read (more
+are dropped); a client's own I/O thread reads replies as they come, so a live client never
+reaches it. Replies smaller than ``COPY_BELOW_BYTES`` are bounded by this count alone."""
+
+
+def _glibc_malloc_trim() -> Callable[[int], int] | None:
+    libc = ctypes.util.find_library("c")
+    return getattr(ctypes.CDLL(libc), "malloc_trim", None) if libc else None
+
+
+_MALLOC_TRIM = _glibc_malloc_trim()
+"""glibc's ``malloc_trim``, or None elsewhere. Freed large blocks stay in glibc's heaps (it
+raises its mmap threshold as they are freed), so after a burst of large messages the server
+would stay hundreds of MB larger for good; the socket's thread trims when it next goes idle."""
+TRIM_AFTER_BYTES = 1 << 20
+"""A message at least this large (a request or a reply) makes the next idle moment trim."""
+
+
+class _UnreadReplies:
+    """Per peer, the bytes of large replies that libzmq still holds (sent, not yet written to
+    the peer's TCP connection), known from pyzmq's message trackers. A reply that would take a
+    peer over ``limit`` is dropped, unless nothing of that peer's is pending: one reply of any
+    allowed size always goes out, and a peer that does not read holds at most ``limit`` bytes."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._pending: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
+
+    def admit(self, peer: bytes, size: int) -> bool:
+        """Whether a reply of ``size`` bytes to ``peer`` may be queued now. Forgets every reply
+        libzmq has let go of, so peers that left (their replies are dropped) are forgotten too."""
+        for who, replies in list(self._pending.items()):
+            if still := [r for r in replies if not r[0].done]:
+                self._pending[who] = still
+            else:
+                del self._pending[who]
+        pending = self._pending.get(peer, ())
+        return not pending or sum(n for _, n in pending) + size <= self.limit
+
+    def sent(self, peer: bytes, tracker: zmq.MessageTracker, size: int) -> None:
+        self._pending.setdefault(peer, []).append((tracker, size))
 
 
 class CoreServer:
@@ -97,6 +158,9 @@ class CoreServer:
             None if curve_secret_key_file is None else load_curve_keys(curve_secret_key_file, secret=True)
         )
         self._token = token
+        self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
+        self._unread = _UnreadReplies(self.max_message_bytes)
+        self._large_since_trim = False
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
@@ -112,14 +176,24 @@ class CoreServer:
             raise RuntimeError("server already started")
         ctx = self._context = zmq.Context()
         name = f"inproc://nmhw-serve-{os.getpid()}-{next(_instances)}"
+        zap = ctx.socket(zmq.REP)  # bound before the frontend: libzmq asks it about every peer
+        zap.linger = 0
+        zap.bind(ZAP_ENDPOINT)
         frontend = ctx.socket(zmq.ROUTER)
         frontend.linger = 0
         frontend.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)
+        frontend.handshake_ivl = HANDSHAKE_TIMEOUT_MS
+        frontend.heartbeat_ivl, frontend.heartbeat_timeout = HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS
+        frontend.heartbeat_ttl = HEARTBEAT_TIMEOUT_MS
+        frontend.sndhwm, frontend.rcvhwm = SMALL_REPLIES_QUEUED, REQUESTS_QUEUED
+        frontend.zap_domain = ZAP_DOMAIN.encode()
         if ":" in self.host:
             frontend.ipv6 = True
         if self.curve_keys is not None:
             frontend.curve_publickey, frontend.curve_secretkey = self.curve_keys
             frontend.curve_server = True
+        else:
+            frontend.plain_server = True
         host = f"[{self.host}]" if ":" in self.host else self.host
         try:
             if self.port == 0:
@@ -128,6 +202,7 @@ class CoreServer:
                 frontend.bind(f"tcp://{host}:{self.port}")
         except zmq.ZMQError as exc:
             frontend.close()
+            zap.close()
             ctx.term()
             self._context = None
             raise ConfigError(f"cannot listen on {host}:{self.port}: {exc}") from None
@@ -142,7 +217,9 @@ class CoreServer:
         control.bind(f"{name}-control")
         self._control = ctx.socket(zmq.PAIR)
         self._control.connect(f"{name}-control")
-        self._frontend = threading.Thread(target=self._serve, args=(frontend, replies, control), daemon=True)
+        self._frontend = threading.Thread(
+            target=self._serve, args=(frontend, replies, control, zap), daemon=True
+        )
         self._threads = [
             threading.Thread(target=self._work, args=(f"{name}-replies",), daemon=True)
             for _ in range(self.workers)
@@ -180,35 +257,69 @@ class CoreServer:
         self.stop()
 
     # ------------------------------------------------------------------ threads
-    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket) -> None:
-        """The socket's thread: answers what it can at once, queues the rest for the workers.
+    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket,
+               zap: zmq.Socket) -> None:
+        """The socket's thread: answers what it can at once, queues the rest for the workers,
+        and answers libzmq's questions about connecting peers (ZAP).
         For ``busy_poll_s`` after each message it polls without sleeping: a client that sends
         its next request within that time does not wait for this thread to be woken."""
         poller = zmq.Poller()
-        for sock in (frontend, replies, control):
+        for sock in (frontend, replies, control, zap):
             poller.register(sock, zmq.POLLIN)
         last = -math.inf
         try:
             while True:
                 spinning = time.perf_counter() - last < self.busy_poll_s
+                if not spinning and self._large_since_trim and _MALLOC_TRIM is not None:
+                    _MALLOC_TRIM(0)  # idle: give back what large messages left in the heaps
+                    self._large_since_trim = False
                 ready = dict(poller.poll(0 if spinning else None))
                 if not ready:
                     continue
                 if control in ready:
                     return
+                if zap in ready:
+                    self._authenticator.answer(zap)
                 if replies in ready:
-                    frontend.send_multipart(replies.recv_multipart(copy=False), copy=False)
+                    self._reply(frontend, replies.recv_multipart(copy=False))
                 if frontend in ready:
-                    frames = frontend.recv_multipart(copy=False)
-                    reply = self.handle(frames[1:], wait=False)
-                    if reply is None:
-                        self._jobs.put(frames)
-                    else:
-                        frontend.send_multipart([frames[0], *reply], copy=False)
+                    self._request(frontend)
                 last = time.perf_counter()
         finally:
-            for sock in (frontend, replies, control):
+            for sock in (frontend, replies, control, zap):
                 sock.close()
+
+    def _request(self, frontend: zmq.Socket) -> None:
+        """Answer one request, or queue it for a worker (its frames are freed on return)."""
+        frames = frontend.recv_multipart(copy=False)
+        if len(frames) > 1 and memoryview(frames[-1]).nbytes >= TRIM_AFTER_BYTES:
+            self._large_since_trim = True
+        reply = self.handle(frames[1:], wait=False)
+        if reply is None:
+            self._jobs.put(frames)
+        else:
+            self._reply(frontend, [frames[0], *reply])
+
+    def _reply(self, frontend: zmq.Socket, frames: list[Any]) -> None:
+        """Send a reply (the peer's routing id, then its frames); a large one is tracked until
+        libzmq has written it, and dropped if the peer has not taken ``max_message_bytes`` of
+        earlier replies yet (it is not reading; a client that is resends after its timeout)."""
+        size = 0
+        for f in frames[1:]:
+            size += memoryview(f).nbytes
+        if size < COPY_BELOW_BYTES:
+            frontend.send_multipart(frames, copy=False)
+            return
+        self._large_since_trim = self._large_since_trim or size >= TRIM_AFTER_BYTES
+        peer = bytes(frames[0])
+        if not self._unread.admit(peer, size):
+            log.info("reply_dropped_unread", bytes=size, limit=self._unread.limit)
+            return
+        tracked = [
+            zmq.Frame(f.buffer if isinstance(f, zmq.Frame) else f, track=True) for f in frames[1:]
+        ]
+        frontend.send_multipart([frames[0], *tracked], copy=False)
+        self._unread.sent(peer, zmq.MessageTracker(*tracked), size)
 
     def _work(self, address: str) -> None:
         """A worker: runs queued requests, which may wait for their core or write to disk."""

@@ -1,5 +1,7 @@
 import io
 import json
+import subprocess
+import sys
 import zipfile
 
 import pytest
@@ -102,3 +104,47 @@ def test_export_archive_with_a_pickled_payload_is_refused(exported, tmp_path):
             dst.writestr(item, data)
     with pytest.raises(ModelLoadError, match="as a pickled object.*--trust-pickle"):
         load_model(tampered)
+
+
+def _bomb(path, exported, mib: int):
+    """The real archive plus one deflated member of ``mib`` MiB of zeros (about 1 KiB per MiB)."""
+    with zipfile.ZipFile(exported) as src, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            dst.writestr(item, src.read(item.filename))
+        with dst.open("model/data/constants/bomb.pt", "w", force_zip64=True) as member:
+            chunk = bytes(1 << 20)
+            for _ in range(mib):
+                member.write(chunk)
+    return path
+
+
+def test_a_decompression_bomb_is_refused_unread(exported, tmp_path, monkeypatch):
+    """Before: the member was inflated (and then refused as 'pickled objects')."""
+    bomb = _bomb(tmp_path / "bomb.pt2", exported, 128)
+    assert bomb.stat().st_size < 8 << 20
+    monkeypatch.setattr(zipfile.ZipFile, "read", lambda *a, **k: pytest.fail("a member was read"))
+    with pytest.raises(ModelLoadError, match="decompression bomb"):
+        load_model(bomb)
+
+
+REFUSE_IN_A_PROCESS = """
+import resource, sys, time
+from nmhw.deploy import ModelLoadError, load_model
+start = time.monotonic()
+try:
+    load_model(sys.argv[1])
+except ModelLoadError as exc:
+    print(time.monotonic() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, exc)
+"""
+
+
+@pytest.mark.slow
+def test_a_2_gib_bomb_is_refused_in_about_a_second_and_under_1_gb(exported, tmp_path):
+    """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s)."""
+    bomb = _bomb(tmp_path / "bomb.pt2", exported, 2048)
+    run = subprocess.run([sys.executable, "-c", REFUSE_IN_A_PROCESS, str(bomb)],
+                         capture_output=True, text=True, timeout=120, check=False)
+    seconds, peak_kib, message = run.stdout.split(" ", 2)
+    assert "decompression bomb" in message
+    print(f"refused in {float(seconds):.3f} s, process peak RSS {int(peak_kib) / 1024:.0f} MiB")
+    assert float(seconds) < 2.0 and int(peak_kib) < 1_000_000

@@ -23,17 +23,23 @@ from nmhw.remote import (
     RemoteTimeoutError,
 )
 from nmhw.remote.hosting import BUSY
+from nmhw.remote.keys import PLAIN_USERNAME
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
+from nmhw.remote.zap import ZAP_ENDPOINT, TokenAuthenticator
 
-from .conftest import TOKEN, remote, thread_server
+from .conftest import TOKEN, assert_still_serving, remote, thread_server
 
 REPLY_WAIT_MS = 5000
 
 
-def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS) -> dict | None:
-    """Send arbitrary frames from a fresh socket; the reply header, or None if none came."""
+def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS,
+                password: str | None = TOKEN) -> dict | None:
+    """Send arbitrary frames from a fresh socket that authenticates at the handshake with
+    ``password`` (None: not at all); the reply header, or None if none came."""
     sock = zmq.Context.instance().socket(zmq.DEALER)
     sock.linger = 0
+    if password is not None:
+        sock.plain_username, sock.plain_password = PLAIN_USERNAME, password.encode()
     sock.connect(url)
     try:
         sock.send_multipart(frames)
@@ -44,31 +50,56 @@ def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS) -> dict | 
         sock.close()
 
 
+@pytest.fixture
+def router():
+    """A bare ROUTER socket that lets in clients with TOKEN, as the server does (its own
+    context, with a ZAP handler in a thread)."""
+    ctx = zmq.Context()
+    zap = ctx.socket(zmq.REP)
+    zap.linger = 0
+    zap.bind(ZAP_ENDPOINT)
+    authenticator, stop = TokenAuthenticator(TOKEN, curve=False), threading.Event()
+
+    def answer() -> None:
+        while not stop.is_set():
+            if zap.poll(50):
+                authenticator.answer(zap)
+
+    thread = threading.Thread(target=answer, daemon=True)
+    thread.start()
+    router = ctx.socket(zmq.ROUTER)
+    router.linger = 0
+    router.plain_server = True
+    try:
+        yield router
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        zap.close()
+        router.close()
+        ctx.term()
+
+
 def request(op: str, *, token: str | None = TOKEN, arrays=(), **fields) -> list:
     header = {"v": PROTOCOL_VERSION, "id": 1, "op": op, "token": token, "core": 0}
     header.update({k: v for k, v in fields.items() if k != "args"})
     return [bytes(f) for f in pack(header, arrays=arrays, args=fields.get("args", {}))]
 
 
-def assert_still_serving(server, core: int = 0) -> None:
-    c = remote(server, core=core)
-    try:
-        w = torch.rand(8, 8)
-        c.program(w)
-        assert torch.equal(c.read(rows=(0, 8), cols=(0, 8)), w)
-    finally:
-        c.close()
-
-
 # ---------------------------------------------------------------------- authentication
 @pytest.mark.parametrize("token", [None, "", "wrong", TOKEN + "x", TOKEN[:-1]])
 def test_missing_or_wrong_token_is_refused(server, token):
     config = {} if token is None else {"token": token}
+    start = time.monotonic()
     with pytest.raises(AuthenticationError, match="bearer token"):
         nmhw.create_core("remote", url=server.url, timeout_s=5.0, **config)
+    assert time.monotonic() - start < 2.0  # refused at the handshake, not by a timeout
+    # A peer with the token at the handshake but another one in its header is refused too.
     reply = raw_request(server.url, request("read", token=token))
     assert reply["ok"] is False and reply["error"]["code"] == "auth"
     assert "result" not in reply
+    # Without the token at the handshake nothing is answered at all.
+    assert raw_request(server.url, request("read"), 1000, password=token or None) is None
     assert_still_serving(server)
 
 
@@ -234,11 +265,9 @@ def test_no_server_means_a_bounded_timeout():
     assert time.monotonic() - start < 5
 
 
-def test_stale_replies_are_dropped_and_the_deadline_still_holds():
+def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
     """A reply to an earlier request is skipped; a peer that sends only such replies cannot keep
     the client waiting past its timeout."""
-    router = zmq.Context.instance().socket(zmq.ROUTER)
-    router.linger = 0
     port = router.bind_to_random_port("tcp://127.0.0.1")
 
     def reply(peer: bytes, rid: int, result: str) -> None:
@@ -266,7 +295,6 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds():
     finally:
         connection.close()
         thread.join(timeout=10)
-        router.close()
 
 
 def test_client_reconnects_after_a_server_restart(tmp_path):
@@ -389,11 +417,9 @@ def test_only_operations_that_change_nothing_may_overlap(server):
         connection.close()
 
 
-def test_after_a_timeout_only_the_unanswered_requests_are_resent():
+def test_after_a_timeout_only_the_unanswered_requests_are_resent(router):
     """A peer answers two of four pipelined requests, then goes quiet; the client's next socket
     sends only the other two."""
-    router = zmq.Context.instance().socket(zmq.ROUTER)
-    router.linger = 0
     port = router.bind_to_random_port("tcp://127.0.0.1")
     seen: list[list[int]] = [[], []]
 
@@ -418,7 +444,6 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent():
     finally:
         connection.close()
         thread.join(timeout=10)
-        router.close()
 
 
 def test_a_slow_write_holds_up_only_its_own_core():
@@ -471,6 +496,8 @@ def test_curve_encrypted_link(tmp_path):
             remote(server, server_public_key_file=other, timeout_s=0.5, retries=0)
         with pytest.raises(RemoteTimeoutError):  # nor does a plain-text client
             remote(server, timeout_s=0.5, retries=0)
+        with pytest.raises(AuthenticationError, match="at the handshake"):  # nor another token
+            remote(server, server_public_key_file=public, token=TOKEN + "x", timeout_s=5.0)
     with pytest.raises(ConfigError, match="only a public key"), thread_server(curve_secret_key_file=public):
         pass
 
@@ -492,3 +519,13 @@ def test_serves_whether_or_not_it_busy_polls(busy_poll_us):
 def test_busy_poll_out_of_range_is_refused():
     with pytest.raises(ConfigError, match="busy_poll_us"):
         CoreServer(HostedCores([nmhw.create_core("ideal")]), token=TOKEN, busy_poll_us=-1)
+
+
+@pytest.mark.parametrize("shape", [[0, 10**30], [0, 1 << 40], [2**31, 0]])
+def test_a_huge_declared_shape_is_a_protocol_error(server, shape):
+    """Before: an empty frame declared as [0, 10**30] failed inside numpy, as `internal`."""
+    header = {"v": PROTOCOL_VERSION, "id": 1, "op": "matvec", "token": TOKEN, "core": 0,
+              "args": {}, "arrays": [{"dtype": "float32", "shape": shape}]}
+    reply = raw_request(server.url, [json.dumps(header).encode(), b""])
+    assert reply["error"]["code"] == "protocol", reply
+    assert_still_serving(server)
