@@ -37,6 +37,9 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
    levels), re-estimated by ``drift_correct()`` from calibration MVMs against ``self.target``.
+   Programming re-fits it on the columns it wrote: a correction fitted to aged devices would
+   otherwise scale up the fresh ones (a year of drift: about 2×). The unit has what it needs —
+   it holds the targets it programs and runs the calibration MVMs itself.
 
 On CPU steps 1, 3 and 4 run as fused numba kernels (``kernels.py``), one pass each; the torch
 ops here do the same arithmetic on CUDA and for the 1-phase asymmetry.
@@ -121,6 +124,7 @@ class PCMCore(MVMCore):
         self.col_gain = torch.ones(self.config.cols, dtype=torch.float32, **kw)
         self.col_offset = torch.zeros(self.config.cols, dtype=torch.float32, **kw)
         self._version = 0
+        self._written: tuple[slice, torch.Tensor] | None = None  # columns of the last _program
         self._cache: _Effective | None = None
         self._noise_table: torch.Tensor | None = None
         draws = self.config.read_noise_draws
@@ -155,6 +159,7 @@ class PCMCore(MVMCore):
         self.programmed_at_s[:, rows, cols][:, mask] = self.time_s
         self.w_scale[rows, cols][mask] = s
         self._version += 1
+        self._written = (cols, mask.any(dim=0))
 
         resets = 2 * int(on.sum()) + 4 * int((~on).sum())  # the pairs left in RESET
         return cost.program_counters(int(pulses.sum()) + resets, int(unconverged.sum()))
@@ -268,36 +273,58 @@ class PCMCore(MVMCore):
 
     # ------------------------------------------------------------------ drift compensation
     def _drift_correct(self):
-        gains = self.output_gain
-        # Fitted at the ADC's own range: the calibration's random inputs would clip in a narrowed
-        # one. The fit is in weight units, so it holds at any output gain.
-        everything = slice(0, self.config.cols)
-        self._set_output_gain(torch.ones_like(gains), everything)
-        try:
-            self._fit_column_correction()
-        finally:
-            self._set_output_gain(gains, everything)
+        self._fit_column_correction(slice(0, self.config.cols))
 
-    def _fit_column_correction(self):
+    def program(self, weights, *, row=0, col=0, only_changed=True):
+        """:meth:`MVMCore.program`, then the correction of the written columns that have one is
+        re-fitted against what they now hold (a column never corrected, gain 1 and offset 0,
+        stays so)."""
+        report = super().program(weights, row=row, col=col, only_changed=only_changed)
+        if self._written is not None:
+            cols, written = self._written
+            self._written = None
+            refit = written & ((self.col_gain[cols] != 1) | (self.col_offset[cols] != 0))
+            if bool(refit.any()):
+                self._fit_column_correction(cols, only=refit)
+        return report
+
+    def _fit_column_correction(self, cols: slice, only: torch.Tensor | None = None) -> None:
+        """Fit ``raw = a·(x @ target) + b`` per column of ``cols`` (where ``only``) by least
+        squares over random calibration inputs on every row; gain = 1/a, offset = −b/a.
+
+        Fitted at the ADC's own range: the calibration's random inputs would clip in a narrowed
+        one. The fit is in weight units, so it holds at any output gain."""
+        gains = self.output_gain
+        self._set_output_gain(torch.ones_like(gains[cols]), cols)
+        try:
+            gain, offset = self._column_fit(cols)
+        finally:
+            self._set_output_gain(gains[cols], cols)
+        keep = torch.ones_like(gain, dtype=torch.bool) if only is None else only
+        self.col_gain[cols] = torch.where(keep, gain, self.col_gain[cols])
+        self.col_offset[cols] = torch.where(keep, offset, self.col_offset[cols])
+        self._version += 1
+        log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(keep.sum()))
+
+    def _column_fit(self, cols: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """The per-column gain and offset that map ``cols``' raw outputs onto ``x @ target``."""
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
-        full = slice(0, self.config.rows), slice(0, self.config.cols)
         qq, in_scale = self._dac(x, self._array_dtype(n))
-        lsb = self._effective().lsb  # raw ADC output in weight units, in those of x if scaled
+        lsb = self._effective().lsb[cols]  # raw ADC output in weight units, in those of x if scaled
         raw = torch.empty((n, lsb.numel()), device=self.device)
-        self._readout(qq, *full, lsb, torch.zeros_like(lsb), in_scale, raw)
-        ideal = x @ self.target
+        self._readout(qq, slice(0, self.config.rows), cols, lsb, torch.zeros_like(lsb), in_scale, raw)
+        ideal = x @ self.target[:, cols]
         ideal_c, raw_c = ideal - ideal.mean(0), raw - raw.mean(0)
         var = ideal_c.square().mean(0)
         slope = (ideal_c * raw_c).mean(0) / var.clamp_min(1e-30)
         valid = (var > 0) & (slope > 1e-6)
         intercept = raw.mean(0) - slope * ideal.mean(0)
-        self.col_gain = torch.where(valid, 1.0 / slope.clamp_min(1e-6), torch.ones_like(slope))
-        self.col_offset = torch.where(valid, -intercept * self.col_gain, torch.zeros_like(slope))
-        self._version += 1
-        counters = cost.mvm_counters(self.config.mvm_phases, self.config.rows, self.config.cols, n)
+        gain = torch.where(valid, 1.0 / slope.clamp_min(1e-6), torch.ones_like(slope))
+        offset = torch.where(valid, -intercept * gain, torch.zeros_like(slope))
+        counters = cost.mvm_counters(self.config.mvm_phases, self.config.rows, lsb.numel(), n)
         self._count(calibration_mvms=n, **counters)
-        log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(valid.sum()))
+        return gain, offset
 
     def load_state_dict(self, state):
         super().load_state_dict(state)

@@ -83,6 +83,56 @@ def test_mvm_error_fresh_after_a_day_and_corrected(preset):
     assert corrected - fresh < 0.5 * (day - fresh)  # most of the drift error is recovered
 
 
+YEAR_S = 365 * DAY_S
+
+
+def test_aging_changes_the_outputs_and_the_correction_brings_them_back_toward_fresh():
+    """A year of drift: the outputs change and their error grows several-fold; drift_correct()
+    brings the error back to within half of what drift added."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    fresh_y = core.matvec(x)
+    fresh = relative_error(fresh_y, x @ w)
+    core.advance_time(YEAR_S)
+    aged_y = core.matvec(x)
+    aged = relative_error(aged_y, x @ w)
+    core.drift_correct()
+    corrected = relative_error(core.matvec(x), x @ w)
+    assert relative_error(aged_y, fresh_y) > 0.3
+    assert aged > 3 * fresh
+    assert corrected - fresh < 0.5 * (aged - fresh)
+
+
+def test_reprogrammed_columns_of_an_aged_corrected_core_read_as_fresh_ones():
+    """Cells programmed fresh into columns whose correction was fitted to year-old devices: the
+    written columns are re-fitted, so their error is that of a fresh core (not a year's
+    correction, ≈ 2×, applied to fresh devices); the columns not written keep their correction."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    fresh = relative_error(core.matvec(x), x @ w)
+    core.advance_time(YEAR_S)
+    core.drift_correct()
+    kept_gain = core.col_gain[128:].clone()
+    assert float(core.col_gain.mean()) > 1.5  # what a year's correction multiplies by
+    w2 = w.clone()
+    w2[:, :128] = uniform((256, 128), 3)
+    core.program(w2[:, :128])
+    rewritten = relative_error(core.matvec(x)[:, :128], x @ w2[:, :128])
+    assert rewritten < 1.2 * fresh
+    assert torch.equal(core.col_gain[128:], kept_gain)
+
+
+def test_programming_leaves_a_core_never_corrected_uncorrected():
+    core = nmhw.create_core("pcm", seed=0)
+    core.program(uniform(core.shape, 1))
+    core.advance_time(DAY_S)
+    core.program(uniform((256, 16), 2))
+    assert bool((core.col_gain == 1).all()) and bool((core.col_offset == 0).all())
+    assert core.stats.get("calibration_mvms", 0) == 0
+
+
 @pytest.mark.parametrize("draws", ["table", "fresh"])
 def test_read_noise_is_fresh_on_every_mvm(draws):
     """Repeating one MVM on the same devices: the outputs scatter with the same variance whether
