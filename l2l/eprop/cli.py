@@ -7,6 +7,8 @@ import json
 
 import torch
 
+from l2l.drift import add_age_options
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("eprop", help="natural e-prop: one-shot robot-arm learning (SPEC §4)")
@@ -39,6 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--trajectories", type=int, default=16)
     evaluate.add_argument("--seed", type=int, default=1234, help="seeds the test targets and the cores")
     evaluate.add_argument("--json", action="store_true", help="print the results as JSON")
+    add_age_options(evaluate)
     _common(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
@@ -101,7 +104,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     _threads(args)
     result = evaluate(args.backend, checkpoint=args.checkpoint, trajectories=args.trajectories,
-                      seed=args.seed, device=args.device)
+                      seed=args.seed, device=args.device, drift_s=args.drift_s,
+                      drift_correct=args.drift_correct)
     print(json.dumps(result.summary(), indent=2) if args.json else format_result(result))
     return 0
 

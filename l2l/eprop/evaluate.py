@@ -26,6 +26,7 @@ from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
 from nmhw.cli.options import backend_spec
+from nmhw.deploy import AgeReport
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -101,7 +102,8 @@ class EvaluationResult:
 
 
 def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: str, seed: int,
-                      backend_config: dict[str, Any] | None, progress: bool):
+                      backend_config: dict[str, Any] | None, progress: bool, drift_s: float,
+                      drift_correct: bool):
     from nmhw.deploy import deploy  # the deployment API is the only way to the cores
 
     n_traj, steps = learning_signal.shape[:2]
@@ -120,6 +122,7 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
                         lambda d, z: layer(torch.cat([d, z], -1)))
 
     try:
+        age = chip.age(drift_s, correct=drift_correct)
         first = run(n_traj)
         delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
         theta1 = apply_update(theta, delta)
@@ -135,7 +138,7 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
         log.info("hardware_episode", backend=backend, trajectories=n_traj, stats=chip.stats())
     finally:
         chip.close()
-    return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after
+    return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after, age
 
 
 def evaluate(
@@ -148,13 +151,18 @@ def evaluate(
     backend_config: dict[str, Any] | None = None,
     arms: Mapping[str, Robot] | None = None,
     progress: bool = False,
+    drift_s: float = 0.0,
+    drift_correct: bool = True,
 ) -> EvaluationResult:
     """One-shot learning of ``trajectories`` held-out targets (drawn with ``seed``) on ``backend``
     (a backend name or spec such as ``"pcm:preset=pcmlike"``; ``backend_config`` adds options).
 
     ``arms`` execute the commands (default: the kinematic and the simulated physical arm; pass
     a real arm's :class:`~l2l.robot.Robot` driver to move it). The summary's headline
-    ``rmse_position_cm`` is the first arm's."""
+    ``rmse_position_cm`` is the first arm's.
+
+    On hardware the deployed chip first sits ``drift_s`` seconds and is drift-corrected unless
+    ``drift_correct`` is False (``DeployedChip.age``); software does not age."""
     if trajectories < 1:
         raise ValueError(f"--trajectories must be at least 1, got {trajectories}")
     state = read_checkpoint(checkpoint or BUNDLED)
@@ -169,11 +177,14 @@ def evaluate(
             trainee.cpu()
             devices = torch.zeros(trajectories, dtype=torch.long)
             w0, w1 = ep.theta.cpu(), ep.theta_updated[0].cpu()
+            age = AgeReport(drift_s=drift_s, drift_corrected=False, chip_time_s=drift_s,
+                            backend_drifts=False)
         else:
             name, options = backend_spec(backend)
             learning_signal, _ = lsg(tasks.lsg_input)
-            z1, z2, devices, w0, w1 = _hardware_episode(trainee, learning_signal, name, seed,
-                                                        {**options, **(backend_config or {})}, progress)
+            z1, z2, devices, w0, w1, age = _hardware_episode(
+                trainee, learning_signal, name, seed, {**options, **(backend_config or {})},
+                progress, drift_s, drift_correct)
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(
@@ -182,7 +193,8 @@ def evaluate(
         paths_before_m={n: a.execute(omega_before).end_effector_m for n, a in arms.items()},
         devices_reprogrammed=devices, weights_before=w0, weights_after=w1,
         encoding=task_config.encoding,
-        extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed},
+        extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed,
+               "age": age.model_dump()},
     )
 
 
@@ -203,4 +215,5 @@ def format_result(result: EvaluationResult) -> str:
     lines.append(f"  commanded ω RMS before the update: {moved[0]:.3f} / {moved[1]:.3f} rad/s "
                  f"(targets {target[0]:.3f} / {target[1]:.3f})")
     lines.append(f"  devices re-programmed per update: {s['devices_reprogrammed']:.0f}")
+    lines.append(f"  chip: {AgeReport(**s['age']).describe()}")
     return "\n".join(lines)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import torch
 
+from l2l.drift import add_age_options
 from l2l.maml.quantize import ROUNDINGS
 from nmhw.cli.options import backend_spec
 from nmhw.logs import get_logger
@@ -84,6 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
+    add_age_options(e)
     e.add_argument("--data-dir", type=Path)
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
@@ -178,6 +180,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         backend_config={**options, **args.backend_config},
         data_dir=args.data_dir,
         rounding=args.rounding,
+        drift_s=args.drift_s,
+        drift_correct=args.drift_correct,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0

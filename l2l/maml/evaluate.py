@@ -35,7 +35,7 @@ from l2l.omniglot.data import load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
 from nmhw.cli.options import format_backend_spec
 from nmhw.constants import DEFAULT_CORES
-from nmhw.deploy import deploy
+from nmhw.deploy import AgeReport, deploy
 from nmhw.errors import ConfigError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
@@ -161,10 +161,14 @@ def evaluate_on_backend(
     backend_config: dict[str, Any] | None = None,
     calibration: torch.Tensor | None = None,
     rounding: str = "stochastic",
+    drift_s: float = 0.0,
+    drift_correct: bool = True,
 ) -> EvaluationResult:
     """Deploy ``model`` on ``backend`` and adapt its head on every task of ``tasks`` on-chip.
 
-    A 4-bit model's weights are programmed on the 4-bit grid by ``rounding`` (``ROUNDINGS``):
+    The deployed chip first sits for ``drift_s`` seconds and is drift-corrected unless
+    ``drift_correct`` is False (``DeployedChip.age``); each task then re-programs only the
+    head's changed cells, so the body stays as aged. A 4-bit model's weights are programmed on the 4-bit grid by ``rounding`` (``ROUNDINGS``):
     a fresh stochastic draw at every programming, as in meta-training, or the nearest level; the
     delta rule always updates the unrounded head."""
     if rounding not in ROUNDINGS:
@@ -189,6 +193,11 @@ def evaluate_on_backend(
         calibration=calibration,
         backend_config=backend_config or {},
     )
+    try:
+        age = chip.age(drift_s, correct=drift_correct)
+    except BaseException:
+        chip.close()
+        raise
     meta_head = model.get_submodule(HEAD).weight.detach().clone()
     accuracy = torch.zeros(inner_steps + 1, tasks.tasks)
     histograms = torch.zeros(inner_steps + 1, len(HISTOGRAM_EDGES) - 1)
@@ -212,6 +221,7 @@ def evaluate_on_backend(
     finally:
         chip.close()
     result = EvaluationResult(backend, bits, accuracy, devices, histograms, seed=seed)
+    result.extra["age"] = age.model_dump()
     if bits == 4:
         result.extra["rounding"] = rounding
     result.wall_s = time.perf_counter() - start
@@ -244,8 +254,11 @@ def evaluate_checkpoint(
     backend_config: dict[str, Any] | None = None,
     data_dir: str | os.PathLike[str] | None = None,
     rounding: str = "stochastic",
+    drift_s: float = 0.0,
+    drift_correct: bool = True,
 ) -> EvaluationResult:
-    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``."""
+    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``,
+    on a chip aged ``drift_s`` seconds (see :func:`evaluate_on_backend`)."""
     meta = load_meta_trained(checkpoint)
     batch, calibration = omniglot_test_tasks(
         tasks, seed=seed, split=meta.config["split"], data_dir=data_dir
@@ -262,6 +275,8 @@ def evaluate_checkpoint(
         backend_config=backend_config,
         calibration=calibration,
         rounding=rounding,
+        drift_s=drift_s,
+        drift_correct=drift_correct,
     )
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)
@@ -279,4 +294,6 @@ def format_result(result: EvaluationResult) -> str:
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")
     lines.append(f"  devices re-programmed per update: {result.public()['devices_per_update']}")
+    if "age" in result.extra:
+        lines.append(f"  chip: {AgeReport(**result.extra['age']).describe()}")
     return "\n".join(lines)

@@ -4,7 +4,7 @@ L2L code uses :func:`deploy` and the :class:`DeployedChip` it returns; nothing h
 concrete backend — planning looks only at each core's ``describe()``.
 """
 
-from nmhw.deploy.chip import DeployedChip, deploy, load_chip
+from nmhw.deploy.chip import AgeReport, DeployedChip, deploy, load_chip
 from nmhw.deploy.errors import MappingError, ModelLoadError, UnsupportedLayerError
 from nmhw.deploy.loading import LoadedModel, load_model
 from nmhw.deploy.mapping import Fragment, LayerPlan, Mapping, plan_mapping
@@ -13,6 +13,7 @@ from nmhw.deploy.runtime import HardwareMVM, LayerProgramReport
 from nmhw.deploy.verification import ErrorStats, VerifyReport
 
 __all__ = [
+    "AgeReport",
     "DeployedChip",
     "ErrorStats",
     "Fragment",

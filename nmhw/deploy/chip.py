@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import nn
@@ -195,6 +196,35 @@ class DeployedChip:
         for core in self.cores:
             core.drift_correct()
 
+    @property
+    def time_s(self) -> float:
+        """The chip's clock: the latest of its cores' (they advance together)."""
+        return max(core.time_s for core in self.cores)
+
+    @property
+    def drifts(self) -> bool:
+        """Whether any core's stored weights change with time."""
+        return any(core.describe().drifts for core in self.cores)
+
+    def age(self, seconds: float, *, correct: bool = True) -> AgeReport:
+        """Let the chip sit for ``seconds`` after programming, then drift-correct it if asked.
+
+        Nothing happens at 0 s (nothing has drifted, so the chip stays exactly as deployed), and
+        a chip that does not drift is not corrected: its outputs stay the same at any age."""
+        seconds = float(seconds)
+        if not np.isfinite(seconds) or seconds < 0:
+            raise ConfigError(f"the chip's age must be a finite number of seconds >= 0, got {seconds}")
+        self.advance_time(seconds)
+        corrected = bool(correct and seconds > 0 and self.drifts)
+        if corrected:
+            self.drift_correct()
+        report = AgeReport(
+            drift_s=float(seconds), drift_corrected=corrected, chip_time_s=self.time_s,
+            backend_drifts=self.drifts,
+        )
+        log.info("chip_aged", **report.model_dump())
+        return report
+
     def verify(
         self, reference: Callable[[torch.Tensor], torch.Tensor], batch: torch.Tensor
     ) -> VerifyReport:
@@ -240,6 +270,27 @@ class DeployedChip:
 
     def __repr__(self) -> str:
         return f"<DeployedChip {self.backend!r} {len(self.cores)} cores, layers {self.layer_names}>"
+
+
+class AgeReport(BaseModel):
+    """What :meth:`DeployedChip.age` did."""
+
+    model_config = ConfigDict(frozen=True)
+
+    drift_s: float = Field(description="seconds the chip sat after programming")
+    drift_corrected: bool = Field(description="whether drift_correct() ran afterwards")
+    chip_time_s: float = Field(description="the chip's clock once aged")
+    backend_drifts: bool = Field(description="False: the backend does not drift, age changes nothing")
+
+    def describe(self) -> str:
+        """One line for a human: the age, and whether it was corrected or changes nothing."""
+        if not self.backend_drifts:
+            what = "the backend does not drift, so the age changes nothing"
+        elif self.drift_s == 0:
+            what = "fresh, as deployed"
+        else:
+            what = "drift-corrected" if self.drift_corrected else "not drift-corrected"
+        return f"aged {self.drift_s:g} s after programming ({what}); clock {self.chip_time_s:g} s"
 
 
 def _close_cores(cores: Sequence[MVMCore]) -> None:

@@ -109,3 +109,31 @@ def test_a_real_arm_driver_plugs_in(checkpoint):
     result = evaluate("software", checkpoint=checkpoint, trajectories=2, arms={"real": arm})
     assert set(result.paths_m) == {"real"} and len(arm.sent) == 2  # before and after the update
     assert result.summary()["rmse_position_cm"] == pytest.approx(float(result.rmse_position_cm("real").mean()))
+
+
+def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm(checkpoint):
+    """``drift_s=0`` (correction asked for or not) runs exactly today's evaluation; a year of
+    drift changes what the pcm chip commands, with or without the correction."""
+    today = evaluate("pcm", checkpoint=checkpoint, trajectories=2)
+    for correct in (True, False):
+        fresh = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=0, drift_correct=correct)
+        assert torch.equal(fresh.omega_before, today.omega_before)
+        assert torch.equal(fresh.omega_after, today.omega_after)
+        assert fresh.summary()["age"] == {"drift_s": 0.0, "drift_corrected": False,
+                                          "chip_time_s": 0.0, "backend_drifts": True}
+    year = 365 * 86400.0
+    for correct in (True, False):
+        aged = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=year, drift_correct=correct)
+        assert not torch.equal(aged.omega_before, today.omega_before)
+        assert aged.summary()["age"]["drift_corrected"] is correct
+        assert aged.summary()["age"]["chip_time_s"] == year
+
+
+def test_age_changes_nothing_on_a_backend_without_drift(checkpoint, capsys):
+    fresh = evaluate("ideal", checkpoint=checkpoint, trajectories=2)
+    assert main(["eprop", "evaluate", "--backend", "ideal", "--checkpoint", str(checkpoint),
+                 "--trajectories", "2", "--drift-s", "86400", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["age"] == {"drift_s": 86400.0, "drift_corrected": False, "chip_time_s": 86400.0,
+                          "backend_drifts": False}
+    assert out["rmse_velocity"] == fresh.summary()["rmse_velocity"]

@@ -104,3 +104,40 @@ def test_checkpoint_round_trip(tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"x")
     with pytest.raises(StateError):
         load_meta_trained(tmp_path / "bad.pt")
+
+
+def _pcm_run(model, batch, **age):
+    return evaluate_on_backend(model, batch, backend="pcm", inner_steps=2, inner_lr=0.4, **age)
+
+
+def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm():
+    """``drift_s=0`` runs exactly today's evaluation (no correction either: nothing drifted);
+    after a year the head reads back differently, corrected or not."""
+    torch.manual_seed(0)
+    model = OmniglotCNN()
+    with torch.no_grad():
+        model.head.weight.mul_(3)
+    batch = _tasks(2)
+    today = _pcm_run(model, batch)
+    fresh = _pcm_run(model, batch, drift_s=0.0, drift_correct=True)
+    assert torch.equal(fresh.per_task, today.per_task)
+    assert torch.equal(fresh.histograms, today.histograms)
+    assert fresh.public()["age"] == {"drift_s": 0.0, "drift_corrected": False, "chip_time_s": 0.0,
+                                     "backend_drifts": True}
+    year = 365 * 86400.0
+    aged = _pcm_run(model, batch, drift_s=year, drift_correct=False)
+    assert aged.public()["age"]["drift_corrected"] is False
+    assert aged.public()["age"]["chip_time_s"] == year
+    corrected = _pcm_run(model, batch, drift_s=year)
+    assert corrected.public()["age"]["drift_corrected"] is True
+    assert not torch.equal(corrected.histograms, today.histograms)
+
+
+def test_age_changes_nothing_on_ideal():
+    torch.manual_seed(0)
+    model, batch = OmniglotCNN(), _tasks(2)
+    fresh = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2)
+    aged = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2, drift_s=86400.0)
+    assert torch.equal(aged.per_task, fresh.per_task)
+    assert aged.public()["age"]["backend_drifts"] is False
+    assert aged.public()["age"]["drift_corrected"] is False
