@@ -1,4 +1,4 @@
-"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …`` and ``l2l demo``."""
+"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …``, ``l2l drift …`` and ``l2l demo``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from nmhw.cli import app
 from nmhw.errors import NmhwError
 
-COMMANDS = ["maml.cli", "eprop.cli", "demo"]
+COMMANDS = ["maml.cli", "eprop.cli", "drift.cli", "demo"]
 """Modules of ``l2l`` whose ``register(subparsers)`` adds a subcommand."""
 
 

@@ -37,9 +37,14 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
    levels), re-estimated by ``drift_correct()`` from calibration MVMs against ``self.target``.
-   Programming re-fits it on the columns it wrote: a correction fitted to aged devices would
-   otherwise scale up the fresh ones (a year of drift: about 2×). The unit has what it needs —
-   it holds the targets it programs and runs the calibration MVMs itself.
+   Programming into a corrected column keeps that correction right for fresh cells (left
+   alone, a correction fitted to aged devices scales fresh ones up, about 2× after a year):
+   where the column keeps other cells, aged, the new ones are programmed to ``1/gain`` of their
+   level, where the aged ones have drifted to, so one correction fits both; where the write
+   replaces all its cells, its correction is re-fitted after programming. The unit has what
+   it needs: it holds the targets it programs and runs the calibration MVMs itself. (Matched
+   at programming time: from then on the fresh cells drift faster than the aged ones, until
+   the next ``drift_correct()``.)
 
 On CPU steps 1, 3 and 4 run as fused numba kernels (``kernels.py``), one pass each; the torch
 ops here do the same arithmetic on CUDA and for the 1-phase asymmetry.
@@ -138,9 +143,10 @@ class PCMCore(MVMCore):
         cfg, p = self.config, self.preset
         scale = weights.abs().amax(dim=0, keepdim=True)
         scale = torch.where(scale > 0, scale, torch.ones_like(scale)).expand_as(weights)
-        w, s = weights[mask], scale[mask]
+        level, matched = self._aged_column_levels(rows, cols, mask)
+        w, s, level = weights[mask], scale[mask], level.expand_as(weights)[mask]
         on = w != 0
-        x = (w[on].abs() / s[on]).clamp_max(1.0)
+        x = (w[on].abs() / s[on] * level[on]).clamp_max(1.0)
         half = (x * (p.g_max_uS / device.DEVICES_PER_POLARITY)).repeat(device.DEVICES_PER_POLARITY)
         g_pair, pulses, unconverged = device.program_and_verify(half, x.repeat(2), p, cfg, self.generator)
         g_pair = g_pair.view(2, -1)
@@ -159,10 +165,22 @@ class PCMCore(MVMCore):
         self.programmed_at_s[:, rows, cols][:, mask] = self.time_s
         self.w_scale[rows, cols][mask] = s
         self._version += 1
-        self._written = (cols, mask.any(dim=0))
+        self._written = (cols, mask.any(dim=0) & ~matched)
 
         resets = 2 * int(on.sum()) + 4 * int((~on).sum())  # the pairs left in RESET
         return cost.program_counters(int(pulses.sum()) + resets, int(unconverged.sum()))
+
+    def _aged_column_levels(self, rows, cols, mask) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per column of the block: the level fresh cells are programmed to, and whether it
+        matches them to aged neighbours — ``1/gain`` of a corrected column that keeps cells
+        this write leaves as they are (so the column's one correction fits old and new
+        alike), else 1 (the column's correction is re-fitted after programming)."""
+        corrected = (self.col_gain[cols] != 1) | (self.col_offset[cols] != 0)
+        held = self.programmed[:, cols] & (self.target[:, cols] != 0)
+        held[rows] &= ~mask
+        matched = corrected & held.any(dim=0)
+        ones = torch.ones_like(self.col_gain[cols])
+        return torch.where(matched, ones / self.col_gain[cols], ones).unsqueeze(0), matched
 
     def _set_output_gain(self, gain, cols):
         super()._set_output_gain(gain, cols)
@@ -276,9 +294,9 @@ class PCMCore(MVMCore):
         self._fit_column_correction(slice(0, self.config.cols))
 
     def program(self, weights, *, row=0, col=0, only_changed=True):
-        """:meth:`MVMCore.program`, then the correction of the written columns that have one is
-        re-fitted against what they now hold (a column never corrected, gain 1 and offset 0,
-        stays so)."""
+        """:meth:`MVMCore.program`, then the correction of the written columns that have one
+        and were not matched to aged cells (:meth:`_aged_column_levels`) is re-fitted against
+        what they now hold (a column never corrected, gain 1 and offset 0, stays so)."""
         report = super().program(weights, row=row, col=col, only_changed=only_changed)
         if self._written is not None:
             cols, written = self._written

@@ -48,6 +48,9 @@ HISTOGRAM_EDGES = torch.linspace(-1, 1, 6)
 CALIBRATION_SEED = 20_000
 
 
+BATCH_NORMS = ("task", "frozen")
+"""Batch norm's statistics: each batch's own (the model as trained), or measured once."""
+
 BUNDLED_MODELS = ("32bit-noise", "32bit", "4bit-noise", "4bit")
 """The meta-trained models shipped in ``l2l/checkpoints`` as ``maml_<name>.pt``. The first, the
 default, is the 32-bit model fine-tuned with weight noise (``l2l maml train --weight-noise``):
@@ -85,6 +88,22 @@ def delta_rule(
     """θ + α/B (Y − F)ᵀ H: one SGD step on the batch-mean cross-entropy of a bias-free linear
     head, computed from the hardware's features ``h`` (B, in) and softmax outputs ``f`` (B, out)."""
     return weight - lr * head_residual(f, labels).T @ h
+
+
+def freeze_batch_norm(model: nn.Module, batch: torch.Tensor) -> None:
+    """Make every batch norm of ``model`` normalise with the statistics of ``batch``, measured
+    now, instead of each batch's own: what the network is without per-task statistics, which
+    absorb a per-channel scale and offset (drift's) in every task."""
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.register_buffer("running_mean", torch.zeros(m.num_features))
+        m.register_buffer("running_var", torch.ones(m.num_features))
+        m.register_buffer("num_batches_tracked", torch.tensor(0))
+        m.track_running_stats, m.momentum = True, None  # cumulative: exactly this batch's
+        m.train()
+    model(batch)
+    for m in norms:
+        m.eval()
 
 
 def _normalised_histogram(w: torch.Tensor) -> torch.Tensor:
@@ -163,8 +182,12 @@ def evaluate_on_backend(
     rounding: str = "stochastic",
     drift_s: float = 0.0,
     drift_correct: bool = True,
+    batch_norm: str = "task",
 ) -> EvaluationResult:
     """Deploy ``model`` on ``backend`` and adapt its head on every task of ``tasks`` on-chip.
+
+    ``batch_norm="frozen"`` is an ablation: batch norm uses the statistics of ``calibration``
+    measured once on the fresh chip (:func:`freeze_batch_norm`) instead of each batch's own.
 
     The deployed chip first sits for ``drift_s`` seconds and is drift-corrected unless
     ``drift_correct`` is False (``DeployedChip.age``); each task then re-programs only the
@@ -173,6 +196,10 @@ def evaluate_on_backend(
     delta rule always updates the unrounded head."""
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
+    if batch_norm not in BATCH_NORMS:
+        raise ValueError(f"batch_norm must be one of {BATCH_NORMS}, got {batch_norm!r}")
+    if batch_norm == "frozen" and calibration is None:
+        raise ValueError("batch_norm='frozen' needs a calibration batch to measure the statistics on")
     start = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
 
@@ -194,6 +221,9 @@ def evaluate_on_backend(
         backend_config=backend_config or {},
     )
     try:
+        if batch_norm == "frozen":
+            with torch.no_grad():
+                freeze_batch_norm(chip.model, calibration)
         age = chip.age(drift_s, correct=drift_correct)
     except BaseException:
         chip.close()
@@ -222,6 +252,8 @@ def evaluate_on_backend(
         chip.close()
     result = EvaluationResult(backend, bits, accuracy, devices, histograms, seed=seed)
     result.extra["age"] = age.model_dump()
+    if batch_norm != "task":
+        result.extra["batch_norm"] = batch_norm
     if bits == 4:
         result.extra["rounding"] = rounding
     result.wall_s = time.perf_counter() - start
@@ -256,6 +288,7 @@ def evaluate_checkpoint(
     rounding: str = "stochastic",
     drift_s: float = 0.0,
     drift_correct: bool = True,
+    batch_norm: str = "task",
 ) -> EvaluationResult:
     """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``,
     on a chip aged ``drift_s`` seconds (see :func:`evaluate_on_backend`)."""
@@ -277,6 +310,7 @@ def evaluate_checkpoint(
         rounding=rounding,
         drift_s=drift_s,
         drift_correct=drift_correct,
+        batch_norm=batch_norm,
     )
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)
