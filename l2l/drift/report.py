@@ -32,8 +32,15 @@ from nmhw.logs import get_logger
 log = get_logger(__name__)
 
 DEFAULT_MAML_MODELS = ("32bit-noise", "4bit-noise")
-ABLATION_AGES = ("0", "1 day", "1 year")
-"""Ages of the frozen-batch-norm ablation (on the first MAML model)."""
+ABLATIONS: dict[str, tuple[str, str, dict[str, str], tuple[str, ...]]] = {
+    "none": ("", "", {}, ()),
+    "frozen": ("maml", "batch norm frozen", {"batch_norm": "frozen"}, ("0", "1 day", "1 year")),
+    "aged-head": ("maml", "head as old as the body", {"head": "aged"}, ("0", "1 day", "1 year")),
+    "software-first-run": ("eprop", "first run in software", {"first_run": "software"},
+                           ("0", "1 day", "1 year")),
+}
+"""Runs that remove one part of what holds learning up: name → (learner, label, evaluation
+options, ages). MAML ablations run on the first MAML model."""
 FIGURE = "drift_learning_vs_age.png"
 
 
@@ -45,10 +52,10 @@ class Run:
     checkpoint: Path
     age: str  # a label of AGES_S
     corrected: bool
-    batch_norm: str = "task"
+    ablation: str = "none"  # a key of ABLATIONS
 
     def key(self, digest: str, count: int, seed: int, backend: str) -> str:
-        return "|".join(map(str, (self.learner, digest, self.age, self.corrected, self.batch_norm,
+        return "|".join(map(str, (self.learner, digest, self.age, self.corrected, self.ablation,
                                   count, seed, backend)))
 
 
@@ -58,13 +65,16 @@ def _sha256(path: Path) -> str:
 
 def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
     """Every age corrected and not (age 0 once: nothing has drifted, nothing is corrected)."""
-    def over_ages(learner: str, path: Path, chosen: list[str], batch_norm: str = "task") -> list[Run]:
-        return [Run(learner, path, age, corrected, batch_norm) for age in chosen
+    def over_ages(learner: str, path: Path, chosen, ablation: str = "none") -> list[Run]:
+        return [Run(learner, path, age, corrected, ablation) for age in ages if age in chosen
                 for corrected in ((False,) if AGES_S[age] == 0 else (True, False))]
 
     runs = [r for path in maml for r in over_ages("maml", path, ages)]
-    runs += over_ages("maml", maml[0], [a for a in ABLATION_AGES if a in ages], "frozen")
-    return runs + over_ages("eprop", eprop, ages)
+    runs += over_ages("eprop", eprop, ages)
+    for name, (learner, _, _, chosen) in ABLATIONS.items():
+        if learner:
+            runs += over_ages(learner, maml[0] if learner == "maml" else eprop, chosen, name)
+    return runs
 
 
 def _evaluate(run: Run, *, tasks: int, trajectories: int, maml_seed: int, eprop_seed: int,
@@ -72,11 +82,10 @@ def _evaluate(run: Run, *, tasks: int, trajectories: int, maml_seed: int, eprop_
     from nmhw.cli.options import backend_spec
 
     name, options = backend_spec(backend)
-    age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected}
+    age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ABLATIONS[run.ablation][2]}
     if run.learner == "maml":
         result = evaluate_checkpoint(run.checkpoint, backend=name, tasks=tasks, seed=maml_seed,
-                                     backend_config=options, data_dir=data_dir,
-                                     batch_norm=run.batch_norm, **age)
+                                     backend_config=options, data_dir=data_dir, **age)
         return result.public()
     from l2l.eprop.evaluate import evaluate
 
@@ -93,45 +102,45 @@ def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: P
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    x = range(len(ages))
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
+    x = list(range(len(ages)))
+    first = next(iter(maml_labels))
 
-    def series(learner, path, corrected, batch_norm, value):
-        found = dict(rows(learner, path, corrected, batch_norm))
-        return [value(found[a]) if a in found else float("nan") for a in ages]
+    def plot(ax, learner, path, ablation, value, color, label):
+        for corrected, style in ((True, "-o"), (False, "--s")):
+            found = dict(rows(learner, path, corrected, ablation))
+            y = [value(found[a]) if a in found else float("nan") for a in ages]
+            ax.plot(x, y, style, color=color, ms=4,
+                    label=f"{label}, {'corrected' if corrected else 'not corrected'}")
+
+    def accuracy(r):
+        return 100 * r["accuracy"][-1]
 
     for k, (path, label) in enumerate(maml_labels.items()):
-        for corrected, style in ((True, "-o"), (False, "--s")):
-            y = series("maml", path, corrected, "task", lambda r: 100 * r["accuracy"][-1])
-            axes[0].plot(x, y, style, color=f"C{k}",
-                         label=f"{label}, {'corrected' if corrected else 'not corrected'}")
-    first = next(iter(maml_labels))
-    for corrected, style in ((True, ":^"), (False, ":v")):
-        y = series("maml", first, corrected, "frozen", lambda r: 100 * r["accuracy"][-1])
-        axes[0].plot(x, y, style, color="C3", label=f"{maml_labels[first]}, batch norm frozen, "
-                     f"{'corrected' if corrected else 'not corrected'}")
-    axes[0].set_ylabel("query accuracy after 4 updates [%]")
-    axes[0].set_title("MAML, 5-way 5-shot Omniglot")
-    study_velocity = [float(v.split(" ")[0]) for v in STUDY["PCM hardware"][:2]]
-    study_cm = float(STUDY["PCM hardware"][2].split(" ")[0])
-    for corrected, style in ((True, "-o"), (False, "--s")):
-        tag = "corrected" if corrected else "not corrected"
-        for j, joint in enumerate(("base", "shoulder")):
-            y = series("eprop", eprop, corrected, "task", lambda r, j=j: r["rmse_velocity"][j])
-            axes[1].plot(x, y, style, color=f"C{j}", label=f"{joint}, {tag}")
-        y = series("eprop", eprop, corrected, "task", lambda r: r["rmse_position_cm"])
-        axes[2].plot(x, y, style, color="C0", label=f"kinematic arm, {tag}")
-    for j, v in enumerate(study_velocity):
-        axes[1].axhline(v, color=f"C{j}", lw=0.8, alpha=0.6)
-    axes[1].text(0, study_velocity[0], " study, fresh PCM", va="bottom", fontsize=8)
-    axes[2].axhline(study_cm, color="k", lw=0.8, alpha=0.6)
-    axes[2].text(0, study_cm, " study, fresh PCM", va="bottom", fontsize=8)
-    axes[1].set_ylabel("ω RMSE after the update [rad/s]")
-    axes[1].set_title("e-prop, one-shot robot arm")
-    axes[2].set_ylabel("end-effector RMSE after the update [cm]")
-    axes[2].set_title("e-prop, end effector")
-    for ax in axes:
-        ax.set_xticks(list(x), ages)
+        plot(axes[0, 0], "maml", path, "none", accuracy, f"C{k}", label)
+    axes[0, 0].set_title("MAML, 5-way 5-shot Omniglot")
+    plot(axes[0, 1], "maml", first, "none", accuracy, "C0", maml_labels[first])
+    for k, name in enumerate(n for n, a in ABLATIONS.items() if a[0] == "maml"):
+        plot(axes[0, 1], "maml", first, name, accuracy, f"C{k + 2}", ABLATIONS[name][1])
+    axes[0, 1].set_title(f"MAML, {maml_labels[first]}: what holds it up (ablations)")
+    for ax in axes[0]:
+        ax.set_ylabel("query accuracy after 4 updates [%]")
+    study = STUDY["PCM hardware"]
+    for j, joint in enumerate(("base", "shoulder")):
+        plot(axes[1, 0], "eprop", eprop, "none", lambda r, j=j: r["rmse_velocity"][j], f"C{j}", joint)
+        axes[1, 0].axhline(float(study[j].split(" ")[0]), color=f"C{j}", lw=0.8, alpha=0.6)
+    plot(axes[1, 0], "eprop", eprop, "software-first-run", lambda r: r["rmse_velocity"][0], "C2",
+         "base, " + ABLATIONS["software-first-run"][1])
+    axes[1, 0].set_ylabel("ω RMSE after the update [rad/s]")
+    axes[1, 0].set_title("e-prop, one-shot robot arm (thin lines: study, fresh PCM)")
+    plot(axes[1, 1], "eprop", eprop, "none", lambda r: r["rmse_position_cm"], "C0", "chip")
+    plot(axes[1, 1], "eprop", eprop, "software-first-run", lambda r: r["rmse_position_cm"], "C2",
+         ABLATIONS["software-first-run"][1])
+    axes[1, 1].axhline(float(study[2].split(" ")[0]), color="k", lw=0.8, alpha=0.6)
+    axes[1, 1].set_ylabel("end-effector RMSE after the update [cm]")
+    axes[1, 1].set_title("e-prop, end effector (thin line: study, fresh PCM)")
+    for ax in axes.flat:
+        ax.set_xticks(x, ages)
         ax.set_xlabel("chip age after programming")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -176,19 +185,19 @@ def write_report(
         key = run.key(digests[run.checkpoint], count, seed, backend)
         if key not in saved:
             log.info("drift_run", learner=run.learner, age=run.age, corrected=run.corrected,
-                     batch_norm=run.batch_norm, checkpoint=str(run.checkpoint))
+                     ablation=run.ablation, checkpoint=str(run.checkpoint))
             saved[key] = _evaluate(run, tasks=tasks, trajectories=trajectories, maml_seed=maml_seed,
                                    eprop_seed=eprop_seed, backend=backend, data_dir=data_dir)
             atomic_write_bytes(results_path, json.dumps({"runs": saved}, indent=1).encode())
         done[key] = saved[key]
 
-    def rows(learner: str, path: Path, corrected: bool, batch_norm: str = "task"):
+    def rows(learner: str, path: Path, corrected: bool, ablation: str = "none"):
         """(age, result) over the ages; age 0 (never corrected) stands in both columns."""
         count, seed = (tasks, maml_seed) if learner == "maml" else (trajectories, eprop_seed)
         found = []
         for age in ages:
             c = corrected and AGES_S[age] > 0
-            key = Run(learner, path, age, c, batch_norm).key(digests[path], count, seed, backend)
+            key = Run(learner, path, age, c, ablation).key(digests[path], count, seed, backend)
             if key in done:
                 found.append((age, done[key]))
         return found
@@ -218,49 +227,61 @@ def write_report(
         "",
         f"## MAML: query accuracy after each update, {tasks} tasks (seed {maml_seed})",
         "",
-        "`l2l maml evaluate --backend pcm --tasks N --seed S --drift-s SECONDS [--no-drift-correct]`",
+        (f"`l2l maml evaluate --backend pcm --tasks {tasks} --seed {maml_seed} --checkpoint CHECKPOINT "
+         "--drift-s SECONDS [--no-drift-correct]`"),
         "",
-        "| model | chip age | correction | batch norm | after 0 | 1 | 2 | 3 | 4 updates (± 95 % CI) |",
+        "| model | ablation | chip age | correction | after 0 | 1 | 2 | 3 | 4 updates (± 95 % CI) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for path, label in labels.items():
-        for bn in ("task", "frozen"):
-            for age_row in zip(rows("maml", path, True, bn), rows("maml", path, False, bn)):
-                for corrected, (age, r) in zip((True, False), age_row):
-                    if AGES_S[age] == 0 and not corrected:
-                        continue
+
+    def table(learner: str, path: Path, ablation: str, cells: Callable[[dict], str]) -> list[str]:
+        out = []
+        for age_row in zip(rows(learner, path, True, ablation), rows(learner, path, False, ablation)):
+            for corrected, (age, r) in zip((True, False), age_row):
+                if AGES_S[age] > 0 or not corrected:
                     tag = "—" if AGES_S[age] == 0 else ("yes" if corrected else "no")
-                    steps = " | ".join(_pct(r, s) for s in range(4))
-                    lines.append(f"| {label} | {age} | {tag} | {'per task' if bn == 'task' else 'frozen'} "
-                                 f"| {steps} | **{_pct(r, 4)}** ± {100 * r['ci95'][4]:.1f} |")
+                    out.append(f"| {ABLATIONS[ablation][1] or '—'} | {age} | {tag} | {cells(r)} |")
+        return out
+
+    def maml_cells(r: dict) -> str:
+        steps = " | ".join(_pct(r, s) for s in range(4))
+        return f"{steps} | **{_pct(r, 4)}** ± {100 * r['ci95'][4]:.1f}"
+
+    def eprop_cells(r: dict) -> str:
+        v, sd, before = r["rmse_velocity"], r["rmse_velocity_std"], r["before_update"]["rmse_velocity"]
+        return (f"{v[0]:.3f} ± {sd[0]:.3f} | {v[1]:.3f} ± {sd[1]:.3f} | {r['rmse_position_cm']:.2f} "
+                f"± {r['rmse_position_cm_std']:.2f} | {before[0]:.3f} / {before[1]:.3f} "
+                f"| {r['devices_reprogrammed']:,.0f}")
+
+    first = next(iter(labels))
+    maml_ablations = [n for n, a in ABLATIONS.items() if a[0] == "maml"]
+    for path, label in labels.items():
+        for name in ["none", *(maml_ablations if path == first else [])]:
+            lines += [f"| {label} {row}" for row in table("maml", path, name, maml_cells)]
     b, s, cm = STUDY["PCM hardware"][:3]
     lines += [
         "",
-        ("Batch norm \"frozen\" (ablation, first model only): statistics measured once on the fresh "
-         "chip from the 100 calibration images, instead of each batch's own."),
+        (f"Ablations (on {labels[first]} only): *batch norm frozen* normalises with statistics measured "
+         "once on the fresh chip from the 100 calibration images instead of each batch's own "
+         "(`batch_norm=\"frozen\"`); *head as old as the body* programs the head on a core of its "
+         "own that sits as long as the chip's age after every programming, drift-corrected or not "
+         "like the body (`head=\"aged\"`), instead of reading it fresh."),
         "",
         f"## e-prop: one-shot learning of {trajectories} held-out targets (seed {eprop_seed})",
         "",
         f"`l2l eprop evaluate --backend pcm --trajectories {trajectories} --seed {eprop_seed} "
         f"--checkpoint {eprop} --drift-s SECONDS [--no-drift-correct]`",
         "",
-        ("| chip age | correction | ω RMSE base [rad/s] | shoulder | end effector, kinematic [cm] "
-         "| before the update: base / shoulder [rad/s] | devices re-programmed |"),
-        "|---|---|---|---|---|---|---|",
-    ]
-    for age_row in zip(rows("eprop", eprop, True), rows("eprop", eprop, False)):
-        for corrected, (age, r) in zip((True, False), age_row):
-            if AGES_S[age] == 0 and not corrected:
-                continue
-            tag = "—" if AGES_S[age] == 0 else ("yes" if corrected else "no")
-            v, sd, before = r["rmse_velocity"], r["rmse_velocity_std"], r["before_update"]["rmse_velocity"]
-            lines.append(f"| {age} | {tag} | {v[0]:.3f} ± {sd[0]:.3f} | {v[1]:.3f} ± {sd[1]:.3f} "
-                         f"| {r['rmse_position_cm']:.2f} ± {r['rmse_position_cm_std']:.2f} "
-                         f"| {before[0]:.3f} / {before[1]:.3f} | {r['devices_reprogrammed']:,.0f} |")
-    lines += [
-        f"| study, fresh PCM hardware (4 trajectories) | — | {b} | {s} | {cm} | — | — |",
+        ("| ablation | chip age | correction | ω RMSE base [rad/s] | shoulder | end effector, "
+         "kinematic [cm] | before the update: base / shoulder [rad/s] | devices re-programmed |"),
+        "|---|---|---|---|---|---|---|---|",
+        *table("eprop", eprop, "none", eprop_cells),
+        *table("eprop", eprop, "software-first-run", eprop_cells),
+        f"| study, fresh PCM hardware (4 trajectories) | — | — | {b} | {s} | {cm} | — | — |",
         "",
-        "Mean ± std over trajectories.",
+        ("Mean ± std over trajectories. Ablation *first run in software*: the update is computed "
+         "from the float32 trainee's first 250 ms instead of the chip's (`first_run=\"software\"`); "
+         "the second run, with the update programmed, stays on the aged chip."),
         "",
     ]
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -32,6 +32,8 @@ from nmhw.logs import get_logger
 log = get_logger(__name__)
 SOFTWARE = "software"
 LAYER = "synapses"
+FIRST_RUNS = ("chip", "software")
+"""Where the run the update is computed from takes place (``evaluate``'s ``first_run``)."""
 
 
 @dataclass
@@ -103,7 +105,7 @@ class EvaluationResult:
 
 def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: str, seed: int,
                       backend_config: dict[str, Any] | None, progress: bool, drift_s: float,
-                      drift_correct: bool):
+                      drift_correct: bool, first_run: str):
     from nmhw.deploy import deploy  # the deployment API is the only way to the cores
 
     n_traj, steps = learning_signal.shape[:2]
@@ -117,13 +119,13 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
                   calibrate_outputs=False, backend_config=backend_config or {}, progress=progress)
     layer = getattr(chip.model, LAYER)
 
-    def run(batch: int):
+    def run(batch: int, synapses=layer):
         return simulate(group, [x[t].expand(batch, -1) for t in range(steps)],
-                        lambda d, z: layer(torch.cat([d, z], -1)))
+                        lambda d, z: synapses(torch.cat([d, z], -1)))
 
     try:
         age = chip.age(drift_s, correct=drift_correct)
-        first = run(n_traj)
+        first = run(n_traj) if first_run == "chip" else run(n_traj, lambda u: u @ theta)
         delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
         theta1 = apply_update(theta, delta)
         weights_before = chip.read_weights(LAYER).T.clone()
@@ -153,6 +155,7 @@ def evaluate(
     progress: bool = False,
     drift_s: float = 0.0,
     drift_correct: bool = True,
+    first_run: str = "chip",
 ) -> EvaluationResult:
     """One-shot learning of ``trajectories`` held-out targets (drawn with ``seed``) on ``backend``
     (a backend name or spec such as ``"pcm:preset=pcmlike"``; ``backend_config`` adds options).
@@ -162,7 +165,11 @@ def evaluate(
     ``rmse_position_cm`` is the first arm's.
 
     On hardware the deployed chip first sits ``drift_s`` seconds and is drift-corrected unless
-    ``drift_correct`` is False (``DeployedChip.age``); software does not age."""
+    ``drift_correct`` is False (``DeployedChip.age``); software does not age. ``first_run=
+    "software"`` is an ablation: the update is computed from the float32 trainee's first run
+    instead of the chip's (the second run stays on the chip)."""
+    if first_run not in FIRST_RUNS:
+        raise ValueError(f"first_run must be one of {FIRST_RUNS}, got {first_run!r}")
     if trajectories < 1:
         raise ValueError(f"--trajectories must be at least 1, got {trajectories}")
     state = read_checkpoint(checkpoint or BUNDLED)
@@ -184,7 +191,7 @@ def evaluate(
             learning_signal, _ = lsg(tasks.lsg_input)
             z1, z2, devices, w0, w1, age = _hardware_episode(
                 trainee, learning_signal, name, seed, {**options, **(backend_config or {})},
-                progress, drift_s, drift_correct)
+                progress, drift_s, drift_correct, first_run)
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(
@@ -194,7 +201,7 @@ def evaluate(
         devices_reprogrammed=devices, weights_before=w0, weights_after=w1,
         encoding=task_config.encoding,
         extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed,
-               "age": age.model_dump()},
+               "age": age.model_dump(), **({"first_run": first_run} if first_run != "chip" else {})},
     )
 
 

@@ -48,6 +48,8 @@ HISTOGRAM_EDGES = torch.linspace(-1, 1, 6)
 CALIBRATION_SEED = 20_000
 
 
+HEADS = ("fresh", "aged")
+"""The head's cells when read: fresh from programming (the protocol), or as old as the body."""
 BATCH_NORMS = ("task", "frozen")
 """Batch norm's statistics: each batch's own (the model as trained), or measured once."""
 
@@ -88,6 +90,46 @@ def delta_rule(
     """θ + α/B (Y − F)ᵀ H: one SGD step on the batch-mean cross-entropy of a bias-free linear
     head, computed from the hardware's features ``h`` (B, in) and softmax outputs ``f`` (B, out)."""
     return weight - lr * head_residual(f, labels).T @ h
+
+
+class _Head:
+    """Where the head is programmed and run: on the chip, beside the body (its cells fresh at
+    every programming), or (:meth:`aged`) on a one-core chip of its own that sits ``drift_s``
+    after each programming, so every head is read as old as the body: the ablation that
+    removes the fresh head. ``close`` closes both chips."""
+
+    def __init__(self, chip: Any, head_chip: Any = None, drift_s: float = 0.0, correct: bool = True):
+        self.chip, self.head_chip, self.drift_s, self.correct = chip, head_chip, drift_s, correct
+
+    @classmethod
+    def aged(cls, chip, layer, features, seed, drift_s, correct, backend, backend_config) -> _Head:
+        """``layer``: the software head to deploy; ``features``: the body's, for its ranges."""
+        head_chip = deploy(nn.Sequential(copy.deepcopy(layer)), backend=backend, cores=1, seed=seed,
+                           calibration=features, backend_config=backend_config)
+        return cls(chip, head_chip, drift_s, correct)
+
+    def program(self, weight: torch.Tensor) -> int:
+        """Program ``weight``; the devices it wrote."""
+        if self.head_chip is None:
+            return self.chip.program_weights(HEAD, weight).devices_programmed
+        devices = self.head_chip.program_weights("0", weight).devices_programmed
+        self.head_chip.age(self.drift_s, correct=self.correct)
+        return devices
+
+    def __call__(self, h: torch.Tensor) -> torch.Tensor:
+        if self.head_chip is None:
+            return self.chip.model.get_submodule(HEAD)(h)
+        return self.head_chip.model(h)
+
+    def read(self) -> torch.Tensor:
+        if self.head_chip is None:
+            return self.chip.read_weights(HEAD)
+        return self.head_chip.read_weights("0")
+
+    def close(self) -> None:
+        self.chip.close()
+        if self.head_chip is not None:
+            self.head_chip.close()
 
 
 def freeze_batch_norm(model: nn.Module, batch: torch.Tensor) -> None:
@@ -183,23 +225,28 @@ def evaluate_on_backend(
     drift_s: float = 0.0,
     drift_correct: bool = True,
     batch_norm: str = "task",
+    head: str = "fresh",
 ) -> EvaluationResult:
     """Deploy ``model`` on ``backend`` and adapt its head on every task of ``tasks`` on-chip.
 
-    ``batch_norm="frozen"`` is an ablation: batch norm uses the statistics of ``calibration``
-    measured once on the fresh chip (:func:`freeze_batch_norm`) instead of each batch's own.
-
     The deployed chip first sits for ``drift_s`` seconds and is drift-corrected unless
     ``drift_correct`` is False (``DeployedChip.age``); each task then re-programs only the
-    head's changed cells, so the body stays as aged. A 4-bit model's weights are programmed on the 4-bit grid by ``rounding`` (``ROUNDINGS``):
-    a fresh stochastic draw at every programming, as in meta-training, or the nearest level; the
-    delta rule always updates the unrounded head."""
+    head's changed cells, so the body stays as aged. A 4-bit model's weights are programmed on
+    the 4-bit grid by ``rounding`` (``ROUNDINGS``): a fresh stochastic draw at every
+    programming, as in meta-training, or the nearest level; the delta rule always updates the
+    unrounded head.
+
+    Two ablations: ``batch_norm="frozen"`` normalises with the statistics of ``calibration``
+    measured once on the fresh chip (:func:`freeze_batch_norm`) instead of each batch's own;
+    ``head="aged"`` reads every head it programs ``drift_s`` later (:class:`_Head`)."""
     if rounding not in ROUNDINGS:
         raise ValueError(f"rounding must be one of {ROUNDINGS}, got {rounding!r}")
     if batch_norm not in BATCH_NORMS:
         raise ValueError(f"batch_norm must be one of {BATCH_NORMS}, got {batch_norm!r}")
-    if batch_norm == "frozen" and calibration is None:
-        raise ValueError("batch_norm='frozen' needs a calibration batch to measure the statistics on")
+    if head not in HEADS:
+        raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+    if (batch_norm == "frozen" or head == "aged") and calibration is None:
+        raise ValueError("the ablations need a calibration batch (statistics, the head's ranges)")
     start = time.perf_counter()
     generator = torch.Generator().manual_seed(seed)
 
@@ -220,13 +267,17 @@ def evaluate_on_backend(
         calibration=calibration,
         backend_config=backend_config or {},
     )
+    on_chip = _Head(chip)
     try:
-        if batch_norm == "frozen":
-            with torch.no_grad():
+        with torch.no_grad():
+            if batch_norm == "frozen":
                 freeze_batch_norm(chip.model, calibration)
+            if head == "aged":
+                on_chip = _Head.aged(chip, deployed.get_submodule(HEAD), chip.model.embed(calibration),
+                                     seed + 1, drift_s, drift_correct, backend, backend_config or {})
         age = chip.age(drift_s, correct=drift_correct)
     except BaseException:
-        chip.close()
+        on_chip.close()
         raise
     meta_head = model.get_submodule(HEAD).weight.detach().clone()
     accuracy = torch.zeros(inner_steps + 1, tasks.tasks)
@@ -236,24 +287,24 @@ def evaluate_on_backend(
         with torch.no_grad():
             for t in range(tasks.tasks):
                 weight = meta_head.clone()
-                chip.program_weights(HEAD, stored(weight))
+                on_chip.program(stored(weight))
                 for step in range(inner_steps + 1):
                     if step:
                         h = chip.model.embed(tasks.support_x[t])
-                        f = torch.softmax(chip.model.get_submodule(HEAD)(h), dim=1)
+                        f = torch.softmax(on_chip(h), dim=1)
                         weight = delta_rule(weight, h, f, tasks.support_y[t], inner_lr)
-                        devices.append(
-                            chip.program_weights(HEAD, stored(weight)).devices_programmed
-                        )
-                    logits = chip.model(tasks.query_x[t])
+                        devices.append(on_chip.program(stored(weight)))
+                    logits = on_chip(chip.model.embed(tasks.query_x[t]))
                     accuracy[step, t] = (logits.argmax(1) == tasks.query_y[t]).float().mean()
-                    histograms[step] += _normalised_histogram(chip.read_weights(HEAD)) / tasks.tasks
+                    histograms[step] += _normalised_histogram(on_chip.read()) / tasks.tasks
     finally:
-        chip.close()
+        on_chip.close()
     result = EvaluationResult(backend, bits, accuracy, devices, histograms, seed=seed)
     result.extra["age"] = age.model_dump()
     if batch_norm != "task":
         result.extra["batch_norm"] = batch_norm
+    if head != "fresh":
+        result.extra["head"] = head
     if bits == 4:
         result.extra["rounding"] = rounding
     result.wall_s = time.perf_counter() - start
@@ -289,6 +340,7 @@ def evaluate_checkpoint(
     drift_s: float = 0.0,
     drift_correct: bool = True,
     batch_norm: str = "task",
+    head: str = "fresh",
 ) -> EvaluationResult:
     """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``,
     on a chip aged ``drift_s`` seconds (see :func:`evaluate_on_backend`)."""
@@ -311,6 +363,7 @@ def evaluate_checkpoint(
         drift_s=drift_s,
         drift_correct=drift_correct,
         batch_norm=batch_norm,
+        head=head,
     )
     result.checkpoint = str(meta.path)
     result.extra["model"] = model_label(meta.config)

@@ -137,3 +137,12 @@ def test_age_changes_nothing_on_a_backend_without_drift(checkpoint, capsys):
     assert out["age"] == {"drift_s": 86400.0, "drift_corrected": False, "chip_time_s": 86400.0,
                           "backend_drifts": False}
     assert out["rmse_velocity"] == fresh.summary()["rmse_velocity"]
+
+
+def test_first_run_in_software_is_the_chips_on_ideal(checkpoint):
+    chip = evaluate("ideal", checkpoint=checkpoint, trajectories=2)
+    soft = evaluate("ideal", checkpoint=checkpoint, trajectories=2, first_run="software")
+    torch.testing.assert_close(soft.omega_after, chip.omega_after, atol=1e-4, rtol=0)
+    assert soft.summary()["first_run"] == "software"
+    with pytest.raises(ValueError, match="first_run"):
+        evaluate("ideal", checkpoint=checkpoint, trajectories=1, first_run="host")

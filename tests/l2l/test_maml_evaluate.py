@@ -141,3 +141,32 @@ def test_age_changes_nothing_on_ideal():
     assert torch.equal(aged.per_task, fresh.per_task)
     assert aged.public()["age"]["backend_drifts"] is False
     assert aged.public()["age"]["drift_corrected"] is False
+
+
+def test_frozen_batch_norm_uses_the_statistics_it_measured():
+    """Once frozen, an image's output no longer depends on the batch it comes in."""
+    from l2l.maml.evaluate import freeze_batch_norm
+
+    torch.manual_seed(0)
+    model, x = OmniglotCNN().eval(), torch.rand(12, 1, 28, 28)
+    with torch.no_grad():
+        assert not torch.allclose(model(x)[:4], model(x[:4]), atol=1e-4)
+        freeze_batch_norm(model, torch.rand(20, 1, 28, 28))
+        torch.testing.assert_close(model(x)[:4], model(x[:4]))
+
+
+def test_ablations_change_nothing_where_nothing_drifts():
+    """On ideal the head on a chip of its own reads what the chip's head reads."""
+    torch.manual_seed(0)
+    model = OmniglotCNN()
+    with torch.no_grad():
+        model.head.weight.mul_(3)
+    batch, calibration = _tasks(2), torch.rand(20, 1, 28, 28)
+    fresh = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2, calibration=calibration)
+    aged = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2, calibration=calibration,
+                               head="aged", drift_s=86400.0)
+    assert torch.equal(aged.per_task, fresh.per_task) and aged.public()["head"] == "aged"
+    with pytest.raises(ValueError, match="calibration"):
+        evaluate_on_backend(model, batch, backend="ideal", batch_norm="frozen")
+    with pytest.raises(ValueError, match="head must be one of"):
+        evaluate_on_backend(model, batch, backend="ideal", head="old")
