@@ -37,14 +37,15 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    quantise the digitally combined count once per column (the per-phase split is not modelled).
 4. Local digital unit: per-column affine correction ``gain·code·lsb + offset`` (8-bit output
    levels), re-estimated by ``drift_correct()`` from calibration MVMs against ``self.target``.
-   Programming into a corrected column keeps that correction right for fresh cells (left
+   Programming into a corrected column keeps the correction right for fresh cells (left
    alone, a correction fitted to aged devices scales fresh ones up, about 2× after a year):
    where the column keeps other cells, aged, the new ones are programmed to ``1/gain`` of their
-   level, where the aged ones have drifted to, so one correction fits both; where the write
-   replaces all its cells, its correction is re-fitted after programming. The unit has what
-   it needs: it holds the targets it programs and runs the calibration MVMs itself. (Matched
-   at programming time: from then on the fresh cells drift faster than the aged ones, until
-   the next ``drift_correct()``.)
+   level, where the aged ones have drifted to, so the one correction fits both; where the
+   write leaves the column only fresh cells, the column gets a fresh column's correction, none
+   (a re-fit would only add its estimation noise: per-column offsets that nothing downstream
+   removes). The unit knows all it needs: which cells it writes and each column's gain.
+   (Matched at programming time: from then on the fresh cells drift faster than the aged
+   ones, until the next ``drift_correct()``.)
 
 On CPU steps 1, 3 and 4 run as fused numba kernels (``kernels.py``), one pass each; the torch
 ops here do the same arithmetic on CUDA and for the 1-phase asymmetry.
@@ -129,7 +130,6 @@ class PCMCore(MVMCore):
         self.col_gain = torch.ones(self.config.cols, dtype=torch.float32, **kw)
         self.col_offset = torch.zeros(self.config.cols, dtype=torch.float32, **kw)
         self._version = 0
-        self._written: tuple[slice, torch.Tensor] | None = None  # columns of the last _program
         self._cache: _Effective | None = None
         self._noise_table: torch.Tensor | None = None
         draws = self.config.read_noise_draws
@@ -164,8 +164,10 @@ class PCMCore(MVMCore):
         self.nu[:, rows, cols][:, mask] = nu4
         self.programmed_at_s[:, rows, cols][:, mask] = self.time_s
         self.w_scale[rows, cols][mask] = s
+        fresh = mask.any(dim=0) & ~matched  # now fresh through and through: a fresh correction
+        self.col_gain[cols] = torch.where(fresh, torch.ones_like(self.col_gain[cols]), self.col_gain[cols])
+        self.col_offset[cols] = torch.where(fresh, torch.zeros_like(self.col_offset[cols]), self.col_offset[cols])
         self._version += 1
-        self._written = (cols, mask.any(dim=0) & ~matched)
 
         resets = 2 * int(on.sum()) + 4 * int((~on).sum())  # the pairs left in RESET
         return cost.program_counters(int(pulses.sum()) + resets, int(unconverged.sum()))
@@ -174,7 +176,7 @@ class PCMCore(MVMCore):
         """Per column of the block: the level fresh cells are programmed to, and whether it
         matches them to aged neighbours — ``1/gain`` of a corrected column that keeps cells
         this write leaves as they are (so the column's one correction fits old and new
-        alike), else 1 (the column's correction is re-fitted after programming)."""
+        alike), else 1 (the column then holds only fresh cells and loses its correction)."""
         corrected = (self.col_gain[cols] != 1) | (self.col_offset[cols] != 0)
         held = self.programmed[:, cols] & (self.target[:, cols] != 0)
         held[rows] &= ~mask
@@ -291,58 +293,36 @@ class PCMCore(MVMCore):
 
     # ------------------------------------------------------------------ drift compensation
     def _drift_correct(self):
-        self._fit_column_correction(slice(0, self.config.cols))
-
-    def program(self, weights, *, row=0, col=0, only_changed=True):
-        """:meth:`MVMCore.program`, then the correction of the written columns that have one
-        and were not matched to aged cells (:meth:`_aged_column_levels`) is re-fitted against
-        what they now hold (a column never corrected, gain 1 and offset 0, stays so)."""
-        report = super().program(weights, row=row, col=col, only_changed=only_changed)
-        if self._written is not None:
-            cols, written = self._written
-            self._written = None
-            refit = written & ((self.col_gain[cols] != 1) | (self.col_offset[cols] != 0))
-            if bool(refit.any()):
-                self._fit_column_correction(cols, only=refit)
-        return report
-
-    def _fit_column_correction(self, cols: slice, only: torch.Tensor | None = None) -> None:
-        """Fit ``raw = a·(x @ target) + b`` per column of ``cols`` (where ``only``) by least
-        squares over random calibration inputs on every row; gain = 1/a, offset = −b/a.
-
-        Fitted at the ADC's own range: the calibration's random inputs would clip in a narrowed
-        one. The fit is in weight units, so it holds at any output gain."""
         gains = self.output_gain
-        self._set_output_gain(torch.ones_like(gains[cols]), cols)
+        # Fitted at the ADC's own range: the calibration's random inputs would clip in a narrowed
+        # one. The fit is in weight units, so it holds at any output gain.
+        everything = slice(0, self.config.cols)
+        self._set_output_gain(torch.ones_like(gains), everything)
         try:
-            gain, offset = self._column_fit(cols)
+            self._fit_column_correction()
         finally:
-            self._set_output_gain(gains[cols], cols)
-        keep = torch.ones_like(gain, dtype=torch.bool) if only is None else only
-        self.col_gain[cols] = torch.where(keep, gain, self.col_gain[cols])
-        self.col_offset[cols] = torch.where(keep, offset, self.col_offset[cols])
-        self._version += 1
-        log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(keep.sum()))
+            self._set_output_gain(gains, everything)
 
-    def _column_fit(self, cols: slice) -> tuple[torch.Tensor, torch.Tensor]:
-        """The per-column gain and offset that map ``cols``' raw outputs onto ``x @ target``."""
+    def _fit_column_correction(self):
         n = self.config.calibration_vectors
         x = torch.rand((n, self.config.rows), generator=self.generator, device=self.device) * 2 - 1
+        full = slice(0, self.config.rows), slice(0, self.config.cols)
         qq, in_scale = self._dac(x, self._array_dtype(n))
-        lsb = self._effective().lsb[cols]  # raw ADC output in weight units, in those of x if scaled
+        lsb = self._effective().lsb  # raw ADC output in weight units, in those of x if scaled
         raw = torch.empty((n, lsb.numel()), device=self.device)
-        self._readout(qq, slice(0, self.config.rows), cols, lsb, torch.zeros_like(lsb), in_scale, raw)
-        ideal = x @ self.target[:, cols]
+        self._readout(qq, *full, lsb, torch.zeros_like(lsb), in_scale, raw)
+        ideal = x @ self.target
         ideal_c, raw_c = ideal - ideal.mean(0), raw - raw.mean(0)
         var = ideal_c.square().mean(0)
         slope = (ideal_c * raw_c).mean(0) / var.clamp_min(1e-30)
         valid = (var > 0) & (slope > 1e-6)
         intercept = raw.mean(0) - slope * ideal.mean(0)
-        gain = torch.where(valid, 1.0 / slope.clamp_min(1e-6), torch.ones_like(slope))
-        offset = torch.where(valid, -intercept * gain, torch.zeros_like(slope))
-        counters = cost.mvm_counters(self.config.mvm_phases, self.config.rows, lsb.numel(), n)
+        self.col_gain = torch.where(valid, 1.0 / slope.clamp_min(1e-6), torch.ones_like(slope))
+        self.col_offset = torch.where(valid, -intercept * self.col_gain, torch.zeros_like(slope))
+        self._version += 1
+        counters = cost.mvm_counters(self.config.mvm_phases, self.config.rows, self.config.cols, n)
         self._count(calibration_mvms=n, **counters)
-        return gain, offset
+        log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(valid.sum()))
 
     def load_state_dict(self, state):
         super().load_state_dict(state)

@@ -105,9 +105,9 @@ def test_aging_changes_the_outputs_and_the_correction_brings_them_back_toward_fr
 
 
 def test_reprogrammed_columns_of_an_aged_corrected_core_read_as_fresh_ones():
-    """Cells programmed fresh into columns whose correction was fitted to year-old devices: the
-    written columns are re-fitted, so their error is that of a fresh core (not a year's
-    correction, ≈ 2×, applied to fresh devices); the columns not written keep their correction."""
+    """Columns re-programmed whole on a core corrected after a year: they hold only fresh cells
+    and read with a fresh core's error (not with a year's correction, ≈ 2×, applied to fresh
+    devices); the columns not written keep their correction."""
     core = nmhw.create_core("pcm", seed=0)
     w, x = uniform(core.shape, 1), uniform((256, 256), 2)
     core.program(w)
@@ -116,12 +116,29 @@ def test_reprogrammed_columns_of_an_aged_corrected_core_read_as_fresh_ones():
     core.drift_correct()
     kept_gain = core.col_gain[128:].clone()
     assert float(core.col_gain.mean()) > 1.5  # what a year's correction multiplies by
-    w2 = w.clone()
-    w2[:, :128] = uniform((256, 128), 3)
-    core.program(w2[:, :128])
-    rewritten = relative_error(core.matvec(x)[:, :128], x @ w2[:, :128])
+    w2 = uniform((256, 128), 3)
+    core.program(w2)
+    rewritten = relative_error(core.matvec(x)[:, :128], x @ w2)
     assert rewritten < 1.2 * fresh
     assert torch.equal(core.col_gain[128:], kept_gain)
+    assert core.stats["calibration_mvms"] == 256  # the drift_correct() only
+
+
+def test_fresh_cells_beside_aged_ones_fit_the_columns_correction():
+    """Half of each of 128 columns re-programmed after a year of drift and its correction: the
+    fresh cells are programmed to the level the aged ones have drifted to, so the column's one
+    correction fits both and the columns read about as well as the columns left aged."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    core.advance_time(YEAR_S)
+    core.drift_correct()
+    aged = relative_error(core.matvec(x)[:, 128:], x @ w[:, 128:])
+    w2 = w.clone()
+    w2[:128, :128] = uniform((128, 128), 3)
+    core.program(w2[:128, :128])
+    mixed = relative_error(core.matvec(x)[:, :128], x @ w2[:, :128])
+    assert mixed < 1.1 * aged
 
 
 def test_programming_leaves_a_core_never_corrected_uncorrected():
