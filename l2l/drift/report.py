@@ -149,6 +149,41 @@ def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: P
     plt.close(fig)
 
 
+def _comparisons(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], maml: Path,
+                 label: str, eprop: Path) -> list[str]:
+    """The ablations against the full setting at the oldest age, in numbers (no reading)."""
+    oldest = ages[-1]
+    if AGES_S[oldest] == 0:
+        return []
+
+    def at(learner, path, corrected, ablation, age=oldest):
+        return dict(rows(learner, path, corrected, ablation)).get(age)
+
+    def acc(r):
+        return "—" if r is None else f"{100 * r['accuracy'][-1]:.1f} %"
+
+    def rmse(r):
+        if r is None:
+            return "—"
+        v = r["rmse_velocity"]
+        return f"{v[0]:.3f} / {v[1]:.3f} rad/s, {r['rmse_position_cm']:.2f} cm"
+
+    lines = [f"## The ablations at {oldest}, side by side", "",
+             f"| {label} (MAML, after 4 updates) | fresh chip | {oldest}, corrected | {oldest}, not corrected |",
+             "|---|---|---|---|"]
+    for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "maml")):
+        title = ABLATIONS[name][1] or "as deployed: per-task batch norm, fresh head, correction"
+        lines.append(f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
+                     f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |")
+    lines += ["", f"| e-prop (base / shoulder ω RMSE, end effector) | fresh chip | {oldest}, corrected "
+              f"| {oldest}, not corrected |", "|---|---|---|---|"]
+    for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "eprop")):
+        title = ABLATIONS[name][1] or "as deployed: update from the chip's first run"
+        lines.append(f"| {title} | {rmse(at('eprop', eprop, False, name, '0'))} "
+                     f"| {rmse(at('eprop', eprop, True, name))} | {rmse(at('eprop', eprop, False, name))} |")
+    return [*lines, ""]
+
+
 def _pct(r: dict[str, Any], step: int) -> str:
     return f"{100 * r['accuracy'][step]:.1f}"
 
@@ -283,6 +318,7 @@ def write_report(
          "from the float32 trainee's first 250 ms instead of the chip's (`first_run=\"software\"`); "
          "the second run, with the update programmed, stays on the aged chip."),
         "",
+        *_comparisons(rows, ages, first, labels[first], eprop),
     ]
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out, "\n".join(lines).encode())
