@@ -172,7 +172,7 @@ def _comparisons(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], m
              f"| {label} (MAML, after 4 updates) | fresh chip | {oldest}, corrected | {oldest}, not corrected |",
              "|---|---|---|---|"]
     for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "maml")):
-        title = ABLATIONS[name][1] or "as deployed: per-task batch norm, fresh head, correction"
+        title = ABLATIONS[name][1] or "as deployed: per-task batch norm, head fresh when read"
         lines.append(f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
                      f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |")
     lines += ["", f"| e-prop (base / shoulder ω RMSE, end effector) | fresh chip | {oldest}, corrected "
