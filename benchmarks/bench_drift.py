@@ -36,15 +36,25 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     meta = load_meta_trained()
     batch, calibration = omniglot_test_tasks(args.tasks, seed=0, split=meta.config["split"])
-    variants = {"fresh": (0.0, True), "1 year, corrected": (YEAR_S, True),
-                "1 year, not corrected": (YEAR_S, False)}
+    variants = {
+        "fresh": (0.0, True),
+        "1 year, corrected": (YEAR_S, True),
+        "1 year, not corrected": (YEAR_S, False),
+    }
     times: dict[str, list[float]] = {name: [] for name in variants}
     aging: list[float] = []
 
     def run(drift_s: float, correct: bool) -> None:
-        evaluate_on_backend(meta.model, batch, backend="pcm", inner_steps=meta.config["inner_steps"],
-                            inner_lr=meta.config["inner_lr"], calibration=calibration,
-                            drift_s=drift_s, drift_correct=correct)
+        evaluate_on_backend(
+            meta.model,
+            batch,
+            backend="pcm",
+            inner_steps=meta.config["inner_steps"],
+            inner_lr=meta.config["inner_lr"],
+            calibration=calibration,
+            drift_s=drift_s,
+            drift_correct=correct,
+        )
 
     run(YEAR_S, True)  # untimed: compiles the kernels, fills the caches
     for _ in range(args.repeats):
@@ -52,20 +62,26 @@ def main() -> None:
             t0 = time.perf_counter()
             run(drift_s, correct)
             times[name].append(time.perf_counter() - t0)
-        chip = deploy(meta.model, backend="pcm", cores=DEFAULT_CORES, seed=0, calibration=calibration)
+        chip = deploy(
+            meta.model, backend="pcm", cores=DEFAULT_CORES, seed=0, calibration=calibration
+        )
         t0 = time.perf_counter()
         chip.age(YEAR_S)
         aging.append(time.perf_counter() - t0)
         chip.close()
     medians = {name: statistics.median(t) for name, t in times.items()}
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), bundled 32-bit + noise "
-          f"model, {args.tasks} tasks, pcm on {DEFAULT_CORES} cores, median of {args.repeats}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), bundled 32-bit + noise "
+        f"model, {args.tasks} tasks, pcm on {DEFAULT_CORES} cores, median of {args.repeats}"
+    )
     print("| evaluation | wall time | ratio to fresh |")
     print("|---|---:|---:|")
     for name, t in medians.items():
         print(f"| {name} | {t:.2f} s | {t / medians['fresh']:.2f}× |")
-    print(f"DeployedChip.age(1 year) with drift_correct(), {DEFAULT_CORES} cores of 256 × 256 "
-          f"(4 devices a cell): median {statistics.median(aging) * 1e3:.0f} ms")
+    print(
+        f"DeployedChip.age(1 year) with drift_correct(), {DEFAULT_CORES} cores of 256 × 256 "
+        f"(4 devices a cell): median {statistics.median(aging) * 1e3:.0f} ms"
+    )
 
 
 if __name__ == "__main__":

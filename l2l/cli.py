@@ -1,4 +1,4 @@
-"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …``, ``l2l drift …`` and ``l2l demo``."""
+"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …``, ``l2l drift …``, ``l2l demo``."""
 
 from __future__ import annotations
 

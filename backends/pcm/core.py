@@ -165,8 +165,9 @@ class PCMCore(MVMCore):
         self.programmed_at_s[:, rows, cols][:, mask] = self.time_s
         self.w_scale[rows, cols][mask] = s
         fresh = mask.any(dim=0) & ~matched  # now fresh through and through: a fresh correction
-        self.col_gain[cols] = torch.where(fresh, torch.ones_like(self.col_gain[cols]), self.col_gain[cols])
-        self.col_offset[cols] = torch.where(fresh, torch.zeros_like(self.col_offset[cols]), self.col_offset[cols])
+        gain, offset = self.col_gain[cols], self.col_offset[cols]
+        self.col_gain[cols] = torch.where(fresh, torch.ones_like(gain), gain)
+        self.col_offset[cols] = torch.where(fresh, torch.zeros_like(offset), offset)
         self._version += 1
 
         resets = 2 * int(on.sum()) + 4 * int((~on).sum())  # the pairs left in RESET

@@ -22,7 +22,15 @@ AGES_S: dict[str, float] = {
 
 def add_age_options(parser: argparse.ArgumentParser) -> None:
     """``--drift-s`` and ``--no-drift-correct`` (dest ``drift_s``, ``drift_correct``)."""
-    parser.add_argument("--drift-s", type=float, default=0.0,
-                        help="let the deployed chip age this many seconds before learning (0)")
-    parser.add_argument("--no-drift-correct", dest="drift_correct", action="store_false",
-                        help="do not drift-correct the aged chip")
+    parser.add_argument(
+        "--drift-s",
+        type=float,
+        default=0.0,
+        help="let the deployed chip age this many seconds before learning (0)",
+    )
+    parser.add_argument(
+        "--no-drift-correct",
+        dest="drift_correct",
+        action="store_false",
+        help="do not drift-correct the aged chip",
+    )

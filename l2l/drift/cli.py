@@ -13,10 +13,16 @@ from l2l.drift import AGES_S
 def register(sub: argparse._SubParsersAction) -> None:
     drift = sub.add_parser("drift", help="learning on an aged chip (drift and its correction)")
     cmds = drift.add_subparsers(dest="drift_command", required=True, metavar="COMMAND")
-    r = cmds.add_parser("report", help="write docs/results-drift.md: learning against the chip's age")
+    r = cmds.add_parser(
+        "report", help="write docs/results-drift.md: learning against the chip's age"
+    )
     r.add_argument("--out", type=Path, default=Path("docs/results-drift.md"))
-    r.add_argument("--maml-checkpoints", type=Path, nargs="+",
-                   help="default: the bundled 32bit-noise and 4bit-noise models")
+    r.add_argument(
+        "--maml-checkpoints",
+        type=Path,
+        nargs="+",
+        help="default: the bundled 32bit-noise and 4bit-noise models",
+    )
     r.add_argument("--eprop-checkpoint", type=Path, help="default: the bundled e-prop model")
     r.add_argument("--backend", default="pcm", help="NAME or NAME:KEY=VALUE,... (pcm)")
     r.add_argument("--ages", nargs="+", choices=list(AGES_S), help="default: all")
@@ -25,8 +31,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--maml-seed", type=int, default=0)
     r.add_argument("--eprop-seed", type=int, default=7)
     r.add_argument("--data-dir", type=Path)
-    r.add_argument("--reuse", action="store_true",
-                   help="keep the runs already in the page's JSON (same settings and checkpoint)")
+    r.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep the runs already in the page's JSON (same settings and checkpoint)",
+    )
     r.add_argument("--threads", type=int)
     r.set_defaults(func=run_report)
 
@@ -36,10 +45,18 @@ def run_report(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    path = write_report(args.out, maml_checkpoints=args.maml_checkpoints,
-                        eprop_checkpoint=args.eprop_checkpoint, backend=args.backend,
-                        ages=args.ages, tasks=args.tasks, trajectories=args.trajectories,
-                        maml_seed=args.maml_seed, eprop_seed=args.eprop_seed,
-                        data_dir=args.data_dir, reuse=args.reuse)
+    path = write_report(
+        args.out,
+        maml_checkpoints=args.maml_checkpoints,
+        eprop_checkpoint=args.eprop_checkpoint,
+        backend=args.backend,
+        ages=args.ages,
+        tasks=args.tasks,
+        trajectories=args.trajectories,
+        maml_seed=args.maml_seed,
+        eprop_seed=args.eprop_seed,
+        data_dir=args.data_dir,
+        reuse=args.reuse,
+    )
     print(f"wrote {path}")
     return 0

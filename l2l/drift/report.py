@@ -36,8 +36,12 @@ ABLATIONS: dict[str, tuple[str, str, dict[str, str], tuple[str, ...]]] = {
     "none": ("", "", {}, ()),
     "frozen": ("maml", "batch norm frozen", {"batch_norm": "frozen"}, ("0", "1 day", "1 year")),
     "aged-head": ("maml", "head as old as the body", {"head": "aged"}, ("0", "1 day", "1 year")),
-    "software-first-run": ("eprop", "first run in software", {"first_run": "software"},
-                           ("0", "1 day", "1 year")),
+    "software-first-run": (
+        "eprop",
+        "first run in software",
+        {"first_run": "software"},
+        ("0", "1 day", "1 year"),
+    ),
 }
 """Runs that remove one part of what holds learning up: name → (learner, label, evaluation
 options, ages). MAML ablations run on the first MAML model."""
@@ -55,8 +59,21 @@ class Run:
     ablation: str = "none"  # a key of ABLATIONS
 
     def key(self, digest: str, count: int, seed: int, backend: str) -> str:
-        return "|".join(map(str, (self.learner, digest, self.age, self.corrected, self.ablation,
-                                  count, seed, backend)))
+        return "|".join(
+            map(
+                str,
+                (
+                    self.learner,
+                    digest,
+                    self.age,
+                    self.corrected,
+                    self.ablation,
+                    count,
+                    seed,
+                    backend,
+                ),
+            )
+        )
 
 
 def _sha256(path: Path) -> str:
@@ -65,9 +82,14 @@ def _sha256(path: Path) -> str:
 
 def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
     """Every age corrected and not (age 0 once: nothing has drifted, nothing is corrected)."""
+
     def over_ages(learner: str, path: Path, chosen, ablation: str = "none") -> list[Run]:
-        return [Run(learner, path, age, corrected, ablation) for age in ages if age in chosen
-                for corrected in ((False,) if AGES_S[age] == 0 else (True, False))]
+        return [
+            Run(learner, path, age, corrected, ablation)
+            for age in ages
+            if age in chosen
+            for corrected in ((False,) if AGES_S[age] == 0 else (True, False))
+        ]
 
     runs = [r for path in maml for r in over_ages("maml", path, ages)]
     runs += over_ages("eprop", eprop, ages)
@@ -77,26 +99,47 @@ def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
     return runs
 
 
-def _evaluate(run: Run, *, tasks: int, trajectories: int, maml_seed: int, eprop_seed: int,
-              backend: str, data_dir: str | os.PathLike[str] | None) -> dict[str, Any]:
+def _evaluate(
+    run: Run,
+    *,
+    tasks: int,
+    trajectories: int,
+    maml_seed: int,
+    eprop_seed: int,
+    backend: str,
+    data_dir: str | os.PathLike[str] | None,
+) -> dict[str, Any]:
     from nmhw.cli.options import backend_spec
 
     name, options = backend_spec(backend)
     age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ABLATIONS[run.ablation][2]}
     if run.learner == "maml":
-        result = evaluate_checkpoint(run.checkpoint, backend=name, tasks=tasks, seed=maml_seed,
-                                     backend_config=options, data_dir=data_dir, **age)
+        result = evaluate_checkpoint(
+            run.checkpoint,
+            backend=name,
+            tasks=tasks,
+            seed=maml_seed,
+            backend_config=options,
+            data_dir=data_dir,
+            **age,
+        )
         return result.public()
     from l2l.eprop.evaluate import evaluate
 
-    summary = evaluate(backend, checkpoint=run.checkpoint, trajectories=trajectories,
-                       seed=eprop_seed, **age).summary()
+    summary = evaluate(
+        backend, checkpoint=run.checkpoint, trajectories=trajectories, seed=eprop_seed, **age
+    ).summary()
     summary.pop("devices_reprogrammed_per_trajectory")
     return summary
 
 
-def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: Path,
-            maml_labels: dict[Path, str], eprop: Path) -> None:
+def _figure(
+    rows: Callable[..., list[tuple[str, dict]]],
+    ages: list[str],
+    out: Path,
+    maml_labels: dict[Path, str],
+    eprop: Path,
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,8 +153,14 @@ def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: P
         for corrected, style in ((True, "-o"), (False, "--s")):
             found = dict(rows(learner, path, corrected, ablation))
             y = [value(found[a]) if a in found else float("nan") for a in ages]
-            ax.plot(x, y, style, color=color, ms=4,
-                    label=f"{label}, {'corrected' if corrected else 'not corrected'}")
+            ax.plot(
+                x,
+                y,
+                style,
+                color=color,
+                ms=4,
+                label=f"{label}, {'corrected' if corrected else 'not corrected'}",
+            )
 
     def accuracy(r):
         return 100 * r["accuracy"][-1]
@@ -127,15 +176,31 @@ def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: P
         ax.set_ylabel("query accuracy after 4 updates [%]")
     study = STUDY["PCM hardware"]
     for j, joint in enumerate(("base", "shoulder")):
-        plot(axes[1, 0], "eprop", eprop, "none", lambda r, j=j: r["rmse_velocity"][j], f"C{j}", joint)
+        plot(
+            axes[1, 0], "eprop", eprop, "none", lambda r, j=j: r["rmse_velocity"][j], f"C{j}", joint
+        )
         axes[1, 0].axhline(float(study[j].split(" ")[0]), color=f"C{j}", lw=0.8, alpha=0.6)
-    plot(axes[1, 0], "eprop", eprop, "software-first-run", lambda r: r["rmse_velocity"][0], "C2",
-         "base, " + ABLATIONS["software-first-run"][1])
+    plot(
+        axes[1, 0],
+        "eprop",
+        eprop,
+        "software-first-run",
+        lambda r: r["rmse_velocity"][0],
+        "C2",
+        "base, " + ABLATIONS["software-first-run"][1],
+    )
     axes[1, 0].set_ylabel("ω RMSE after the update [rad/s]")
     axes[1, 0].set_title("e-prop, one-shot robot arm (thin lines: study, fresh PCM)")
     plot(axes[1, 1], "eprop", eprop, "none", lambda r: r["rmse_position_cm"], "C0", "chip")
-    plot(axes[1, 1], "eprop", eprop, "software-first-run", lambda r: r["rmse_position_cm"], "C2",
-         ABLATIONS["software-first-run"][1])
+    plot(
+        axes[1, 1],
+        "eprop",
+        eprop,
+        "software-first-run",
+        lambda r: r["rmse_position_cm"],
+        "C2",
+        ABLATIONS["software-first-run"][1],
+    )
     axes[1, 1].axhline(float(study[2].split(" ")[0]), color="k", lw=0.8, alpha=0.6)
     axes[1, 1].set_ylabel("end-effector RMSE after the update [cm]")
     axes[1, 1].set_title("e-prop, end effector (thin line: study, fresh PCM)")
@@ -149,8 +214,13 @@ def _figure(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], out: P
     plt.close(fig)
 
 
-def _comparisons(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], maml: Path,
-                 label: str, eprop: Path) -> list[str]:
+def _comparisons(
+    rows: Callable[..., list[tuple[str, dict]]],
+    ages: list[str],
+    maml: Path,
+    label: str,
+    eprop: Path,
+) -> list[str]:
     """The ablations against the full setting at the oldest age, in numbers (no reading)."""
     oldest = ages[-1]
     if AGES_S[oldest] == 0:
@@ -168,19 +238,35 @@ def _comparisons(rows: Callable[..., list[tuple[str, dict]]], ages: list[str], m
         v = r["rmse_velocity"]
         return f"{v[0]:.3f} / {v[1]:.3f} rad/s, {r['rmse_position_cm']:.2f} cm"
 
-    lines = [f"## The ablations at {oldest}, side by side", "",
-             f"| {label} (MAML, after 4 updates) | fresh chip | {oldest}, corrected | {oldest}, not corrected |",
-             "|---|---|---|---|"]
+    lines = [
+        f"## The ablations at {oldest}, side by side",
+        "",
+        (
+            f"| {label} (MAML, after 4 updates) | fresh chip | {oldest}, corrected "
+            f"| {oldest}, not corrected |"
+        ),
+        "|---|---|---|---|",
+    ]
     for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "maml")):
         title = ABLATIONS[name][1] or "as deployed: per-task batch norm, head fresh when read"
-        lines.append(f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
-                     f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |")
-    lines += ["", f"| e-prop (base / shoulder ω RMSE, end effector) | fresh chip | {oldest}, corrected "
-              f"| {oldest}, not corrected |", "|---|---|---|---|"]
+        lines.append(
+            f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
+            f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |"
+        )
+    lines += [
+        "",
+        (
+            f"| e-prop (base / shoulder ω RMSE, end effector) | fresh chip | {oldest}, corrected "
+            f"| {oldest}, not corrected |"
+        ),
+        "|---|---|---|---|",
+    ]
     for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "eprop")):
         title = ABLATIONS[name][1] or "as deployed: update from the chip's first run"
-        lines.append(f"| {title} | {rmse(at('eprop', eprop, False, name, '0'))} "
-                     f"| {rmse(at('eprop', eprop, True, name))} | {rmse(at('eprop', eprop, False, name))} |")
+        lines.append(
+            f"| {title} | {rmse(at('eprop', eprop, False, name, '0'))} "
+            f"| {rmse(at('eprop', eprop, True, name))} | {rmse(at('eprop', eprop, False, name))} |"
+        )
     return [*lines, ""]
 
 
@@ -219,10 +305,23 @@ def write_report(
         count, seed = (tasks, maml_seed) if run.learner == "maml" else (trajectories, eprop_seed)
         key = run.key(digests[run.checkpoint], count, seed, backend)
         if key not in saved:
-            log.info("drift_run", learner=run.learner, age=run.age, corrected=run.corrected,
-                     ablation=run.ablation, checkpoint=str(run.checkpoint))
-            saved[key] = _evaluate(run, tasks=tasks, trajectories=trajectories, maml_seed=maml_seed,
-                                   eprop_seed=eprop_seed, backend=backend, data_dir=data_dir)
+            log.info(
+                "drift_run",
+                learner=run.learner,
+                age=run.age,
+                corrected=run.corrected,
+                ablation=run.ablation,
+                checkpoint=str(run.checkpoint),
+            )
+            saved[key] = _evaluate(
+                run,
+                tasks=tasks,
+                trajectories=trajectories,
+                maml_seed=maml_seed,
+                eprop_seed=eprop_seed,
+                backend=backend,
+                data_dir=data_dir,
+            )
             atomic_write_bytes(results_path, json.dumps({"runs": saved}, indent=1).encode())
         done[key] = saved[key]
 
@@ -238,44 +337,62 @@ def write_report(
         return found
 
     (out.parent / "figures").mkdir(parents=True, exist_ok=True)
-    labels = {p: next(r["model"] for r in done.values() if r.get("checkpoint") == str(p)) for p in maml}
+    labels = {
+        p: next(r["model"] for r in done.values() if r.get("checkpoint") == str(p)) for p in maml
+    }
     _figure(rows, ages, out.parent / "figures" / FIGURE, labels, eprop)
     atomic_write_bytes(results_path, json.dumps({"runs": done}, indent=1).encode())
-    command = shlex.join(["l2l", *sys.argv[1:]]) if Path(sys.argv[0]).name == "l2l" else (
-        f"l2l drift report --tasks {tasks} --trajectories {trajectories}")
+    command = (
+        shlex.join(["l2l", *sys.argv[1:]])
+        if Path(sys.argv[0]).name == "l2l"
+        else (f"l2l drift report --tasks {tasks} --trajectories {trajectories}")
+    )
     lines = [
         "# Learning on an aged chip",
         "",
-        (f"Generated by `{command}` on {platform.node() or 'this machine'} (2-core CPU dev machine, "
-         f"torch {torch.__version__} CPU, {torch.get_num_threads()} thread(s)); every run is in "
-         f"`{results_path.name}`."),
+        (
+            f"Generated by `{command}` on {platform.node() or 'this machine'} (2-core CPU dev "
+            f"machine, torch {torch.__version__} CPU, {torch.get_num_threads()} thread(s)); every "
+            f"run is in `{results_path.name}`."
+        ),
         "",
-        (f"The chip (`{backend}`) is deployed and programmed, then sits for the given time "
-         "(`--drift-s`, `DeployedChip.age`) and is drift-corrected (`drift_correct()`: each column's "
-         "affine correction fitted on 256 random calibration MVMs) unless `--no-drift-correct`. "
-         "Then each task or trajectory learns as on a fresh chip: only the cells its updates change "
-         "are re-programmed, fresh, next to the aged ones, and programming re-fits the correction "
-         "of the columns it wrote. Age 0 is the chip as deployed (nothing drifted, nothing "
-         "corrected): it stands in both columns."),
+        (
+            f"The chip (`{backend}`) is deployed and programmed, then sits for the given time "
+            "(`--drift-s`, `DeployedChip.age`) and is drift-corrected (`drift_correct()`: each "
+            "column's affine correction fitted on 256 random calibration MVMs) unless "
+            "`--no-drift-correct`. Then each task or trajectory learns as on a fresh chip: only "
+            "the cells its updates change are re-programmed, fresh, next to the aged ones (how "
+            "the correction stays right for them: `docs/pcm.md`, re-programming a corrected "
+            "column). Age 0 is the chip as deployed (nothing drifted, nothing corrected): it "
+            "stands in both columns."
+        ),
         "",
         f"![learning against chip age](figures/{FIGURE})",
         "",
         f"## MAML: query accuracy after each update, {tasks} tasks (seed {maml_seed})",
         "",
-        (f"`l2l maml evaluate --backend pcm --tasks {tasks} --seed {maml_seed} --checkpoint CHECKPOINT "
-         "--drift-s SECONDS [--no-drift-correct]`"),
+        (
+            f"`l2l maml evaluate --backend pcm --tasks {tasks} --seed {maml_seed} "
+            "--checkpoint CHECKPOINT --drift-s SECONDS [--no-drift-correct]`"
+        ),
         "",
-        "| model | ablation | chip age | correction | after 0 | 1 | 2 | 3 | 4 updates (± 95 % CI) |",
+        (
+            "| model | ablation | chip age | correction | after 0 | 1 | 2 | 3 "
+            "| 4 updates (± 95 % CI) |"
+        ),
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
     def table(learner: str, path: Path, ablation: str, cells: Callable[[dict], str]) -> list[str]:
         out = []
-        for age_row in zip(rows(learner, path, True, ablation), rows(learner, path, False, ablation)):
+        for age_row in zip(
+            rows(learner, path, True, ablation), rows(learner, path, False, ablation)
+        ):
             for corrected, (age, r) in zip((True, False), age_row):
                 if AGES_S[age] > 0 or not corrected:
                     tag = "—" if AGES_S[age] == 0 else ("yes" if corrected else "no")
-                    out.append(f"| {ABLATIONS[ablation][1] or '—'} | {age} | {tag} | {cells(r)} |")
+                    title = ABLATIONS[ablation][1] or "—"
+                    out.append(f"| {title} | {age} | {tag} | {cells(r)} |")
         return out
 
     def maml_cells(r: dict) -> str:
@@ -283,10 +400,16 @@ def write_report(
         return f"{steps} | **{_pct(r, 4)}** ± {100 * r['ci95'][4]:.1f}"
 
     def eprop_cells(r: dict) -> str:
-        v, sd, before = r["rmse_velocity"], r["rmse_velocity_std"], r["before_update"]["rmse_velocity"]
-        return (f"{v[0]:.3f} ± {sd[0]:.3f} | {v[1]:.3f} ± {sd[1]:.3f} | {r['rmse_position_cm']:.2f} "
-                f"± {r['rmse_position_cm_std']:.2f} | {before[0]:.3f} / {before[1]:.3f} "
-                f"| {r['devices_reprogrammed']:,.0f}")
+        v, sd, before = (
+            r["rmse_velocity"],
+            r["rmse_velocity_std"],
+            r["before_update"]["rmse_velocity"],
+        )
+        return (
+            f"{v[0]:.3f} ± {sd[0]:.3f} | {v[1]:.3f} ± {sd[1]:.3f} | {r['rmse_position_cm']:.2f} "
+            f"± {r['rmse_position_cm_std']:.2f} | {before[0]:.3f} / {before[1]:.3f} "
+            f"| {r['devices_reprogrammed']:,.0f}"
+        )
 
     first = next(iter(labels))
     maml_ablations = [n for n, a in ABLATIONS.items() if a[0] == "maml"]
@@ -296,27 +419,37 @@ def write_report(
     b, s, cm = STUDY["PCM hardware"][:3]
     lines += [
         "",
-        (f"Ablations (on {labels[first]} only): *batch norm frozen* normalises with statistics measured "
-         "once on the fresh chip from the 100 calibration images instead of each batch's own "
-         "(`batch_norm=\"frozen\"`); *head as old as the body* programs the head on a core of its "
-         "own that sits as long as the chip's age after every programming, drift-corrected or not "
-         "like the body (`head=\"aged\"`), instead of reading it fresh."),
+        (
+            f"Ablations (on {labels[first]} only): *batch norm frozen* normalises with "
+            "statistics measured once on the fresh chip from the 100 calibration images instead "
+            'of each batch\'s own (`batch_norm="frozen"`); *head as old as the body* programs the '
+            "head on a core of its own that sits as long as the chip's age after every "
+            'programming, drift-corrected or not like the body (`head="aged"`), instead of '
+            "reading it fresh."
+        ),
         "",
         f"## e-prop: one-shot learning of {trajectories} held-out targets (seed {eprop_seed})",
         "",
-        f"`l2l eprop evaluate --backend pcm --trajectories {trajectories} --seed {eprop_seed} "
-        f"--checkpoint {eprop} --drift-s SECONDS [--no-drift-correct]`",
+        (
+            f"`l2l eprop evaluate --backend pcm --trajectories {trajectories} --seed {eprop_seed} "
+            f"--checkpoint {eprop} --drift-s SECONDS [--no-drift-correct]`"
+        ),
         "",
-        ("| ablation | chip age | correction | ω RMSE base [rad/s] | shoulder | end effector, "
-         "kinematic [cm] | before the update: base / shoulder [rad/s] | devices re-programmed |"),
+        (
+            "| ablation | chip age | correction | ω RMSE base [rad/s] | shoulder | end effector, "
+            "kinematic [cm] | before the update: base / shoulder [rad/s] | devices re-programmed |"
+        ),
         "|---|---|---|---|---|---|---|---|",
         *table("eprop", eprop, "none", eprop_cells),
         *table("eprop", eprop, "software-first-run", eprop_cells),
         f"| study, fresh PCM hardware (4 trajectories) | — | — | {b} | {s} | {cm} | — | — |",
         "",
-        ("Mean ± std over trajectories. Ablation *first run in software*: the update is computed "
-         "from the float32 trainee's first 250 ms instead of the chip's (`first_run=\"software\"`); "
-         "the second run, with the update programmed, stays on the aged chip."),
+        (
+            "Mean ± std over trajectories. Ablation *first run in software*: the update is "
+            "computed from the float32 trainee's first 250 ms instead of the chip's "
+            '(`first_run="software"`); the second run, with the update programmed, stays on the '
+            "aged chip."
+        ),
         "",
         *_comparisons(rows, ages, first, labels[first], eprop),
     ]

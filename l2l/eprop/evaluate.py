@@ -201,7 +201,8 @@ def evaluate(
         devices_reprogrammed=devices, weights_before=w0, weights_after=w1,
         encoding=task_config.encoding,
         extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed,
-               "age": age.model_dump(), **({"first_run": first_run} if first_run != "chip" else {})},
+               "age": age.model_dump(),
+               **({"first_run": first_run} if first_run != "chip" else {})},
     )
 
 

@@ -98,7 +98,9 @@ class _Head:
     after each programming, so every head is read as old as the body: the ablation that
     removes the fresh head. ``close`` closes both chips."""
 
-    def __init__(self, chip: Any, head_chip: Any = None, drift_s: float = 0.0, correct: bool = True):
+    def __init__(
+        self, chip: Any, head_chip: Any = None, drift_s: float = 0.0, correct: bool = True
+    ) -> None:
         self.chip, self.head_chip, self.drift_s, self.correct = chip, head_chip, drift_s, correct
 
     @classmethod
@@ -273,8 +275,9 @@ def evaluate_on_backend(
             if batch_norm == "frozen":
                 freeze_batch_norm(chip.model, calibration)
             if head == "aged":
-                on_chip = _Head.aged(chip, deployed.get_submodule(HEAD), chip.model.embed(calibration),
-                                     seed + 1, drift_s, drift_correct, backend, backend_config or {})
+                features = chip.model.embed(calibration)
+                on_chip = _Head.aged(chip, deployed.get_submodule(HEAD), features, seed + 1,
+                                     drift_s, drift_correct, backend, backend_config or {})
         age = chip.age(drift_s, correct=drift_correct)
     except BaseException:
         on_chip.close()

@@ -213,7 +213,9 @@ class DeployedChip:
         a chip that does not drift is not corrected: its outputs stay the same at any age."""
         seconds = float(seconds)
         if not np.isfinite(seconds) or seconds < 0:
-            raise ConfigError(f"the chip's age must be a finite number of seconds >= 0, got {seconds}")
+            raise ConfigError(
+                f"the chip's age must be a finite number of seconds >= 0, got {seconds}"
+            )
         self.advance_time(seconds)
         corrected = bool(correct and seconds > 0 and self.drifts)
         if corrected:
@@ -280,7 +282,9 @@ class AgeReport(BaseModel):
     drift_s: float = Field(description="seconds the chip sat after programming")
     drift_corrected: bool = Field(description="whether drift_correct() ran afterwards")
     chip_time_s: float = Field(description="the chip's clock once aged")
-    backend_drifts: bool = Field(description="False: the backend does not drift, age changes nothing")
+    backend_drifts: bool = Field(
+        description="False: the backend does not drift, so the age changes nothing"
+    )
 
     def describe(self) -> str:
         """One line for a human: the age, and whether it was corrected or changes nothing."""

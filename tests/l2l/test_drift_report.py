@@ -13,8 +13,13 @@ from l2l.maml.evaluate import bundled_checkpoint
 @pytest.fixture(scope="module")
 def page(omniglot_dir, tmp_path_factory):
     return report.write_report(
-        tmp_path_factory.mktemp("drift") / "docs" / "results-drift.md", maml_checkpoints=[bundled_checkpoint()],
-        backend="ideal", ages=["0", "1 day"], tasks=2, trajectories=2, data_dir=omniglot_dir,
+        tmp_path_factory.mktemp("drift") / "docs" / "results-drift.md",
+        maml_checkpoints=[bundled_checkpoint()],
+        backend="ideal",
+        ages=["0", "1 day"],
+        tasks=2,
+        trajectories=2,
+        data_dir=omniglot_dir,
     )
 
 
@@ -29,7 +34,9 @@ def test_page_tables_figure_and_runs(page):
     runs = json.loads(page.with_suffix(".json").read_text())["runs"]
     # 3 MAML runs per variant (0; 1 day corrected and not) × 3 variants, 3 e-prop × 2
     assert len(runs) == 15
-    assert all(r["age"]["backend_drifts"] is False for r in runs.values())  # ideal: age changes nothing
+    assert all(
+        r["age"]["backend_drifts"] is False for r in runs.values()
+    )  # ideal: age changes nothing
 
 
 @pytest.mark.slow
@@ -40,8 +47,14 @@ def test_reuse_runs_nothing_again(page, omniglot_dir, monkeypatch):
     before = page.read_text()
     monkeypatch.setattr(report, "_evaluate", fail)
     again = report.write_report(
-        page, maml_checkpoints=[bundled_checkpoint()], backend="ideal", ages=["0", "1 day"],
-        tasks=2, trajectories=2, data_dir=omniglot_dir, reuse=True,
+        page,
+        maml_checkpoints=[bundled_checkpoint()],
+        backend="ideal",
+        ages=["0", "1 day"],
+        tasks=2,
+        trajectories=2,
+        data_dir=omniglot_dir,
+        reuse=True,
     )
     assert again.read_text() == before
 

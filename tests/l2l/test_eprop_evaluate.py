@@ -116,14 +116,16 @@ def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm(checkpoint):
     drift changes what the pcm chip commands, with or without the correction."""
     today = evaluate("pcm", checkpoint=checkpoint, trajectories=2)
     for correct in (True, False):
-        fresh = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=0, drift_correct=correct)
+        fresh = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=0,
+                         drift_correct=correct)
         assert torch.equal(fresh.omega_before, today.omega_before)
         assert torch.equal(fresh.omega_after, today.omega_after)
         assert fresh.summary()["age"] == {"drift_s": 0.0, "drift_corrected": False,
                                           "chip_time_s": 0.0, "backend_drifts": True}
     year = 365 * 86400.0
     for correct in (True, False):
-        aged = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=year, drift_correct=correct)
+        aged = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=year,
+                        drift_correct=correct)
         assert not torch.equal(aged.omega_before, today.omega_before)
         assert aged.summary()["age"]["drift_corrected"] is correct
         assert aged.summary()["age"]["chip_time_s"] == year

@@ -162,9 +162,9 @@ def test_ablations_change_nothing_where_nothing_drifts():
     with torch.no_grad():
         model.head.weight.mul_(3)
     batch, calibration = _tasks(2), torch.rand(20, 1, 28, 28)
-    fresh = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2, calibration=calibration)
-    aged = evaluate_on_backend(model, batch, backend="ideal", inner_steps=2, calibration=calibration,
-                               head="aged", drift_s=86400.0)
+    options = {"backend": "ideal", "inner_steps": 2, "calibration": calibration}
+    fresh = evaluate_on_backend(model, batch, **options)
+    aged = evaluate_on_backend(model, batch, **options, head="aged", drift_s=86400.0)
     assert torch.equal(aged.per_task, fresh.per_task) and aged.public()["head"] == "aged"
     with pytest.raises(ValueError, match="calibration"):
         evaluate_on_backend(model, batch, backend="ideal", batch_norm="frozen")
