@@ -96,3 +96,15 @@ def test_other_settings_on_resume_are_refused(run_dir, capsys):
 def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
     assert main(["maml", "evaluate", "--checkpoint", str(tmp_path / "none.pt")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+def test_evaluate_on_an_aged_chip_records_the_age(run_dir, capsys):
+    args = ["maml", "evaluate", "--backend", "pcm", "--checkpoint", str(run_dir / "checkpoint.pt"),
+            "--tasks", "1", "--drift-s", "3600", "--no-drift-correct", "--json"]  # fmt: skip
+    capsys.readouterr()
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["age"] == {"drift_s": 3600.0, "drift_corrected": False, "chip_time_s": 3600.0,
+                             "backend_drifts": True}  # fmt: skip
+    assert main([*args[:-2], "--drift-s", "-1"]) == 1  # a clear error, not a traceback
+    assert "age must be a finite number of seconds" in capsys.readouterr().err
