@@ -36,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep the runs already in the page's JSON (same settings and checkpoint)",
     )
+    r.add_argument(
+        "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_drift.py"
+    )
     r.add_argument("--threads", type=int)
     r.set_defaults(func=run_report)
 
@@ -57,6 +60,7 @@ def run_report(args: argparse.Namespace) -> int:
         eprop_seed=args.eprop_seed,
         data_dir=args.data_dir,
         reuse=args.reuse,
+        benchmark=args.benchmark,
     )
     print(f"wrote {path}")
     return 0

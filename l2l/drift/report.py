@@ -26,6 +26,7 @@ from l2l.drift import AGES_S
 from l2l.eprop.checkpoint import BUNDLED
 from l2l.eprop.report import STUDY
 from l2l.maml.evaluate import bundled_checkpoint, evaluate_checkpoint
+from l2l.reporting import quoted_benchmark
 from nmhw.io import atomic_write_bytes
 from nmhw.logs import get_logger
 
@@ -287,9 +288,11 @@ def write_report(
     eprop_seed: int = 7,
     data_dir: str | os.PathLike[str] | None = None,
     reuse: bool = False,
+    benchmark: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Run every :class:`Run` (reusing finished ones from the JSON beside ``out`` if ``reuse``),
-    then write the page, its JSON and its figure."""
+    then write the page, its JSON and its figure; the saved output of
+    ``benchmarks/bench_drift.py`` in ``benchmark`` is quoted as the speed section."""
     out = Path(out)
     results_path = out.with_suffix(".json")
     ages = ages or list(AGES_S)
@@ -452,6 +455,13 @@ def write_report(
         ),
         "",
         *_comparisons(rows, ages, first, labels[first], eprop),
+        *quoted_benchmark(
+            benchmark,
+            "Speed: a year-old evaluation against a fresh one",
+            "Aging is a clock: each device's drift is one vectorised expression of its age, "
+            "evaluated when the array is next read. As printed by `benchmarks/bench_drift.py` "
+            "(its first line gives threads, tasks and repeats):",
+        ),
     ]
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out, "\n".join(lines).encode())
