@@ -139,6 +139,14 @@ class PCMConfig(CoreConfig):
     prog_noise_scale: float = Field(1.0, ge=0.0, description="multiplies the published σ_prog")
     read_noise_scale: float = Field(1.0, ge=0.0, description="multiplies the 1/f read noise")
     drift_scale: float = Field(1.0, ge=0.0, description="multiplies every drift exponent ν")
+    nu_spread_scale: float = Field(
+        1.0, ge=0.0, description="multiplies the device-to-device spread σ_ν of the drift exponent"
+    )
+    nu_state_x: float | None = Field(
+        None, gt=0.0, le=1.0, description="draw every device's drift exponent as if its state "
+        "were this G/g_max (None: its own state, as published); with nu_spread_scale=0 every "
+        "device drifts alike, which a column correction undoes exactly (an ablation)",
+    )
     calibration_vectors: int = Field(
         256, ge=8, le=65536, description="random input vectors drift_correct() uses per calibration"
     )

@@ -65,7 +65,8 @@ def program_and_verify(
 
 def draw_nu(x: torch.Tensor, preset: DevicePreset, cfg: PCMConfig, gen: torch.Generator) -> torch.Tensor:
     """Drift exponents of the two devices of polarities at ``x``: shape (2, *x.shape)."""
-    mu, sd = preset.nu_mean(x), preset.nu_std(x)
+    state = x if cfg.nu_state_x is None else torch.full_like(x, cfg.nu_state_x)
+    mu, sd = preset.nu_mean(state), preset.nu_std(state) * cfg.nu_spread_scale
     z = torch.randn((2, *x.shape), generator=gen, device=x.device)
     pair = (mu + sd * z[0]).abs()
     split = sd * z[1]

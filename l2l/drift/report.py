@@ -16,7 +16,7 @@ import platform
 import shlex
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,19 +33,45 @@ from nmhw.logs import get_logger
 log = get_logger(__name__)
 
 DEFAULT_MAML_MODELS = ("32bit-noise", "4bit-noise")
-ABLATIONS: dict[str, tuple[str, str, dict[str, str], tuple[str, ...]]] = {
-    "none": ("", "", {}, ()),
-    "frozen": ("maml", "batch norm frozen", {"batch_norm": "frozen"}, ("0", "1 day", "1 year")),
-    "aged-head": ("maml", "head as old as the body", {"head": "aged"}, ("0", "1 day", "1 year")),
-    "software-first-run": (
-        "eprop",
-        "first run in software",
-        {"first_run": "software"},
-        ("0", "1 day", "1 year"),
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """A run that removes one part of what holds learning up (or, with options, changes it)."""
+
+    learner: str  # "maml" (on the first MAML model) or "eprop"; "" for no ablation
+    label: str
+    options: dict[str, Any] = field(default_factory=dict)  # for the evaluation function
+    backend_options: dict[str, Any] = field(default_factory=dict)
+    ages: tuple[str, ...] = ()
+    corrections: tuple[bool, ...] = (True, False)
+
+
+THREE_AGES = ("0", "1 day", "1 year")
+ALIKE = {"nu_state_x": 0.5, "nu_spread_scale": 0.0}
+"""pcm options under which every device drifts with one exponent (that of G = g_max/2)."""
+ABLATIONS: dict[str, Ablation] = {
+    "none": Ablation("", ""),
+    "frozen": Ablation("maml", "batch norm frozen", {"batch_norm": "frozen"}, ages=THREE_AGES),
+    "aged-head": Ablation("maml", "head as old as the body", {"head": "aged"}, ages=THREE_AGES),
+    "maml-alike": Ablation(
+        "maml", "every device drifts alike", backend_options=ALIKE, ages=("1 year",)
+    ),
+    "long-calibration": Ablation(
+        "maml",
+        "correction fitted on 4096 vectors (16×)",
+        backend_options={"calibration_vectors": 4096},
+        ages=("1 year",),
+        corrections=(True,),
+    ),
+    "software-first-run": Ablation(
+        "eprop", "first run in software", {"first_run": "software"}, ages=THREE_AGES
+    ),
+    "eprop-alike": Ablation(
+        "eprop", "every device drifts alike", backend_options=ALIKE, ages=("1 day", "1 year")
     ),
 }
-"""Runs that remove one part of what holds learning up: name → (learner, label, evaluation
-options, ages). MAML ablations run on the first MAML model."""
+"""The ablations by name (``none``: the protocol as it is)."""
 FIGURE = "drift_learning_vs_age.png"
 
 
@@ -85,18 +111,20 @@ def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
     """Every age corrected and not (age 0 once: nothing has drifted, nothing is corrected)."""
 
     def over_ages(learner: str, path: Path, chosen, ablation: str = "none") -> list[Run]:
+        corrections = ABLATIONS[ablation].corrections
         return [
             Run(learner, path, age, corrected, ablation)
             for age in ages
             if age in chosen
-            for corrected in ((False,) if AGES_S[age] == 0 else (True, False))
+            for corrected in ((False,) if AGES_S[age] == 0 else corrections)
         ]
 
     runs = [r for path in maml for r in over_ages("maml", path, ages)]
     runs += over_ages("eprop", eprop, ages)
-    for name, (learner, _, _, chosen) in ABLATIONS.items():
-        if learner:
-            runs += over_ages(learner, maml[0] if learner == "maml" else eprop, chosen, name)
+    for name, ablation in ABLATIONS.items():
+        if ablation.learner:
+            path = maml[0] if ablation.learner == "maml" else eprop
+            runs += over_ages(ablation.learner, path, ablation.ages, name)
     return runs
 
 
@@ -113,7 +141,9 @@ def _evaluate(
     from nmhw.cli.options import backend_spec
 
     name, options = backend_spec(backend)
-    age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ABLATIONS[run.ablation][2]}
+    ablation = ABLATIONS[run.ablation]
+    options = {**options, **ablation.backend_options}
+    age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ablation.options}
     if run.learner == "maml":
         result = evaluate_checkpoint(
             run.checkpoint,
@@ -128,7 +158,12 @@ def _evaluate(
     from l2l.eprop.evaluate import evaluate
 
     summary = evaluate(
-        backend, checkpoint=run.checkpoint, trajectories=trajectories, seed=eprop_seed, **age
+        backend,
+        checkpoint=run.checkpoint,
+        trajectories=trajectories,
+        seed=eprop_seed,
+        backend_config=ablation.backend_options,
+        **age,
     ).summary()
     summary.pop("devices_reprogrammed_per_trajectory")
     return summary
@@ -170,8 +205,8 @@ def _figure(
         plot(axes[0, 0], "maml", path, "none", accuracy, f"C{k}", label)
     axes[0, 0].set_title("MAML, 5-way 5-shot Omniglot")
     plot(axes[0, 1], "maml", first, "none", accuracy, "C0", maml_labels[first])
-    for k, name in enumerate(n for n, a in ABLATIONS.items() if a[0] == "maml"):
-        plot(axes[0, 1], "maml", first, name, accuracy, f"C{k + 2}", ABLATIONS[name][1])
+    for k, name in enumerate(n for n, a in ABLATIONS.items() if a.learner == "maml"):
+        plot(axes[0, 1], "maml", first, name, accuracy, f"C{k + 2}", ABLATIONS[name].label)
     axes[0, 1].set_title(f"MAML, {maml_labels[first]}: what holds it up (ablations)")
     for ax in axes[0]:
         ax.set_ylabel("query accuracy after 4 updates [%]")
@@ -188,7 +223,7 @@ def _figure(
         "software-first-run",
         lambda r: r["rmse_velocity"][0],
         "C2",
-        "base, " + ABLATIONS["software-first-run"][1],
+        "base, " + ABLATIONS["software-first-run"].label,
     )
     axes[1, 0].set_ylabel("ω RMSE after the update [rad/s]")
     axes[1, 0].set_title("e-prop, one-shot robot arm (thin lines: study, fresh PCM)")
@@ -200,7 +235,7 @@ def _figure(
         "software-first-run",
         lambda r: r["rmse_position_cm"],
         "C2",
-        ABLATIONS["software-first-run"][1],
+        ABLATIONS["software-first-run"].label,
     )
     axes[1, 1].axhline(float(study[2].split(" ")[0]), color="k", lw=0.8, alpha=0.6)
     axes[1, 1].set_ylabel("end-effector RMSE after the update [cm]")
@@ -248,8 +283,8 @@ def _comparisons(
         ),
         "|---|---|---|---|",
     ]
-    for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "maml")):
-        title = ABLATIONS[name][1] or "as deployed: per-task batch norm, head fresh when read"
+    for name in (n for n, a in ABLATIONS.items() if a.learner in ("", "maml")):
+        title = ABLATIONS[name].label or "as deployed: per-task batch norm, head fresh when read"
         lines.append(
             f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
             f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |"
@@ -262,8 +297,8 @@ def _comparisons(
         ),
         "|---|---|---|---|",
     ]
-    for name in (n for n, a in ABLATIONS.items() if a[0] in ("", "eprop")):
-        title = ABLATIONS[name][1] or "as deployed: update from the chip's first run"
+    for name in (n for n, a in ABLATIONS.items() if a.learner in ("", "eprop")):
+        title = ABLATIONS[name].label or "as deployed: update from the chip's first run"
         lines.append(
             f"| {title} | {rmse(at('eprop', eprop, False, name, '0'))} "
             f"| {rmse(at('eprop', eprop, True, name))} | {rmse(at('eprop', eprop, False, name))} |"
@@ -388,13 +423,13 @@ def write_report(
 
     def table(learner: str, path: Path, ablation: str, cells: Callable[[dict], str]) -> list[str]:
         out = []
-        for age_row in zip(
-            rows(learner, path, True, ablation), rows(learner, path, False, ablation)
-        ):
-            for corrected, (age, r) in zip((True, False), age_row):
-                if AGES_S[age] > 0 or not corrected:
+        found = {c: dict(rows(learner, path, c, ablation)) for c in (True, False)}
+        for age in ages:
+            for corrected in (True, False):
+                r = found[corrected].get(age)
+                if r is not None and (AGES_S[age] > 0 or not corrected):
                     tag = "—" if AGES_S[age] == 0 else ("yes" if corrected else "no")
-                    title = ABLATIONS[ablation][1] or "—"
+                    title = ABLATIONS[ablation].label or "—"
                     out.append(f"| {title} | {age} | {tag} | {cells(r)} |")
         return out
 
@@ -415,7 +450,7 @@ def write_report(
         )
 
     first = next(iter(labels))
-    maml_ablations = [n for n, a in ABLATIONS.items() if a[0] == "maml"]
+    maml_ablations = [n for n, a in ABLATIONS.items() if a.learner == "maml"]
     for path, label in labels.items():
         for name in ["none", *(maml_ablations if path == first else [])]:
             lines += [f"| {label} {row}" for row in table("maml", path, name, maml_cells)]
@@ -428,7 +463,10 @@ def write_report(
             'of each batch\'s own (`batch_norm="frozen"`); *head as old as the body* programs the '
             "head on a core of its own that sits as long as the chip's age after every "
             'programming, drift-corrected or not like the body (`head="aged"`), instead of '
-            "reading it fresh."
+            "reading it fresh; *every device drifts alike* runs `pcm:nu_state_x=0.5,"
+            "nu_spread_scale=0` (one drift exponent for all, that of G = g_max/2 without "
+            "device-to-device spread: what a column's correction can undo exactly); *correction "
+            "fitted on 4096 vectors* runs `pcm:calibration_vectors=4096`."
         ),
         "",
         f"## e-prop: one-shot learning of {trajectories} held-out targets (seed {eprop_seed})",
@@ -443,15 +481,19 @@ def write_report(
             "kinematic [cm] | before the update: base / shoulder [rad/s] | devices re-programmed |"
         ),
         "|---|---|---|---|---|---|---|---|",
-        *table("eprop", eprop, "none", eprop_cells),
-        *table("eprop", eprop, "software-first-run", eprop_cells),
+        *[
+            row
+            for name, a in ABLATIONS.items()
+            if a.learner in ("", "eprop")
+            for row in table("eprop", eprop, name, eprop_cells)
+        ],
         f"| study, fresh PCM hardware (4 trajectories) | — | — | {b} | {s} | {cm} | — | — |",
         "",
         (
             "Mean ± std over trajectories. Ablation *first run in software*: the update is "
             "computed from the float32 trainee's first 250 ms instead of the chip's "
             '(`first_run="software"`); the second run, with the update programmed, stays on the '
-            "aged chip."
+            "aged chip. *Every device drifts alike*: `pcm:nu_state_x=0.5,nu_spread_scale=0`."
         ),
         "",
         *_comparisons(rows, ages, first, labels[first], eprop),

@@ -362,3 +362,19 @@ def test_bad_config_is_refused():
         nmhw.create_core("pcm", preset="nope")
     with pytest.raises(nmhw.ConfigError):
         nmhw.create_core("pcm", adc_headroom=0)
+
+
+def test_when_every_device_drifts_alike_the_correction_undoes_a_year():
+    """``nu_state_x`` and ``nu_spread_scale=0``: every device drifts with one exponent, so after
+    a year the column correction brings the MVM error nearly back to the fresh one; with the
+    published state dependence and spread, most of the year's error stays."""
+    w, x = uniform((256, 256), 1), uniform((256, 256), 2)
+    added = {}
+    for name, options in (("published", {}), ("alike", {"nu_state_x": 0.5, "nu_spread_scale": 0.0})):
+        core = nmhw.create_core("pcm", seed=0, **options)
+        core.program(w)
+        fresh = relative_error(core.matvec(x), x @ w)
+        core.advance_time(YEAR_S)
+        core.drift_correct()
+        added[name] = relative_error(core.matvec(x), x @ w) - fresh
+    assert added["alike"] < 0.3 * added["published"]
