@@ -15,6 +15,7 @@ The evaluations take seconds each, so the variants simply take turns, repeat aft
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -72,7 +73,8 @@ def main() -> None:
     medians = {name: statistics.median(t) for name, t in times.items()}
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), bundled 32-bit + noise "
-        f"model, {args.tasks} tasks, pcm on {DEFAULT_CORES} cores, median of {args.repeats}"
+        f"model, {args.tasks} tasks, pcm on {DEFAULT_CORES} cores, median of {args.repeats}; "
+        f"load average {os.getloadavg()[0]:.1f} at the end (others' jobs share the machine)"
     )
     print("| evaluation | wall time | ratio to fresh |")
     print("|---|---:|---:|")

@@ -103,6 +103,14 @@ class Run:
         )
 
 
+def _shown(path: Path) -> Path:
+    """``path`` relative to the working directory where it lies below it (as the page shows it)."""
+    try:
+        return path.resolve().relative_to(Path.cwd())
+    except ValueError:
+        return path
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
@@ -186,17 +194,19 @@ def _figure(
     first = next(iter(maml_labels))
 
     def plot(ax, learner, path, ablation, value, color, label):
-        for corrected, style in ((True, "-o"), (False, "--s")):
+        """One series per correction; lines join only neighbouring ages (no line across an age
+        that was not run)."""
+        for corrected, style in ((True, "-"), (False, "--")):
             found = dict(rows(learner, path, corrected, ablation))
-            y = [value(found[a]) if a in found else float("nan") for a in ages]
-            ax.plot(
-                x,
-                y,
-                style,
-                color=color,
-                ms=4,
-                label=f"{label}, {'corrected' if corrected else 'not corrected'}",
-            )
+            if not found:
+                continue
+            xs, ys = [x[ages.index(a)] for a in found], [value(r) for r in found.values()]
+            tag = "corrected" if corrected else "not corrected"
+            marker = "o" if corrected else "s"
+            ax.plot(xs, ys, marker, color=color, ms=4, label=f"{label}, {tag}")
+            for i in range(len(xs) - 1):
+                if xs[i + 1] == xs[i] + 1:
+                    ax.plot(xs[i : i + 2], ys[i : i + 2], style, color=color)
 
     def accuracy(r):
         return 100 * r["accuracy"][-1]
@@ -473,7 +483,7 @@ def write_report(
         "",
         (
             f"`l2l eprop evaluate --backend pcm --trajectories {trajectories} --seed {eprop_seed} "
-            f"--checkpoint {eprop} --drift-s SECONDS [--no-drift-correct]`"
+            f"--checkpoint {_shown(eprop)} --drift-s SECONDS [--no-drift-correct]`"
         ),
         "",
         (
