@@ -27,6 +27,7 @@ from l2l.eprop.checkpoint import BUNDLED
 from l2l.eprop.report import STUDY
 from l2l.maml.evaluate import bundled_checkpoint, evaluate_checkpoint
 from l2l.reporting import quoted_benchmark
+from nmhw.cli.options import backend_spec
 from nmhw.io import atomic_write_bytes
 from nmhw.logs import get_logger
 
@@ -42,7 +43,7 @@ class Ablation:
     learner: str  # "maml" (on the first MAML model) or "eprop"; "" for no ablation
     label: str
     options: dict[str, Any] = field(default_factory=dict)  # for the evaluation function
-    backend_options: dict[str, Any] = field(default_factory=dict)
+    backend_options: dict[str, Any] = field(default_factory=dict)  # pcm's: run on pcm only
     ages: tuple[str, ...] = ()
     corrections: tuple[bool, ...] = (True, False)
 
@@ -115,7 +116,7 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
+def _runs(maml: list[Path], eprop: Path, ages: list[str], backend: str) -> list[Run]:
     """Every age corrected and not (age 0 once: nothing has drifted, nothing is corrected)."""
 
     def over_ages(learner: str, path: Path, chosen, ablation: str = "none") -> list[Run]:
@@ -130,7 +131,7 @@ def _runs(maml: list[Path], eprop: Path, ages: list[str]) -> list[Run]:
     runs = [r for path in maml for r in over_ages("maml", path, ages)]
     runs += over_ages("eprop", eprop, ages)
     for name, ablation in ABLATIONS.items():
-        if ablation.learner:
+        if ablation.learner and (backend == "pcm" or not ablation.backend_options):
             path = maml[0] if ablation.learner == "maml" else eprop
             runs += over_ages(ablation.learner, path, ablation.ages, name)
     return runs
@@ -146,8 +147,6 @@ def _evaluate(
     backend: str,
     data_dir: str | os.PathLike[str] | None,
 ) -> dict[str, Any]:
-    from nmhw.cli.options import backend_spec
-
     name, options = backend_spec(backend)
     ablation = ABLATIONS[run.ablation]
     options = {**options, **ablation.backend_options}
@@ -349,7 +348,7 @@ def write_report(
     digests = {p: _sha256(p) for p in [*maml, eprop]}
     saved = json.loads(results_path.read_text())["runs"] if reuse and results_path.is_file() else {}
     done: dict[str, dict[str, Any]] = {}
-    for run in _runs(maml, eprop, ages):
+    for run in _runs(maml, eprop, ages, backend_spec(backend)[0]):
         count, seed = (tasks, maml_seed) if run.learner == "maml" else (trajectories, eprop_seed)
         key = run.key(digests[run.checkpoint], count, seed, backend)
         if key not in saved:

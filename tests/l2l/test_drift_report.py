@@ -32,7 +32,8 @@ def test_page_tables_figure_and_runs(page):
     assert "| first run in software | 1 day | yes |" in text
     assert (page.parent / "figures" / report.FIGURE).stat().st_size > 10_000
     runs = json.loads(page.with_suffix(".json").read_text())["runs"]
-    # 3 MAML runs per variant (0; 1 day corrected and not) × 3 variants, 3 e-prop × 2
+    # 3 runs (0; 1 day corrected and not) of MAML as deployed, frozen and aged head, of e-prop as
+    # deployed and first run in software; the pcm-only ablations do not run on ideal
     assert len(runs) == 15
     assert all(
         r["age"]["backend_drifts"] is False for r in runs.values()
