@@ -7,6 +7,7 @@ import json
 
 import torch
 
+from l2l.drift import add_age_options
 from nmhw.cli.options import add_backend_options, backend_config
 
 
@@ -68,6 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--seed", type=int, default=1234, help="seeds the test targets and the cores")
     evaluate.add_argument("--json", action="store_true", help="print the results as JSON")
     add_backend_options(evaluate)
+    add_age_options(evaluate)
     _common(evaluate)
     evaluate.set_defaults(func=_evaluate)
 
@@ -155,7 +157,8 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     _threads(args)
     result = evaluate(args.backend, checkpoint=args.checkpoint, trajectories=args.trajectories,
-                      seed=args.seed, device=args.device, backend_config=backend_config(args, {}))
+                      seed=args.seed, device=args.device, backend_config=backend_config(args, {}),
+                      drift_s=args.drift_s, drift_correct=args.drift_correct)
     print(json.dumps(result.summary(), indent=2) if args.json else format_result(result))
     return 0
 

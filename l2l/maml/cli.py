@@ -8,6 +8,7 @@ from pathlib import Path
 
 import torch
 
+from l2l.drift import add_age_options
 from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS
@@ -84,6 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
                    help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
                    "as in meta-training (default), or the nearest 4-bit level")
+    add_age_options(e)
     e.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     e.add_argument("--draw", choices=DRAWS, default="distinct",
                    help="test tasks of distinct classes and images (default), or drawn as the "
@@ -201,6 +203,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         data_dir=args.data_dir,
         rounding=args.rounding,
         draw=args.draw,
+        drift_s=args.drift_s,
+        drift_correct=args.drift_correct,
     )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0

@@ -83,6 +83,73 @@ def test_mvm_error_fresh_after_a_day_and_corrected(preset):
     assert corrected - fresh < 0.5 * (day - fresh)  # most of the drift error is recovered
 
 
+YEAR_S = 365 * DAY_S
+
+
+def test_aging_changes_the_outputs_and_the_correction_brings_them_back_toward_fresh():
+    """A year of drift: the outputs change and their error grows several-fold; drift_correct()
+    brings the error back to within half of what drift added."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    fresh_y = core.matvec(x)
+    fresh = relative_error(fresh_y, x @ w)
+    core.advance_time(YEAR_S)
+    aged_y = core.matvec(x)
+    aged = relative_error(aged_y, x @ w)
+    core.drift_correct()
+    corrected = relative_error(core.matvec(x), x @ w)
+    assert relative_error(aged_y, fresh_y) > 0.3
+    assert aged > 3 * fresh
+    assert corrected - fresh < 0.5 * (aged - fresh)
+
+
+def test_reprogrammed_columns_of_an_aged_corrected_core_read_as_fresh_ones():
+    """Columns re-programmed whole on a core corrected after a year: they hold only fresh cells
+    and read with a fresh core's error (not with a year's correction, ≈ 2×, applied to fresh
+    devices); the columns not written keep their correction."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    fresh = relative_error(core.matvec(x), x @ w)
+    core.advance_time(YEAR_S)
+    core.drift_correct()
+    kept_gain = core.col_gain[128:].clone()
+    assert float(core.col_gain.mean()) > 1.5  # what a year's correction multiplies by
+    w2 = uniform((256, 128), 3)
+    core.program(w2)
+    rewritten = relative_error(core.matvec(x)[:, :128], x @ w2)
+    assert rewritten < 1.2 * fresh
+    assert torch.equal(core.col_gain[128:], kept_gain)
+    assert core.stats["calibration_mvms"] == 256  # the drift_correct() only
+
+
+def test_fresh_cells_beside_aged_ones_fit_the_columns_correction():
+    """Half of each of 128 columns re-programmed after a year of drift and its correction: the
+    fresh cells are programmed to the level the aged ones have drifted to, so the column's one
+    correction fits both and the columns read about as well as the columns left aged."""
+    core = nmhw.create_core("pcm", seed=0)
+    w, x = uniform(core.shape, 1), uniform((256, 256), 2)
+    core.program(w)
+    core.advance_time(YEAR_S)
+    core.drift_correct()
+    aged = relative_error(core.matvec(x)[:, 128:], x @ w[:, 128:])
+    w2 = w.clone()
+    w2[:128, :128] = uniform((128, 128), 3)
+    core.program(w2[:128, :128])
+    mixed = relative_error(core.matvec(x)[:, :128], x @ w2[:, :128])
+    assert mixed < 1.1 * aged
+
+
+def test_programming_leaves_a_core_never_corrected_uncorrected():
+    core = nmhw.create_core("pcm", seed=0)
+    core.program(uniform(core.shape, 1))
+    core.advance_time(DAY_S)
+    core.program(uniform((256, 16), 2))
+    assert bool((core.col_gain == 1).all()) and bool((core.col_offset == 0).all())
+    assert core.stats.get("calibration_mvms", 0) == 0
+
+
 @pytest.mark.parametrize("draws", ["table", "fresh"])
 def test_read_noise_is_fresh_on_every_mvm(draws):
     """Repeating one MVM on the same devices: the outputs scatter with the same variance whether
@@ -356,3 +423,19 @@ def test_matvec_at_gains_draws_what_matvecs_at_each_gain_draw():
         close = (y - z).abs() <= 1e-5 * z.abs() + 1e-7
         assert close.float().mean() > 0.999
     assert torch.equal(a.matvec(x[:5]), b.matvec(x[:5]))  # the generators stayed in step
+
+
+def test_when_every_device_drifts_alike_the_correction_undoes_a_year():
+    """``nu_state_x`` and ``nu_spread_scale=0``: every device drifts with one exponent, so after
+    a year the column correction brings the MVM error nearly back to the fresh one; with the
+    published state dependence and spread, most of the year's error stays."""
+    w, x = uniform((256, 256), 1), uniform((256, 256), 2)
+    added = {}
+    for name, options in (("published", {}), ("alike", {"nu_state_x": 0.5, "nu_spread_scale": 0.0})):
+        core = nmhw.create_core("pcm", seed=0, **options)
+        core.program(w)
+        fresh = relative_error(core.matvec(x), x @ w)
+        core.advance_time(YEAR_S)
+        core.drift_correct()
+        added[name] = relative_error(core.matvec(x), x @ w) - fresh
+    assert added["alike"] < 0.3 * added["published"]

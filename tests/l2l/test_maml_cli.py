@@ -111,3 +111,15 @@ def test_report_replot_draws_the_histograms_as_a_readable_grid(tmp_path):
     width, height = Image.open(tmp_path / "figures" / "maml_head_histograms.png").size
     assert width <= 2000 and 0.5 < height / width < 2
     assert (tmp_path / "figures" / "maml_accuracy.png").is_file()
+
+
+def test_evaluate_on_an_aged_chip_records_the_age(run_dir, capsys):
+    args = ["maml", "evaluate", "--backend", "pcm", "--checkpoint", str(run_dir / "checkpoint.pt"),
+            "--tasks", "1", "--drift-s", "3600", "--no-drift-correct", "--json"]  # fmt: skip
+    capsys.readouterr()
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["age"] == {"drift_s": 3600.0, "drift_corrected": False, "chip_time_s": 3600.0,
+                             "backend_drifts": True}  # fmt: skip
+    assert main([*args[:-2], "--drift-s", "-1"]) == 1  # a clear error, not a traceback
+    assert "age must be a finite number of seconds" in capsys.readouterr().err
