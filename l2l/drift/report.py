@@ -283,35 +283,24 @@ def _comparisons(
         v = r["rmse_velocity"]
         return f"{v[0]:.3f} / {v[1]:.3f} rad/s, {r['rmse_position_cm']:.2f} cm"
 
+    def table(learner, path, heading, default_title, cell):
+        yield heading
+        yield "|---|---|---|---|"
+        for name in (n for n, a in ABLATIONS.items() if a.learner in ("", learner)):
+            cells = [cell(at(learner, path, False, name, "0")), cell(at(learner, path, True, name)),
+                     cell(at(learner, path, False, name))]
+            yield f"| {ABLATIONS[name].label or default_title} | " + " | ".join(cells) + " |"
+
+    columns = f"| fresh chip | {oldest}, corrected | {oldest}, not corrected |"
     lines = [
         f"## The ablations at {oldest}, side by side",
         "",
-        (
-            f"| {label} (MAML, after 4 updates) | fresh chip | {oldest}, corrected "
-            f"| {oldest}, not corrected |"
-        ),
-        "|---|---|---|---|",
-    ]
-    for name in (n for n, a in ABLATIONS.items() if a.learner in ("", "maml")):
-        title = ABLATIONS[name].label or "as deployed: per-task batch norm, head fresh when read"
-        lines.append(
-            f"| {title} | {acc(at('maml', maml, False, name, '0'))} "
-            f"| {acc(at('maml', maml, True, name))} | {acc(at('maml', maml, False, name))} |"
-        )
-    lines += [
+        *table("maml", maml, f"| {label} (MAML, after 4 updates) {columns}",
+               "as deployed: per-task batch norm, head fresh when read", acc),
         "",
-        (
-            f"| e-prop (base / shoulder ω RMSE, end effector) | fresh chip | {oldest}, corrected "
-            f"| {oldest}, not corrected |"
-        ),
-        "|---|---|---|---|",
+        *table("eprop", eprop, f"| e-prop (base / shoulder ω RMSE, end effector) {columns}",
+               "as deployed: update from the chip's first run", rmse),
     ]
-    for name in (n for n, a in ABLATIONS.items() if a.learner in ("", "eprop")):
-        title = ABLATIONS[name].label or "as deployed: update from the chip's first run"
-        lines.append(
-            f"| {title} | {rmse(at('eprop', eprop, False, name, '0'))} "
-            f"| {rmse(at('eprop', eprop, True, name))} | {rmse(at('eprop', eprop, False, name))} |"
-        )
     return [*lines, ""]
 
 
@@ -384,9 +373,7 @@ def write_report(
         return found
 
     (out.parent / "figures").mkdir(parents=True, exist_ok=True)
-    labels = {
-        p: next(r["model"] for r in done.values() if r.get("checkpoint") == str(p)) for p in maml
-    }
+    labels = {p: rows("maml", p, False)[0][1]["model"] for p in maml}  # by digest, not by path
     _figure(rows, ages, out.parent / "figures" / FIGURE, labels, eprop)
     atomic_write_bytes(results_path, json.dumps({"runs": done}, indent=1).encode())
     command = (
