@@ -110,7 +110,7 @@ def _train(args: argparse.Namespace) -> int:
     task = {k: getattr(args, k) for k in ("encoding", "steps") if getattr(args, k) is not None}
     if task:
         given["task"] = {**base.get("task", TrainConfig().task.model_dump()), **task}
-    if "lr" in given:  # the given rate holds from where this run starts
+    if given.get("lr", base.get("lr")) != base.get("lr"):  # a new rate holds from where this run starts
         given["lr_from_iteration"] = None
     config = TrainConfig(**{**(LEGACY_RECIPE if base else {}), **base, **given})
     state = train(config, args.run_dir, device=args.device, init_from=args.init_from,

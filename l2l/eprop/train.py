@@ -55,7 +55,8 @@ class TrainConfig(BaseModel):
     batch: int = Field(90, ge=1, description="trajectories per outer iteration")
     lr: float = Field(1.5e-3, gt=0, description="Adam's rate at iteration lr_from_iteration")
     lr_from_iteration: int | None = Field(
-        None, ge=0, description="where the rate is lr and its decay starts (None: where the run starts)")
+        None, ge=0, description="where the rate is lr and its decay starts (None: where this run "
+        "starts, or the resumed state's own point if it ran at this lr)")
     lr_decay: float = Field(0.99, gt=0, le=1)
     lr_decay_every: int = Field(500, ge=1, description="iterations between lr decays")
     adam_eps: float = Field(1e-7, gt=0, description="Adam's ε (the authors' Keras value; torch's is 1e-8)")
@@ -89,6 +90,15 @@ def _initial_state(config: TrainConfig) -> dict[str, Any]:
             "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
 
 
+def _lr_anchor(config: TrainConfig, state: dict[str, Any], iteration: int) -> int:
+    """Where the rate ``config.lr`` holds when the config leaves it open: a resume at the state's
+    own rate keeps its schedule (rerunning a command continues it); a new rate counts from here."""
+    previous = state.get("config", {})
+    if previous.get("lr") == config.lr and previous.get("lr_from_iteration") is not None:
+        return int(previous["lr_from_iteration"])
+    return iteration
+
+
 def train(
     config: TrainConfig,
     run_dir: str | os.PathLike[str],
@@ -114,8 +124,8 @@ def train(
     if source and state.get("config", {}).get("task") != config.task.model_dump():
         log.warning("task_settings_differ", checkpoint=source)
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
-    if config.lr_from_iteration is None:  # a new --lr counts from here, not from iteration 0
-        config = config.model_copy(update={"lr_from_iteration": iteration})
+    if config.lr_from_iteration is None:
+        config = config.model_copy(update={"lr_from_iteration": _lr_anchor(config, state, iteration)})
     if config.bf16_backward and not native_bf16(dev.type):
         log.warning("bf16_not_native", device=str(dev),
                     advice="this device has no native bfloat16 matmuls; --no-bf16-backward is faster here")

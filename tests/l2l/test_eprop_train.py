@@ -157,9 +157,12 @@ def test_lr_given_on_resume_is_the_rate_from_there_on(tmp_path):
     assert state["config"]["lr_from_iteration"] == 4
     assert state["history"]["lr"][-1] == pytest.approx(4e-4)  # iterations 4 and 5 ran at L
     assert state["lr"] == pytest.approx(4e-4)
-    # resumed again without --lr: the schedule anchored at 4 holds (iteration 6: one decay)
+    # resumed again without --lr, then with the same --lr: the schedule anchored at 4 holds
     assert main([*common, "--iterations", "7"]) == 0
-    assert read_checkpoint(run / "checkpoint.pt")["lr"] == pytest.approx(4e-4 * 0.99)
+    assert read_checkpoint(run / "checkpoint.pt")["lr"] == pytest.approx(4e-4 * 0.99)  # iteration 6
+    assert main([*common, "--iterations", "8", "--lr", "4e-4"]) == 0
+    state = read_checkpoint(run / "checkpoint.pt")
+    assert state["config"]["lr_from_iteration"] == 4 and state["lr"] == pytest.approx(4e-4 * 0.99)
 
 
 def test_lr_schedule_decays_from_its_anchor():
