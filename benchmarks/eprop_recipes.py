@@ -33,6 +33,8 @@ CANDIDATES: dict[str, dict] = {
     "binary, threshold gradient": {**OLD, "task": TaskConfig(steps=250, encoding="binary")},
     "binary, stop-gradient": {**OLD, "alif_threshold_gradient": False,
                               "task": TaskConfig(steps=250, encoding="binary")},
+    "binary, stop-gradient, Adam ε 1e-7": {**OLD, "alif_threshold_gradient": False, "adam_eps": 1e-7,
+                                           "task": TaskConfig(steps=250, encoding="binary")},
     "the authors' recipe": {"task": AUTHORS_TASK},
     "the authors' recipe, lr 5e-4": {"task": AUTHORS_TASK, "lr": 5e-4},
     "the authors' recipe, angles clamped in the loss": {"task": AUTHORS_TASK, "clamp_angles_in_loss": True},
@@ -98,7 +100,7 @@ def _plot(histories: dict[str, dict], path: Path, args: argparse.Namespace) -> N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 5))
     for name, h in histories.items():
         it = _windows(h["iteration"], 5)
         axes[0].plot(it, _windows(h["loss"], 5), label=name)
@@ -111,9 +113,10 @@ def _plot(histories: dict[str, dict], path: Path, args: argparse.Namespace) -> N
         ax.set_ylabel(unit)
         ax.grid(alpha=0.3)
     axes[0].set_yscale("log")
-    axes[0].legend(fontsize=8)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(f"Recipes side by side: batch {args.batch}, seed {args.seed}, 50-iteration means")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)

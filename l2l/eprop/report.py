@@ -241,7 +241,7 @@ def write_report(
         f"- position code of the LSG's input: **{encoding}**"
         + (" (16 one-hot regions per axis, the text's code)" if encoding == "onehot" else " (the authors' 16-bit code)"),
         ("- the study's schedule is 100,000 iterations × 90 trajectories: "
-        "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --run-dir runs/eprop-full` "
+        "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --threads 1 --bf16-moments --run-dir runs/eprop-study` (its checkpoint is committed there, so a fresh machine resumes it) "
         "(100,000 × the batch-90 seconds per iteration of the speed section below; resumable; "
         "`torchrun --nproc-per-node N $(which l2l) eprop train …` splits each batch over processes)"),
         "",
