@@ -96,7 +96,7 @@ def gradient_agreement(trainee, lsg, tasks) -> list[tuple[str, float, float]]:
         loss, _ = meta_loss(run_episode(trainee, lsg, tasks, bf16_backward=bf16), tasks)
         grads.append(torch.autograd.grad(loss, [p for _, p in named]))
     return [(name, float(torch.nn.functional.cosine_similarity(a.double().flatten(), b.double().flatten(), dim=0)),
-             float((b - a).norm() / a.norm())) for (name, _), a, b in zip(named, *grads)]
+             float((b - a).norm() / a.norm())) for (name, _), a, b in zip(named, *grads, strict=True)]
 
 
 def _cpu_model() -> str:

@@ -107,7 +107,7 @@ def _plot(histories: dict[str, dict], path: Path, args: argparse.Namespace) -> N
         axes[1].plot(it, _windows(h["rmse_shoulder"], 5), label=name)
         axes[2].plot(it, _windows(h["rate_lsg_hz"], 5), label=name)
     for ax, title, unit in zip(axes, ("meta-loss", "ω RMSE after the update, shoulder", "LSG firing rate"),
-                               ("loss", "rad/s", "Hz")):
+                               ("loss", "rad/s", "Hz"), strict=True):
         ax.set_title(title)
         ax.set_xlabel("outer iteration")
         ax.set_ylabel(unit)

@@ -11,6 +11,7 @@ from l2l.cli import main
 from l2l.eprop.checkpoint import networks_from, read_checkpoint
 from l2l.eprop.evaluate import evaluate
 
+
 @pytest.fixture
 def robot(authors_checkpoints):
     return authors_checkpoints / "robot-eprop.pickle"
