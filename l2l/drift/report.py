@@ -161,7 +161,7 @@ def _evaluate(
             data_dir=data_dir,
             **age,
         )
-        return result.public()
+        return {**result.public(), "checkpoint": str(_shown(run.checkpoint))}  # no machine's paths
     from l2l.eprop.evaluate import evaluate
 
     summary = evaluate(
