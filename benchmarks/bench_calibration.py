@@ -67,8 +67,14 @@ def measure(model_name: str, backend: str, seed: int, threads: int) -> dict[str,
     out = {}
     for label, gains in (("without", False), ("with", True)):
         start = time.perf_counter()
-        chip = deploy(model, backend=backend, cores=cores, seed=seed, calibration=batch,
-                      calibrate_outputs=gains)
+        chip = deploy(
+            model,
+            backend=backend,
+            cores=cores,
+            seed=seed,
+            calibration=batch,
+            calibrate_outputs=gains,
+        )
         out[f"{label}_s"] = time.perf_counter() - start
         with torch.no_grad():
             chip(held_out)  # a core's first MVMs set it up (pcm: its read-noise table)
@@ -81,8 +87,18 @@ def measure(model_name: str, backend: str, seed: int, threads: int) -> dict[str,
 def run_in(tree: Path, model: str, args: argparse.Namespace) -> dict[str, float]:
     """:func:`measure` in a fresh process importing nmhw (and l2l, backends) from ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(args.threads)}
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", model,
-           "--backend", args.backend, "--seed", str(args.seed), "--threads", str(args.threads)]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--worker",
+        model,
+        "--backend",
+        args.backend,
+        "--seed",
+        str(args.seed),
+        "--threads",
+        str(args.threads),
+    ]
     done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True, check=False)
     if done.returncode:
         raise SystemExit(f"measurement in {tree} failed:\n{done.stderr[-2000:]}")
@@ -107,12 +123,16 @@ def main() -> None:
     trees = {"this tree": HERE, **({"baseline": args.baseline.resolve()} if args.baseline else {})}
     import torch
 
-    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s), "
-          f"torch {torch.__version__}; backend {args.backend}, batch {BATCH}, seed {args.seed}, "
-          f"{args.repeats} process(es) per row; medians")
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {args.threads} torch thread(s), "
+        f"torch {torch.__version__}; backend {args.backend}, batch {BATCH}, seed {args.seed}, "
+        f"{args.repeats} process(es) per row; medians"
+    )
     print(f"{'':20} {'deploy':^27} {'deploy + first forward':^27} {'output error':^24}")
-    print(f"{'model':9} {'tree':10} {'without':>9} {'with':>9} {'ratio':>7} "
-          f"{'without':>9} {'with':>9} {'ratio':>7} {'without':>11} {'with':>11}")
+    print(
+        f"{'model':9} {'tree':10} {'without':>9} {'with':>9} {'ratio':>7} "
+        f"{'without':>9} {'with':>9} {'ratio':>7} {'without':>11} {'with':>11}"
+    )
     for model in args.models:
         runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
         for _ in range(args.repeats):
@@ -120,11 +140,15 @@ def main() -> None:
                 runs[name].append(run_in(tree, model, args))
         for name, results in runs.items():
             m = {k: statistics.median(r[k] for r in results) for k in results[0]}
-            ratio, first = (statistics.median(r[f"with{k}"] / r[f"without{k}"] for r in results)
-                            for k in ("_s", "_first_s"))
-            print(f"{model:9} {name:10} {m['without_s']:8.2f}s {m['with_s']:8.2f}s {ratio:6.2f}x "
-                  f"{m['without_first_s']:8.2f}s {m['with_first_s']:8.2f}s {first:6.2f}x "
-                  f"{m['without_error']:11.4f} {m['with_error']:11.4f}")
+            ratio, first = (
+                statistics.median(r[f"with{k}"] / r[f"without{k}"] for r in results)
+                for k in ("_s", "_first_s")
+            )
+            print(
+                f"{model:9} {name:10} {m['without_s']:8.2f}s {m['with_s']:8.2f}s {ratio:6.2f}x "
+                f"{m['without_first_s']:8.2f}s {m['with_first_s']:8.2f}s {first:6.2f}x "
+                f"{m['without_error']:11.4f} {m['with_error']:11.4f}"
+            )
 
 
 if __name__ == "__main__":

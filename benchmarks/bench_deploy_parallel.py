@@ -82,8 +82,10 @@ def main() -> None:
     print(f"core after core   : median {seq * 1e3:8.1f} ms per forward")
     print(f"speed-up (sequential / parallel): {seq / par:.2f}x")
     bare_par, bare_seq = bare_matmuls(args.repeats)
-    print(f"machine check, two bare fragment matmuls: 2 threads {bare_par * 1e3:.1f} ms, "
-          f"one after the other {bare_seq * 1e3:.1f} ms ({bare_seq / bare_par:.2f}x)")
+    print(
+        f"machine check, two bare fragment matmuls: 2 threads {bare_par * 1e3:.1f} ms, "
+        f"one after the other {bare_seq * 1e3:.1f} ms ({bare_seq / bare_par:.2f}x)"
+    )
 
 
 if __name__ == "__main__":

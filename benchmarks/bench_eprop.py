@@ -50,53 +50,97 @@ def seconds_per_iteration(episode_fn, trainee, lsg, tasks, repeats: int) -> tupl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--batch", type=int, nargs="+", default=[16, 90])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--skip-straightforward", action="store_true",
-                        help="time only the fast version (the plain loop needs ~6 GB at batch 90)")
-    parser.add_argument("--bf16-backward", action="store_true",
-                        help="also time the fast version with the LSG's backward recurrence in bfloat16")
+    parser.add_argument(
+        "--skip-straightforward",
+        action="store_true",
+        help="time only the fast version (the plain loop needs ~6 GB at batch 90)",
+    )
+    parser.add_argument(
+        "--bf16-backward",
+        action="store_true",
+        help="also time the fast version with the LSG's backward recurrence in bfloat16",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
     trainee, lsg = Trainee(g), LearningSignalGenerator(g)
-    print(f"{platform.machine()} ({_cpu_model()}), {os.cpu_count()} CPUs, torch {torch.__version__}, "
-          f"{args.threads} thread(s), median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start; "
-          f"bfloat16 native: {native_bf16('cpu')}")
+    print(
+        f"{platform.machine()} ({_cpu_model()}), {os.cpu_count()} CPUs, torch {torch.__version__}, "
+        f"{args.threads} thread(s), median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start; "
+        f"bfloat16 native: {native_bf16('cpu')}"
+    )
     print("s/it = wall-clock seconds (CPU seconds) per outer iteration")
-    columns = ["fast"] + (["fast bf16-bw"] if args.bf16_backward else []) + ([] if args.skip_straightforward else ["plain"])
-    print(f"{'batch':>5} " + " ".join(f"{c + ' s/it':>18}" for c in columns) + f" {'speed-up':>9} {'load':>5}")
-    episodes = {"fast": run_episode, "fast bf16-bw": functools.partial(run_episode, bf16_backward=True),
-                "plain": straightforward_episode}
+    columns = (
+        ["fast"]
+        + (["fast bf16-bw"] if args.bf16_backward else [])
+        + ([] if args.skip_straightforward else ["plain"])
+    )
+    print(
+        f"{'batch':>5} "
+        + " ".join(f"{c + ' s/it':>18}" for c in columns)
+        + f" {'speed-up':>9} {'load':>5}"
+    )
+    episodes = {
+        "fast": run_episode,
+        "fast bf16-bw": functools.partial(run_episode, bf16_backward=True),
+        "plain": straightforward_episode,
+    }
     agreements = {}
     for batch in args.batch:
         tasks = sample_tasks(batch, g, AUTHORS_TASK)
-        measured = {c: seconds_per_iteration(episodes[c], trainee, lsg, tasks, args.repeats) for c in columns}
-        speed_up = f"{measured['plain'][0] / measured['fast'][0]:>8.1f}×" if "plain" in measured else f"{'-':>9}"
+        measured = {
+            c: seconds_per_iteration(episodes[c], trainee, lsg, tasks, args.repeats)
+            for c in columns
+        }
+        speed_up = (
+            f"{measured['plain'][0] / measured['fast'][0]:>8.1f}×"
+            if "plain" in measured
+            else f"{'-':>9}"
+        )
         cells = " ".join(f"{f'{w:.2f} ({c:.2f})':>18}" for w, c in measured.values())
         print(f"{batch:>5} {cells} {speed_up} {os.getloadavg()[0]:>5.2f}", flush=True)
         if batch == 90:
             for c, (wall, _) in measured.items():
-                print(f"      {c}: {SCHEDULE_ITERATIONS:,} iterations ≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h")
+                print(
+                    f"      {c}: {SCHEDULE_ITERATIONS:,} iterations ≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h"
+                )
         if args.bf16_backward:
             agreements[batch] = gradient_agreement(trainee, lsg, tasks)
     for batch, rows in agreements.items():
-        print(f"gradients, bf16 backward against float32, batch {batch}: "
-              + "; ".join(f"{name} cos {cos:.6f}, rel. err {rel:.2e}" for name, cos, rel in rows))
+        print(
+            f"gradients, bf16 backward against float32, batch {batch}: "
+            + "; ".join(f"{name} cos {cos:.6f}, rel. err {rel:.2e}" for name, cos, rel in rows)
+        )
 
 
 def gradient_agreement(trainee, lsg, tasks) -> list[tuple[str, float, float]]:
     """Per parameter: cosine and relative error ‖g_bf16 − g‖ / ‖g‖ of one batch's gradients."""
-    named = [*(("trainee." + n, p) for n, p in trainee.named_parameters()),
-             *(("lsg." + n, p) for n, p in lsg.named_parameters())]
+    named = [
+        *(("trainee." + n, p) for n, p in trainee.named_parameters()),
+        *(("lsg." + n, p) for n, p in lsg.named_parameters()),
+    ]
     grads = []
     for bf16 in (False, True):
         loss, _ = meta_loss(run_episode(trainee, lsg, tasks, bf16_backward=bf16), tasks)
         grads.append(torch.autograd.grad(loss, [p for _, p in named]))
-    return [(name, float(torch.nn.functional.cosine_similarity(a.double().flatten(), b.double().flatten(), dim=0)),
-             float((b - a).norm() / a.norm())) for (name, _), a, b in zip(named, *grads, strict=True)]
+    return [
+        (
+            name,
+            float(
+                torch.nn.functional.cosine_similarity(
+                    a.double().flatten(), b.double().flatten(), dim=0
+                )
+            ),
+            float((b - a).norm() / a.norm()),
+        )
+        for (name, _), a, b in zip(named, *grads, strict=True)
+    ]
 
 
 def _cpu_model() -> str:
@@ -104,7 +148,10 @@ def _cpu_model() -> str:
         lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
         return platform.processor() or "unknown CPU"
-    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
+    return next(
+        (line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")),
+        "unknown CPU",
+    )
 
 
 if __name__ == "__main__":

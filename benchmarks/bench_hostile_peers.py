@@ -76,8 +76,9 @@ def serve_client(url: str, token: str) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--flood-mib", type=int, default=600)
     ap.add_argument("--replies", type=int, default=30)
     ap.add_argument("--reply-mib", type=int, default=16)
@@ -90,8 +91,9 @@ def main() -> None:
 
     def flood(handshake: bytes):
         return lambda url, port, pid: (
-            flood_unfinished_message("127.0.0.1", port, handshake, args.flood_mib << 20,
-                                     args.max_seconds),
+            flood_unfinished_message(
+                "127.0.0.1", port, handshake, args.flood_mib << 20, args.max_seconds
+            ),
             None,
         )
 
@@ -110,6 +112,7 @@ def main() -> None:
             socks = idle_connections("127.0.0.1", port, min(args.idle, spare + 5), handshake)
             time.sleep(0.5)
             return len(handshake) * len(socks), socks
+
         return run
 
     probes = [
@@ -119,10 +122,14 @@ def main() -> None:
         (f"idle, NULL handshake ({args.idle})", idle(null_handshake()), args.max_open_files),
         (f"idle, silent ({args.idle})", idle(b""), args.max_open_files),
     ]
-    print(f"# {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
-          f"torch {torch.__version__}, load average {os.getloadavg()[0]:.2f}")
-    print(f"{'probe':38} {'sent MB':>9} {'RSS before':>11} {'peak':>8} {'after':>8} {'growth':>8} "
-          f"{'client s':>9}")
+    print(
+        f"# {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__}, load average {os.getloadavg()[0]:.2f}"
+    )
+    print(
+        f"{'probe':38} {'sent MB':>9} {'RSS before':>11} {'peak':>8} {'after':>8} {'growth':>8} "
+        f"{'client s':>9}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         token_file = Path(tmp) / "token"
         token_file.write_text(token)
@@ -139,9 +146,11 @@ def main() -> None:
                 if held is not None:
                     for s in held if isinstance(held, list) else [held]:
                         s.close()
-                print(f"{name:38} {sent / MB:9.1f} {before / MB:9.1f} MB {top / MB:8.1f} "
-                      f"{after / MB:8.1f} {(after - before) / MB:+8.1f} {client_s:9.2f}",
-                      flush=True)
+                print(
+                    f"{name:38} {sent / MB:9.1f} {before / MB:9.1f} MB {top / MB:8.1f} "
+                    f"{after / MB:8.1f} {(after - before) / MB:+8.1f} {client_s:9.2f}",
+                    flush=True,
+                )
             finally:
                 proc.kill()
                 proc.wait()

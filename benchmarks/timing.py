@@ -22,7 +22,7 @@ def block_medians(calls: Sequence[Callable[[], object]], repeats: int) -> list[f
         call()
     times: list[list[float]] = [[] for _ in calls]
     for _ in range(max(1, repeats // BLOCK)):
-        for call, samples in zip(calls, times):
+        for call, samples in zip(calls, times, strict=True):
             call()  # untimed: wakes what the other callables' blocks let go cold
             for _ in range(BLOCK):
                 t0 = time.perf_counter()

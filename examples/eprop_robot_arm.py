@@ -26,25 +26,42 @@ SEED = 1234
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trajectories", type=int, default=4,
-                        help="held-out targets (default: 4)")
+    parser.add_argument("--trajectories", type=int, default=4, help="held-out targets (default: 4)")
     parser.add_argument("--checkpoint", default=None, help="default: the bundled checkpoint")
-    parser.add_argument("--plot", default=None,
-                        help="save the first trajectory's end-effector paths to this PNG")
+    parser.add_argument(
+        "--plot", default=None, help="save the first trajectory's end-effector paths to this PNG"
+    )
     add_backend_list(parser)
     args = parser.parse_args()
 
-    results = [evaluate(SOFTWARE, checkpoint=args.checkpoint, trajectories=args.trajectories,
-                        seed=SEED)]
+    results = [
+        evaluate(SOFTWARE, checkpoint=args.checkpoint, trajectories=args.trajectories, seed=SEED)
+    ]
     for name, config in backend_list(args):
-        results.append(evaluate(name, backend_config=config, checkpoint=args.checkpoint,
-                                trajectories=args.trajectories, seed=SEED))
-    table = Table(title=f"One-shot robot arm, {args.trajectories} held-out targets (seed {SEED}): "
-                  "before → after the single on-chip update")
-    for column in ("backend", "ω RMSE base (rad/s)", "ω RMSE shoulder (rad/s)",
-                   "end effector (cm)", "simulated robot (cm)", "devices re-programmed"):
-        table.add_column(column, justify="left" if column == "backend" else "right",
-                         no_wrap=column == "backend")
+        results.append(
+            evaluate(
+                name,
+                backend_config=config,
+                checkpoint=args.checkpoint,
+                trajectories=args.trajectories,
+                seed=SEED,
+            )
+        )
+    table = Table(
+        title=f"One-shot robot arm, {args.trajectories} held-out targets (seed {SEED}): "
+        "before → after the single on-chip update"
+    )
+    for column in (
+        "backend",
+        "ω RMSE base (rad/s)",
+        "ω RMSE shoulder (rad/s)",
+        "end effector (cm)",
+        "simulated robot (cm)",
+        "devices re-programmed",
+    ):
+        table.add_column(
+            column, justify="left" if column == "backend" else "right", no_wrap=column == "backend"
+        )
     for r in results:
         vel0, vel = r.rmse_velocity(before=True).mean(0), r.rmse_velocity().mean(0)
         table.add_row(
@@ -75,11 +92,19 @@ def plot_paths(results: list[EvaluationResult], path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.6))
     last = results[-1]
     lines = [("target", results[0].tasks.position_m[0], {"color": "k", "lw": 2.5})]
-    lines += [(f"{r.extra['label']} (arm)", r.paths_m["kinematic"][0], {"lw": 1.3})
-              for r in results]
-    lines.append((f"{last.extra['label']} (simulated robot)", last.paths_m["physical"][0],
-                  {"ls": ":", "lw": 1.8}))
-    for ax, (j, view) in zip(axes, ((1, "seen from above"), (2, "seen from the side"))):
+    lines += [
+        (f"{r.extra['label']} (arm)", r.paths_m["kinematic"][0], {"lw": 1.3}) for r in results
+    ]
+    lines.append(
+        (
+            f"{last.extra['label']} (simulated robot)",
+            last.paths_m["physical"][0],
+            {"ls": ":", "lw": 1.8},
+        )
+    )
+    for ax, (j, view) in zip(
+        axes, ((1, "seen from above"), (2, "seen from the side")), strict=True
+    ):
         for label, xyz_m, style in lines:
             ax.plot(xyz_m[:, 0] * 100, xyz_m[:, j] * 100, label=label, **style)
         ax.set_xlabel("x (cm)")

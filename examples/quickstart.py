@@ -1,6 +1,6 @@
 """Program one 256 × 256 core on every local backend and compare its MVMs with exact ones.
 
-    python examples/quickstart.py [--seed 0]
+python examples/quickstart.py [--seed 0]
 """
 
 from __future__ import annotations
@@ -24,7 +24,13 @@ def main() -> None:
     w = torch.rand(256, 256, generator=g) * 2 - 1
     x = torch.rand(100, 256, generator=g) * 2 - 1
     table = Table(title=f"256 × 256 weights and 100 inputs uniform in [-1, 1], seed {args.seed}")
-    for column in ("backend", "MVM rel. error", "after 1 day", "after drift_correct()", "devices programmed"):
+    for column in (
+        "backend",
+        "MVM rel. error",
+        "after 1 day",
+        "after drift_correct()",
+        "devices programmed",
+    ):
         table.add_column(column, justify="right")
     for name in local_backends():
         core = nmhw.create_core(name, seed=args.seed)
@@ -34,7 +40,13 @@ def main() -> None:
         aged = relative_error(core.matvec(x), x @ w)
         core.drift_correct()
         corrected = relative_error(core.matvec(x), x @ w)
-        table.add_row(name, f"{fresh:.2%}", f"{aged:.2%}", f"{corrected:.2%}", f"{report.devices_programmed:,}")
+        table.add_row(
+            name,
+            f"{fresh:.2%}",
+            f"{aged:.2%}",
+            f"{corrected:.2%}",
+            f"{report.devices_programmed:,}",
+        )
     Console().print(table)
 
 

@@ -100,7 +100,9 @@ class _AllowListUnpickler(pickle.Unpickler):
         try:
             return _ALLOWED[(module, name)]
         except KeyError:
-            raise pickle.UnpicklingError(f"it names {module}.{name}, which is not on the allow-list") from None
+            raise pickle.UnpicklingError(
+                f"it names {module}.{name}, which is not on the allow-list"
+            ) from None
 
 
 def read_authors_weights(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -114,23 +116,31 @@ def read_authors_weights(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise StateError(f"{path}: no such file")
     if path.stat().st_size > MAX_FILE_BYTES:
-        raise StateError(f"{path}: {path.stat().st_size} bytes; the authors' weight files are < 4 MB")
+        raise StateError(
+            f"{path}: {path.stat().st_size} bytes; the authors' weight files are < 4 MB"
+        )
     try:
         with path.open("rb") as fh:
             data = _AllowListUnpickler(fh).load()
     except Exception as exc:  # malformed, truncated or hostile: all are refused alike
-        raise StateError(f"{path}: refused, not one of the authors' weight pickles ({exc})") from None
+        raise StateError(
+            f"{path}: refused, not one of the authors' weight pickles ({exc})"
+        ) from None
     if isinstance(data, dict):
         items = list(data.items())
     elif isinstance(data, list):
         items = [(getattr(v, "kwargs", {}).get("name"), v) for v in data]
     else:
-        raise StateError(f"{path}: refused, holds a {type(data).__name__}, not a list or dict of variables")
+        raise StateError(
+            f"{path}: refused, holds a {type(data).__name__}, not a list or dict of variables"
+        )
     weights: dict[str, np.ndarray] = {}
     for name, variable in items:
         value = variable.kwargs.get("initial_value") if isinstance(variable, _Partial) else None
         if not isinstance(name, str) or not isinstance(value, np.ndarray):
-            raise StateError(f"{path}: refused, an entry is not a named variable with an array value")
+            raise StateError(
+                f"{path}: refused, an entry is not a named variable with an array value"
+            )
         if not np.issubdtype(value.dtype, np.floating) or not np.isfinite(value).all():
             raise StateError(f"{path}: variable {name!r} is not a finite float array")
         weights[name] = value.astype(np.float32)

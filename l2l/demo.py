@@ -22,22 +22,35 @@ from l2l.omniglot.data import DATA_DIR_HELP
 from nmhw.cli.options import backend_spec
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
-STUDY_EPROP = {"software": "0.038 / 0.036 rad/s, 2.21 cm", "hardware": "0.127 / 0.067 rad/s, 6.69 cm"}
+STUDY_EPROP = {
+    "software": "0.038 / 0.036 rad/s, 2.21 cm",
+    "hardware": "0.127 / 0.067 rad/s, 6.69 cm",
+}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="bundled models adapting on a backend (the README's main job)",
-                       description=__doc__)
-    p.add_argument("--backend", default="pcm",
-                   help="backend to adapt on, NAME or NAME:KEY=VALUE,... (default: pcm)")
+    p = sub.add_parser(
+        "demo",
+        help="bundled models adapting on a backend (the README's main job)",
+        description=__doc__,
+    )
+    p.add_argument(
+        "--backend",
+        default="pcm",
+        help="backend to adapt on, NAME or NAME:KEY=VALUE,... (default: pcm)",
+    )
     p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
     p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", help=DATA_DIR_HELP)
-    p.add_argument("--maml-checkpoint",
-                   help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one")
-    p.add_argument("--eprop-checkpoint",
-                   help="an e-prop checkpoint or bundle (`l2l eprop train` or `import`), not the bundled one")
+    p.add_argument(
+        "--maml-checkpoint",
+        help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one",
+    )
+    p.add_argument(
+        "--eprop-checkpoint",
+        help="an e-prop checkpoint or bundle (`l2l eprop train` or `import`), not the bundled one",
+    )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=run)
 
@@ -50,14 +63,27 @@ def run(args: argparse.Namespace) -> int:
     for spec in dict.fromkeys(["ideal", args.backend]):
         name, config = backend_spec(spec)
         console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{spec}[/] ({args.tasks} tasks) …")
-        r = maml.evaluate_checkpoint(args.maml_checkpoint, backend=name, backend_config=config,
-                                     tasks=args.tasks, seed=args.seed, data_dir=args.data_dir)
+        r = maml.evaluate_checkpoint(
+            args.maml_checkpoint,
+            backend=name,
+            backend_config=config,
+            tasks=args.tasks,
+            seed=args.seed,
+            data_dir=args.data_dir,
+        )
         results["maml"][spec] = r.public()
     for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
         name, config = backend_spec(spec)
-        console.print(f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …")
-        r = eprop.evaluate(name, backend_config=config, checkpoint=args.eprop_checkpoint,
-                           trajectories=args.trajectories, seed=1234 + args.seed)
+        console.print(
+            f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …"
+        )
+        r = eprop.evaluate(
+            name,
+            backend_config=config,
+            checkpoint=args.eprop_checkpoint,
+            trajectories=args.trajectories,
+            seed=1234 + args.seed,
+        )
         results["eprop"][spec] = r.summary()
     results["wall_s"] = round(time.perf_counter() - started, 1)
     if args.json:
@@ -70,17 +96,23 @@ def run(args: argparse.Namespace) -> int:
 
 
 def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
-    table = Table(title="Few-shot Omniglot, 5-way 5-shot: query accuracy (%) after each on-chip update")
+    table = Table(
+        title="Few-shot Omniglot, 5-way 5-shot: query accuracy (%) after each on-chip update"
+    )
     table.add_column("backend", no_wrap=True)
     for step in range(5):
         table.add_column(f"step {step}", justify="right")
     table.add_column("devices", justify="right")
     for r in rows.values():
-        cells = [f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"])]
+        cells = [
+            f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"], strict=True)
+        ]
         table.add_row(r["label"], *cells, f"{r['devices_per_update']:,}")
     first = next(iter(rows.values()))
-    table.caption = (f"{first['tasks']} unseen tasks, {first['model']} model; "
-                     f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}")
+    table.caption = (
+        f"{first['tasks']} unseen tasks, {first['model']} model; "
+        f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}"
+    )
     return table
 
 
@@ -101,7 +133,9 @@ def eprop_table(rows: dict[str, dict[str, Any]]) -> Table:
             f"{before[0]:.2f} / {before[1]:.2f}",
             f"{s['devices_reprogrammed']:,.0f}",
         )
-    table.caption = (f"{next(iter(rows.values()))['trajectories']} held-out targets; arm = kinematic, "
-                     f"robot = simulated physical arm; study: software {STUDY_EPROP['software']}, "
-                     f"hardware {STUDY_EPROP['hardware']}")
+    table.caption = (
+        f"{next(iter(rows.values()))['trajectories']} held-out targets; arm = kinematic, "
+        f"robot = simulated physical arm; study: software {STUDY_EPROP['software']}, "
+        f"hardware {STUDY_EPROP['hardware']}"
+    )
     return table

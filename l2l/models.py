@@ -50,7 +50,11 @@ class OmniglotCNN(nn.Module):
         for i in range(4):
             blocks += [
                 nn.Conv2d(
-                    in_channels if i == 0 else channels, channels, 3, stride=2, padding=1,
+                    in_channels if i == 0 else channels,
+                    channels,
+                    3,
+                    stride=2,
+                    padding=1,
                     bias=conv_bias,
                 ),
                 nn.ReLU(),

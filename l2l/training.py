@@ -35,7 +35,9 @@ T = TypeVar("T")
 class DistributedContext:
     rank: int = 0
     world_size: int = 1
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))  # collectives run on it
+    device: torch.device = field(
+        default_factory=lambda: torch.device("cpu")
+    )  # collectives run on it
 
     @property
     def is_main(self) -> bool:
@@ -58,7 +60,9 @@ def init_distributed(device: str | torch.device) -> DistributedContext:
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     rank = dist.get_rank()
     if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count())
+        device = torch.device(
+            "cuda", int(os.environ.get("LOCAL_RANK", rank)) % torch.cuda.device_count()
+        )
         torch.cuda.set_device(device)
     return DistributedContext(rank=rank, world_size=dist.get_world_size(), device=device)
 
@@ -101,7 +105,9 @@ def command_history(previous: Sequence[Any], iteration: int, command: str) -> li
     """The commands that trained a state, each with the iteration it started at; a resume with
     other settings (a lower learning rate, say) adds an entry, so the provenance stays complete.
     Entries of older checkpoints (bare strings) are kept with an unknown start."""
-    history = [c if isinstance(c, dict) else {"iteration": None, "command": str(c)} for c in previous]
+    history = [
+        c if isinstance(c, dict) else {"iteration": None, "command": str(c)} for c in previous
+    ]
     if command and (not history or history[-1]["command"] != command):
         history.append({"iteration": iteration, "command": command})
     return history
@@ -116,7 +122,9 @@ def format_command(entry: dict[str, Any]) -> str:
 class Checkpointer:
     """Atomic, resumable training checkpoints at one path (only rank 0 writes)."""
 
-    def __init__(self, path: str | os.PathLike[str], ctx: DistributedContext = DistributedContext()) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], ctx: DistributedContext = DistributedContext()
+    ) -> None:
         self.path = Path(path)
         self.ctx = ctx
         if ctx.is_main and (orphans := remove_orphans(self.path)):  # from a run killed mid-write
@@ -149,7 +157,11 @@ class GracefulStop:
         if self.signal is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt
         self.signal = signal.Signals(signum).name
-        log.warning("stop_requested", signal=self.signal, action="finishing the iteration, then saving a checkpoint")
+        log.warning(
+            "stop_requested",
+            signal=self.signal,
+            action="finishing the iteration, then saving a checkpoint",
+        )
 
     def __enter__(self) -> GracefulStop:
         if threading.current_thread() is threading.main_thread():  # handlers can only be set there
@@ -170,7 +182,9 @@ class GracefulStop:
         return bool(t.item())
 
 
-def progress_bar(ctx: DistributedContext = DistributedContext(), *, enabled: bool = True) -> Progress:
+def progress_bar(
+    ctx: DistributedContext = DistributedContext(), *, enabled: bool = True
+) -> Progress:
     """A rich progress bar (iterations, metrics, time left), disabled off rank 0."""
     return Progress(
         TextColumn("[bold]{task.description}"),

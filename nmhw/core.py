@@ -181,7 +181,9 @@ class MVMCore(abc.ABC):
         and ``devices_programmed``; backends add their own (pulses, modelled time and energy)."""
         return dict(self._stats)
 
-    def program(self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True) -> ProgramReport:
+    def program(
+        self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True
+    ) -> ProgramReport:
         """Program a block of weights with its top-left corner at ``(row, col)``.
 
         With ``only_changed`` (the default, as on the chip's learning step) cells whose target
@@ -208,9 +210,13 @@ class MVMCore(abc.ABC):
             devices_programmed=cells * DEVICES_PER_CELL,
             counters=counters,
         )
-        self._count(program_calls=1, cells_programmed=cells, devices_programmed=report.devices_programmed)
+        self._count(
+            program_calls=1, cells_programmed=cells, devices_programmed=report.devices_programmed
+        )
         self._count(**counters)
-        log.debug("program", backend=self.name, row=row, col=col, shape=(n_rows, n_cols), cells=cells)
+        log.debug(
+            "program", backend=self.name, row=row, col=col, shape=(n_rows, n_cols), cells=cells
+        )
         return report
 
     def read(self, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
@@ -230,7 +236,9 @@ class MVMCore(abc.ABC):
         y = y.to(out_device)
         return y[0] if squeeze else y
 
-    def matvec_many(self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None) -> list[torch.Tensor]:
+    def matvec_many(
+        self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None
+    ) -> list[torch.Tensor]:
         """``[matvec(x) for x in xs]`` over one region: independent batches, results in order.
 
         The same results as calling ``matvec`` in a loop; a backend with latency to hide (a core
@@ -275,7 +283,9 @@ class MVMCore(abc.ABC):
                 f"got shape {tuple(g.shape)}"
             )
         if not bool((g > 0).all()):
-            raise CoreInputError("gain must be positive (1 is the backend's own range); got values <= 0")
+            raise CoreInputError(
+                "gain must be positive (1 is the backend's own range); got values <= 0"
+            )
         self._set_output_gain(g.to(self.device), cs)
 
     def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
@@ -296,7 +306,9 @@ class MVMCore(abc.ABC):
         """Let ``seconds`` of simulated time pass (drift acts on the devices' ages)."""
         seconds = float(seconds)
         if not np.isfinite(seconds) or seconds < 0:
-            raise CoreInputError(f"advance_time needs a finite number of seconds >= 0, got {seconds}")
+            raise CoreInputError(
+                f"advance_time needs a finite number of seconds >= 0, got {seconds}"
+            )
         if not np.isfinite(self._time_s + seconds):
             raise CoreInputError(
                 f"advance_time({seconds:g}) would take the clock past the largest finite time "
@@ -360,14 +372,21 @@ class MVMCore(abc.ABC):
                 f"{self.config.model_dump(mode='json')}; create the core with the saved config"
             )
         if not (
-            isinstance(output_gain, torch.Tensor) and output_gain.dtype == torch.float32
+            isinstance(output_gain, torch.Tensor)
+            and output_gain.dtype == torch.float32
             and tuple(output_gain.shape) == (config.cols,)
             and bool(((output_gain > 0) & output_gain.isfinite()).all())
         ):
-            raise StateError(f"state entry 'output_gain' must hold {config.cols} finite positive float32 values")
+            raise StateError(
+                f"state entry 'output_gain' must hold {config.cols} finite positive float32 values"
+            )
         for n, t in tensors.items():
             current = getattr(self, n)
-            if not isinstance(t, torch.Tensor) or t.shape != current.shape or t.dtype != current.dtype:
+            if (
+                not isinstance(t, torch.Tensor)
+                or t.shape != current.shape
+                or t.dtype != current.dtype
+            ):
                 raise StateError(f"state tensor {n!r} has the wrong shape or dtype")
         self.seed, self._time_s, self._stats = seed, time_s, stats
         self.generator.set_state(generator.get_state())
@@ -394,7 +413,9 @@ class MVMCore(abc.ABC):
         elif isinstance(region, tuple) and len(region) == 2:
             start, stop = region
         else:
-            raise CoreInputError(f"{what} must be None, a slice or a (start, stop) pair, got {region!r}")
+            raise CoreInputError(
+                f"{what} must be None, a slice or a (start, stop) pair, got {region!r}"
+            )
         if not all(isinstance(v, (int, np.integer)) for v in (start, stop)):
             raise CoreInputError(f"{what} bounds must be integers, got {region!r}")
         if not 0 <= start < stop <= size:
@@ -408,9 +429,16 @@ class MVMCore(abc.ABC):
         if isinstance(value, np.ndarray):
             value = torch.from_numpy(value)
         if not isinstance(value, torch.Tensor):
-            raise CoreInputError(f"{what} must be a torch.Tensor or numpy array, got {type(value).__name__}")
-        if value.dtype == torch.bool or value.is_complex() or not (
-            value.is_floating_point() or value.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+            raise CoreInputError(
+                f"{what} must be a torch.Tensor or numpy array, got {type(value).__name__}"
+            )
+        if (
+            value.dtype == torch.bool
+            or value.is_complex()
+            or not (
+                value.is_floating_point()
+                or value.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+            )
         ):
             raise CoreInputError(f"{what} must hold real numbers, got dtype {value.dtype}")
         value = value.detach().to(torch.float32)
@@ -420,7 +448,9 @@ class MVMCore(abc.ABC):
             else bool(torch.isfinite(value).all())
         )
         if not finite:
-            raise CoreInputError(f"{what} contains NaN or infinite values; clean the data before sending it to a core")
+            raise CoreInputError(
+                f"{what} contains NaN or infinite values; clean the data before sending it to a core"
+            )
         return value
 
     def _as_batch(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
@@ -440,7 +470,9 @@ class MVMCore(abc.ABC):
     def _as_matrix(self, value: Any, what: str) -> torch.Tensor:
         t = self._as_tensor(value, what)
         if t.dim() != 2 or 0 in t.shape:
-            raise CoreInputError(f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}")
+            raise CoreInputError(
+                f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}"
+            )
         return t.to(self.device)
 
     def __repr__(self) -> str:

@@ -32,8 +32,9 @@ class ConfigError(NmhwError, ValueError):
     """A configuration value is invalid; the message lists which and why."""
 
     @classmethod
-    def from_validation(cls, exc: ValidationError, what: str,
-                        model: type[BaseModel] | None = None) -> ConfigError:
+    def from_validation(
+        cls, exc: ValidationError, what: str, model: type[BaseModel] | None = None
+    ) -> ConfigError:
         """One line from pydantic's several: each field, the value given, and what is allowed
         (for an unknown field, the ``model``'s fields)."""
         return cls(f"{what}: {validation_summary(exc, model)}")

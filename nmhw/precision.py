@@ -17,5 +17,7 @@ def native_bf16(device_type: str = "cpu") -> bool:
     """Whether bfloat16 matmuls are native (fast) on ``device_type``; ``torch.cpu`` has the probes."""
     if device_type == "cuda":
         return True
-    probes = (getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+    probes = (
+        getattr(torch.cpu, n, None) for n in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    )
     return any(p is not None and p() for p in probes)

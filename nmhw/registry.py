@@ -82,12 +82,16 @@ class Registry:
             try:
                 plugin = ep.load()
             except Exception as exc:  # a broken plugin must not hide the others
-                registry._problem(f"backend plugin {ep.name!r} ({ep.value}) failed to import: {exc!r}")
+                registry._problem(
+                    f"backend plugin {ep.name!r} ({ep.value}) failed to import: {exc!r}"
+                )
                 continue
             registry.add_plugin(ep.name, plugin, ep.dist)
         return registry
 
-    def add_plugin(self, plugin_name: str, plugin: object, dist: md.Distribution | None = None) -> None:
+    def add_plugin(
+        self, plugin_name: str, plugin: object, dist: md.Distribution | None = None
+    ) -> None:
         try:
             self.plugin_manager.register(plugin, name=plugin_name)
         except ValueError as exc:
@@ -102,18 +106,26 @@ class Registry:
             try:
                 classes = list(impl.function())
             except Exception as exc:
-                self._problem(f"backend plugin {plugin_name!r} raised in nmhw_register_backends: {exc!r}")
+                self._problem(
+                    f"backend plugin {plugin_name!r} raised in nmhw_register_backends: {exc!r}"
+                )
                 continue
             for core_class in classes:
                 self._add_backend(plugin_name, core_class, dist)
 
-    def _add_backend(self, plugin_name: str, core_class: object, dist: md.Distribution | None) -> None:
+    def _add_backend(
+        self, plugin_name: str, core_class: object, dist: md.Distribution | None
+    ) -> None:
         if not (isinstance(core_class, type) and issubclass(core_class, MVMCore)):
-            self._problem(f"backend plugin {plugin_name!r} returned {core_class!r}, not an MVMCore subclass")
+            self._problem(
+                f"backend plugin {plugin_name!r} returned {core_class!r}, not an MVMCore subclass"
+            )
             return
         name = getattr(core_class, "name", None)
         if not isinstance(name, str) or not name:
-            self._problem(f"backend plugin {plugin_name!r}: {core_class.__qualname__} has no 'name'")
+            self._problem(
+                f"backend plugin {plugin_name!r}: {core_class.__qualname__} has no 'name'"
+            )
             return
         doc = (core_class.__doc__ or "").strip().splitlines()
         info = BackendInfo(
@@ -125,7 +137,9 @@ class Registry:
             core_class=core_class,
         )
         if name in self._backends or name in self._conflicts:
-            claimants = self._conflicts.setdefault(name, [self._backends.pop(name)] if name in self._backends else [])
+            claimants = self._conflicts.setdefault(
+                name, [self._backends.pop(name)] if name in self._backends else []
+            )
             claimants.append(info)
             self._problem(self._conflict_message(name))
             return

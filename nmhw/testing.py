@@ -110,7 +110,7 @@ class CoreConformance:
         many = cores[0].matvec_many(iter(xs), **region)
         looped = [cores[1].matvec(x, **region) for x in xs]
         assert len(many) == len(xs)
-        for got, want in zip(many, looped):
+        for got, want in zip(many, looped, strict=True):
             assert got.shape == want.shape and torch.equal(got, want)
 
     def test_matvec_at_gains_gives_one_result_per_gain_and_keeps_the_gains(self, make_core):
@@ -148,7 +148,9 @@ class CoreConformance:
         assert torch.equal(restored.state_dict()["output_gain"], want)
         if core.describe().output_bits is None:  # exact outputs: the gain changes nothing
             x = self.weights((8, core.shape[0]), seed=5)
-            assert relative_error(core.matvec(x), x @ self.weights(core.shape, seed=6)) <= self.rtol(core)
+            assert relative_error(
+                core.matvec(x), x @ self.weights(core.shape, seed=6)
+            ) <= self.rtol(core)
 
     def test_regions_are_independent(self, make_core):
         core = make_core()
@@ -223,7 +225,7 @@ class CoreConformance:
 
     def test_deterministic_under_a_seed(self, make_core):
         a, b = self._exercise(make_core(seed=123)), self._exercise(make_core(seed=123))
-        for ta, tb in zip(a, b):
+        for ta, tb in zip(a, b, strict=True):
             assert torch.equal(ta, tb)
 
     def test_state_round_trip_is_exact(self, make_core, tmp_path):
@@ -234,7 +236,7 @@ class CoreConformance:
         restored.load_state_dict(load_state(path))
         assert restored.time_s == core.time_s
         assert restored.stats == core.stats
-        for ta, tb in zip(self._exercise(core), self._exercise(restored)):
+        for ta, tb in zip(self._exercise(core), self._exercise(restored), strict=True):
             assert torch.equal(ta, tb)
 
     # -------------------------------------------------------------- accounting

@@ -30,7 +30,9 @@ def omniglot_dir() -> Path:
     for candidate in ([Path(env) / "omniglot", Path(env)] if env else []) + [SHARED_OMNIGLOT]:
         if (candidate / "images_background.zip").exists():
             return candidate
-    pytest.skip("Omniglot not found: set NMHW_DATA_DIR or place the zips in ../shared/data/omniglot")
+    pytest.skip(
+        "Omniglot not found: set NMHW_DATA_DIR or place the zips in ../shared/data/omniglot"
+    )
 
 
 @pytest.fixture

@@ -22,6 +22,8 @@ def test_backends_table(capsys):
 def test_console_script_runs_with_json_logs():
     result = subprocess.run(
         [sys.executable, "-m", "nmhw", "--log-json", "--log-level", "debug", "backends", "--json"],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     )
     assert json.loads(result.stdout)  # logs go to stderr, never into the JSON on stdout

@@ -10,7 +10,10 @@ from nmhw.errors import ConfigError
 
 def test_values_are_json_when_they_parse():
     assert backend_options(["preset=pcmlike", "adc_headroom=2", "x=1e-3", "flag=true"]) == {
-        "preset": "pcmlike", "adc_headroom": 2, "x": 1e-3, "flag": True,
+        "preset": "pcmlike",
+        "adc_headroom": 2,
+        "x": 1e-3,
+        "flag": True,
     }
 
 
@@ -113,19 +116,44 @@ def test_a_remote_backend_is_labelled_by_the_hosted_backend_and_host():
 @pytest.mark.parametrize(
     ("prog", "argv", "needles"),
     [
-        ("nmhw", ["deploy", "--model", "l2l.models:omniglot_cnn", "--input-shape", "1,28,28",
-                  "--backend", "pcm:bogus=1"], ["bogus=1", "not an option (allowed: adc_headroom"]),
-        ("nmhw", ["deploy", "--model", "l2l.models:omniglot_cnn", "--input-shape", "1,28,28",
-                  "--backend", "quantized:weight_bits=99"],
-         ["weight_bits=99", "less than or equal to 16"]),
+        (
+            "nmhw",
+            [
+                "deploy",
+                "--model",
+                "l2l.models:omniglot_cnn",
+                "--input-shape",
+                "1,28,28",
+                "--backend",
+                "pcm:bogus=1",
+            ],
+            ["bogus=1", "not an option (allowed: adc_headroom"],
+        ),
+        (
+            "nmhw",
+            [
+                "deploy",
+                "--model",
+                "l2l.models:omniglot_cnn",
+                "--input-shape",
+                "1,28,28",
+                "--backend",
+                "quantized:weight_bits=99",
+            ],
+            ["weight_bits=99", "less than or equal to 16"],
+        ),
         ("nmhw", ["serve", "--port", "0", "--backend", "ideal:rows=0"], ["rows=0", "greater than"]),
-        ("l2l", ["eprop", "train", "--checkpoint-every-s", "0", "--run-dir", "{tmp}"],
-         ["checkpoint_every_s=0.0", "greater than 0"]),
+        (
+            "l2l",
+            ["eprop", "train", "--checkpoint-every-s", "0", "--run-dir", "{tmp}"],
+            ["checkpoint_every_s=0.0", "greater than 0"],
+        ),
     ],
     ids=["unknown-option", "out-of-range", "serve", "train-config"],
 )
-def test_invalid_options_are_one_line_naming_field_value_and_what_is_allowed(prog, argv, needles,
-                                                                            capsys, tmp_path):
+def test_invalid_options_are_one_line_naming_field_value_and_what_is_allowed(
+    prog, argv, needles, capsys, tmp_path
+):
     """Before: pydantic's 4-line message, with a URL."""
     main = nmhw_main if prog == "nmhw" else l2l_main
     assert main([a.replace("{tmp}", str(tmp_path / "run")) for a in argv]) == 1

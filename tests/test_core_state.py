@@ -47,9 +47,23 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         (lambda s: {**s, "time_s": float("inf")}, "time_s"),
         (lambda s: {**s, "time_s": -1.0}, "time_s"),
     ],
-    ids=["no-seed", "no-time", "no-stats", "no-generator", "short-generator", "str-generator",
-         "int-stats", "str-seed", "target-not-a-tensor", "short-gain", "zero-gain", "inf-gain",
-         "float64-gain", "inf-time", "negative-time"],
+    ids=[
+        "no-seed",
+        "no-time",
+        "no-stats",
+        "no-generator",
+        "short-generator",
+        "str-generator",
+        "int-stats",
+        "str-seed",
+        "target-not-a-tensor",
+        "short-gain",
+        "zero-gain",
+        "inf-gain",
+        "float64-gain",
+        "inf-time",
+        "negative-time",
+    ],
 )
 def test_a_damaged_state_is_a_state_error_and_changes_nothing(saved, damage, match):
     state, core = saved

@@ -20,16 +20,35 @@ def plugin_env(tmp_path_factory) -> dict[str, str]:
     """The example plugin installed in a private directory (not this environment)."""
     target = tmp_path_factory.mktemp("site")
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-         "--target", str(target), str(ROOT / "examples" / "plugin_backend")],
-        check=True, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(ROOT / "examples" / "plugin_backend"),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
     )
     return {**os.environ, "PYTHONPATH": str(target), "OMP_NUM_THREADS": "1", "COLUMNS": "160"}
 
 
 def _run(env, *argv) -> str:
-    done = subprocess.run([sys.executable, *argv], env=env, cwd=ROOT, capture_output=True,
-                          text=True, timeout=600, check=False)
+    done = subprocess.run(
+        [sys.executable, *argv],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return done.stdout
 
@@ -42,12 +61,30 @@ def test_examples_run_on_a_plugin_and_on_a_served_chip(plugin_env, omniglot_dir,
     with thread_server("pcm", cores=2) as server:
         remote = f"remote:url={server.url},token_file={token},fresh_session=true"
         host = server.url.removeprefix("tcp://")
-        out = _run(env, "examples/maml_omniglot.py", "--tasks", "1", "--backend", "noisy",
-                   "--backend", remote)
+        out = _run(
+            env,
+            "examples/maml_omniglot.py",
+            "--tasks",
+            "1",
+            "--backend",
+            "noisy",
+            "--backend",
+            remote,
+        )
         assert "noisy" in out and f"pcm @ {host}" in out and "step 4" in out
         plot = tmp_path / "paths.png"
-        out = _run(env, "examples/eprop_robot_arm.py", "--trajectories", "1", "--backend", "noisy",
-                   "--backend", remote, "--plot", str(plot))
+        out = _run(
+            env,
+            "examples/eprop_robot_arm.py",
+            "--trajectories",
+            "1",
+            "--backend",
+            "noisy",
+            "--backend",
+            remote,
+            "--plot",
+            str(plot),
+        )
         assert "software" in out and "noisy" in out and f"pcm @ {host}" in out
         assert plot.stat().st_size > 10_000
 

@@ -25,7 +25,6 @@ def test_atomic_write_keeps_the_umask_mode_and_never_sets_the_umask(tmp_path, mo
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io._UMASK
 
 
-
 WRITE_THEN_HANG = """
 import os, sys, time
 from nmhw import io
@@ -39,8 +38,9 @@ io.save_state({"x": 1}, sys.argv[1])
 
 def kill_during_write(path) -> list:
     """SIGKILL a real process in the middle of ``save_state(..., path)``; the temp files it left."""
-    proc = subprocess.Popen([sys.executable, "-c", WRITE_THEN_HANG, str(path)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WRITE_THEN_HANG, str(path)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline() == "writing\n"
     finally:

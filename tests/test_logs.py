@@ -17,8 +17,14 @@ SECRET = "secret-token-4f1d9a"
 @pytest.fixture
 def restore_loggers():
     names = ("nmhw", "l2l", "backends")
-    saved = {n: (logging.getLogger(n).handlers[:], logging.getLogger(n).level,
-                 logging.getLogger(n).propagate) for n in names}
+    saved = {
+        n: (
+            logging.getLogger(n).handlers[:],
+            logging.getLogger(n).level,
+            logging.getLogger(n).propagate,
+        )
+        for n in names
+    }
     yield
     for n, (handlers, level, propagate) in saved.items():
         logger = logging.getLogger(n)
@@ -26,8 +32,9 @@ def restore_loggers():
 
 
 @pytest.mark.parametrize("as_json", [False, True], ids=["console", "json"])
-def test_a_failed_request_logs_its_exception_but_not_the_token(as_json, capsys, monkeypatch,
-                                                                 restore_loggers):
+def test_a_failed_request_logs_its_exception_but_not_the_token(
+    as_json, capsys, monkeypatch, restore_loggers
+):
     """Before: the console traceback showed the frames' locals (the token among them), and JSON
     logs dropped the exception."""
     configure_logging("info", json=as_json)

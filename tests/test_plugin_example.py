@@ -18,9 +18,21 @@ def installed_example(tmp_path_factory) -> dict[str, str]:
     """Install the example distribution into a private target directory (not this environment)."""
     target = tmp_path_factory.mktemp("site")
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-         "--target", str(target), str(EXAMPLE)],
-        check=True, capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(EXAMPLE),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
     )
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")])
@@ -30,7 +42,10 @@ def installed_example(tmp_path_factory) -> dict[str, str]:
 def test_listed_by_nmhw_backends(installed_example):
     out = subprocess.run(
         [sys.executable, "-m", "nmhw", "backends", "--json"],
-        env=installed_example, capture_output=True, text=True, check=True,
+        env=installed_example,
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     by_name = {b["name"]: b for b in json.loads(out)}
     assert by_name["noisy"]["distribution"] == "nmhw-example-backend"
@@ -47,11 +62,20 @@ def test_usable_through_create_core_and_passes_conformance(installed_example):
         "assert torch.equal(core.matvec(torch.ones(1, 8)), torch.ones(1, 8) @ w)\n"
         "print(type(core).__module__)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], env=installed_example,
-                         capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=installed_example,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     assert out.strip() == "nmhw_example_backend"
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(EXAMPLE / "tests")],
-        env=installed_example, capture_output=True, text=True, cwd=EXAMPLE, check=False,
+        env=installed_example,
+        capture_output=True,
+        text=True,
+        cwd=EXAMPLE,
+        check=False,
     )
     assert result.returncode == 0, result.stdout + result.stderr

@@ -9,7 +9,15 @@ from backends.pcm.config import HERMES, PCMLIKE, PRESETS, DevicePreset, PCMConfi
 from backends.pcm.core import PCMCore
 from nmhw import hookimpl
 
-__all__ = ["HERMES", "PCMLIKE", "PRESETS", "DevicePreset", "PCMConfig", "PCMCore", "nmhw_register_backends"]
+__all__ = [
+    "HERMES",
+    "PCMLIKE",
+    "PRESETS",
+    "DevicePreset",
+    "PCMConfig",
+    "PCMCore",
+    "nmhw_register_backends",
+]
 
 
 @hookimpl

@@ -94,11 +94,17 @@ class HermesPreset(DevicePreset):
 
 
 PCMLIKE = PCMLikePreset(
-    name="pcmlike", g_max_uS=25.0, t0_s=20.0, t_read_s=250e-9,
+    name="pcmlike",
+    g_max_uS=25.0,
+    t0_s=20.0,
+    t_read_s=250e-9,
     prog_coeffs_uS=(0.26348, 1.9650, -1.1731),
 )
 HERMES = HermesPreset(
-    name="hermes", g_max_uS=20.7, t0_s=300.0, t_read_s=512e-9,
+    name="hermes",
+    g_max_uS=20.7,
+    t0_s=300.0,
+    t_read_s=512e-9,
     prog_coeffs_uS=(0.16603222, 4.71806468, -8.48101252, 4.68961419),
 )
 PRESETS: dict[str, DevicePreset] = {p.name: p for p in (PCMLIKE, HERMES)}
@@ -112,18 +118,22 @@ class PCMConfig(CoreConfig):
         4, description="4: x+G+, x-G+, x+G-, x-G- read with one voltage polarity; 1: one cycle"
     )
     one_phase_asymmetry: float = Field(
-        0.0, ge=0.0, lt=1.0,
+        0.0,
+        ge=0.0,
+        lt=1.0,
         description="relative conductance loss of devices read with reversed polarity (1-phase only)",
     )
     input_scaling: Literal["fixed", "dynamic"] = Field(
         "fixed", description="fixed: DAC full scale is ±1, clip outside; dynamic: per-vector max|x|"
     )
     array_dtype: Literal["auto", "float32", "bfloat16"] = Field(
-        "auto", description="precision of the array products (see backends/pcm/core.py): auto = "
+        "auto",
+        description="precision of the array products (see backends/pcm/core.py): auto = "
         "bfloat16 where native and the batch is large, else float32",
     )
     read_noise_draws: Literal["auto", "table", "fresh"] = Field(
-        "auto", description="table: each MVM takes its normal draws from a window at a random "
+        "auto",
+        description="table: each MVM takes its normal draws from a window at a random "
         "offset of a per-core table (see backends/pcm/core.py); fresh: new torch.randn draws; "
         "auto: table on CPU, where torch's serial normal generator would dominate an MVM, else fresh",
     )
@@ -143,7 +153,10 @@ class PCMConfig(CoreConfig):
         1.0, ge=0.0, description="multiplies the device-to-device spread σ_ν of the drift exponent"
     )
     nu_state_x: float | None = Field(
-        None, gt=0.0, le=1.0, description="draw every device's drift exponent as if its state "
+        None,
+        gt=0.0,
+        le=1.0,
+        description="draw every device's drift exponent as if its state "
         "were this G/g_max (None: its own state, as published); with nu_spread_scale=0 every "
         "device drifts alike, which a column correction undoes exactly (an ablation)",
     )

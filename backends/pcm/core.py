@@ -99,7 +99,9 @@ class _Effective:
     key: tuple[float, int, int]
     weights: torch.Tensor  # weight units, per cell
     variance: torch.Tensor  # read-noise variance, weight units², per cell
-    codes: torch.Tensor  # (2, rows, cols): weights / (DAC_MAX · lsb) and variance / (DAC_MAX · lsb)²
+    codes: (
+        torch.Tensor
+    )  # (2, rows, cols): weights / (DAC_MAX · lsb) and variance / (DAC_MAX · lsb)²
     pos_codes: torch.Tensor | None  # positive-pair part of codes[0] (1-phase asymmetry only)
     neg_codes: torch.Tensor | None
     lsb: torch.Tensor  # ADC step per column, weight units
@@ -124,7 +126,12 @@ class PCMCore(MVMCore):
 
     def __init__(self, config: PCMConfig | None = None, *, seed: int | None = None) -> None:
         super().__init__(config, seed=seed)
-        self.weight_bits, self.input_bits, self.output_bits, self.drifts = 4, DAC_BITS, ADC_BITS, True
+        self.weight_bits, self.input_bits, self.output_bits, self.drifts = (
+            4,
+            DAC_BITS,
+            ADC_BITS,
+            True,
+        )
         self.preset = self.config.device_preset
         devices = (4, *self.shape)  # [P_a, P_b, N_a, N_b]
         kw = {"device": self.device}
@@ -155,7 +162,9 @@ class PCMCore(MVMCore):
         on = w != 0
         x = (w[on].abs() / s[on] * level[on]).clamp_max(1.0)
         half = (x * (p.g_max_uS / device.DEVICES_PER_POLARITY)).repeat(device.DEVICES_PER_POLARITY)
-        g_pair, pulses, unconverged = device.program_and_verify(half, x.repeat(2), p, cfg, self.generator)
+        g_pair, pulses, unconverged = device.program_and_verify(
+            half, x.repeat(2), p, cfg, self.generator
+        )
         g_pair = g_pair.view(2, -1)
         nu_pair = device.draw_nu(x, p, cfg, self.generator)
 
@@ -204,7 +213,9 @@ class PCMCore(MVMCore):
         p, cfg = self.preset, self.config
         age = (self.time_s - self.programmed_at_s).clamp_min(0.0)
         g_now = self.g_prog_uS * device.drift_factor(age, self.nu, p)
-        pol = self.g_prog_uS.view(2, 2, *self.shape).sum(1) / p.g_max_uS  # programmed x per polarity
+        pol = (
+            self.g_prog_uS.view(2, 2, *self.shape).sum(1) / p.g_max_uS
+        )  # programmed x per polarity
         x_dev = pol.repeat_interleave(2, dim=0)
         sigma = device.read_sigma_uS(g_now, x_dev, age, p, cfg)
         to_w = self.w_scale / p.g_max_uS
@@ -252,9 +263,17 @@ class PCMCore(MVMCore):
         if not self._table_noise or n > NOISE_TABLE_SIZE:  # (a read() of more cells than it holds)
             return torch.randn(shape, generator=self.generator, device=self.device)
         if self._noise_table is None:
-            table_gen = torch.Generator(device=self.device).manual_seed(self.seed ^ _NOISE_TABLE_SALT)
-            self._noise_table = torch.randn(NOISE_TABLE_SIZE, generator=table_gen, device=self.device)
-        offset = int(torch.randint(NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device))
+            table_gen = torch.Generator(device=self.device).manual_seed(
+                self.seed ^ _NOISE_TABLE_SALT
+            )
+            self._noise_table = torch.randn(
+                NOISE_TABLE_SIZE, generator=table_gen, device=self.device
+            )
+        offset = int(
+            torch.randint(
+                NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device
+            )
+        )
         return self._noise_table[offset : offset + n].view(shape)
 
     # ------------------------------------------------------------------ MVM
@@ -296,7 +315,10 @@ class PCMCore(MVMCore):
         y = products[0]
         if eff.pos_codes is not None:  # 1-phase: reversed-polarity products conduct less
             a, q = self.config.one_phase_asymmetry, qq[0].float()
-            y += a * (q.clamp_min(0.0) @ eff.neg_codes[rows, cols] + (-q).clamp_min(0.0) @ eff.pos_codes[rows, cols])
+            y += a * (
+                q.clamp_min(0.0) @ eff.neg_codes[rows, cols]
+                + (-q).clamp_min(0.0) @ eff.pos_codes[rows, cols]
+            )
         if noise is not None:
             y.addcmul_(products[1].sqrt_(), noise)
         torch.addcmul(offset, y.clamp_(-ADC_MAX, ADC_MAX).round_(), gain, out=out)
@@ -332,8 +354,9 @@ class PCMCore(MVMCore):
         chunks = []  # per chunk: its start, array products and input scale
         for start in range(0, xt.shape[0], MVM_CHUNK):
             qq, in_scale = self._dac(xt[start : start + MVM_CHUNK], dtype)
-            chunks.append((start, torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float(),
-                           in_scale))
+            chunks.append(
+                (start, torch.bmm(qq, eff.block(rs, cs, qq.dtype, qq.shape[0])).float(), in_scale)
+            )
         ys = []
         for r in ratios:  # gain by gain, chunk by chunk: the noise draws of matvecs in a loop
             y = torch.empty((xt.shape[0], cs.stop - cs.start), device=self.device)
@@ -341,8 +364,14 @@ class PCMCore(MVMCore):
                 noisy = products.shape[0] == 2
                 noise = self._standard_normal(tuple(products.shape[1:])) if noisy else None
                 scaled = products * torch.stack((r, r * r))[: products.shape[0], None, :]
-                kernels.readout(scaled, noise, eff.out_gain[cs] / r, eff.out_offset[cs], in_scale,
-                                out=y[start : start + products.shape[1]])
+                kernels.readout(
+                    scaled,
+                    noise,
+                    eff.out_gain[cs] / r,
+                    eff.out_offset[cs],
+                    in_scale,
+                    out=y[start : start + products.shape[1]],
+                )
             ys.append(y)
         n, vectors = len(gains), len(gains) * xt.shape[0]
         counters = cost.mvm_counters(

@@ -32,7 +32,11 @@ _SQRT2 = math.sqrt(2.0)
 
 
 def program_and_verify(
-    target_uS: torch.Tensor, x: torch.Tensor, preset: DevicePreset, cfg: PCMConfig, gen: torch.Generator
+    target_uS: torch.Tensor,
+    x: torch.Tensor,
+    preset: DevicePreset,
+    cfg: PCMConfig,
+    gen: torch.Generator,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Program devices to ``target_uS`` (one device each); ``x`` is their polarity's G/g_max.
 
@@ -63,7 +67,9 @@ def program_and_verify(
     return g, pulses, active
 
 
-def draw_nu(x: torch.Tensor, preset: DevicePreset, cfg: PCMConfig, gen: torch.Generator) -> torch.Tensor:
+def draw_nu(
+    x: torch.Tensor, preset: DevicePreset, cfg: PCMConfig, gen: torch.Generator
+) -> torch.Tensor:
     """Drift exponents of the two devices of polarities at ``x``: shape (2, *x.shape)."""
     state = x if cfg.nu_state_x is None else torch.full_like(x, cfg.nu_state_x)
     mu, sd = preset.nu_mean(state), preset.nu_std(state) * cfg.nu_spread_scale
@@ -80,7 +86,11 @@ def drift_factor(age_s: torch.Tensor, nu: torch.Tensor, preset: DevicePreset) ->
 
 
 def read_sigma_uS(
-    g_now_uS: torch.Tensor, x_prog: torch.Tensor, age_s: torch.Tensor, preset: DevicePreset, cfg: PCMConfig
+    g_now_uS: torch.Tensor,
+    x_prog: torch.Tensor,
+    age_s: torch.Tensor,
+    preset: DevicePreset,
+    cfg: PCMConfig,
 ) -> torch.Tensor:
     """Per-device 1/f read-noise σ at the current age (fresh on every read)."""
     t = age_s + preset.t0_s

@@ -122,20 +122,34 @@ class Connection:
             self._close_monitor()
         return True
 
-    def call(self, op: str, *, core: int | None = None, args: dict[str, Any] | None = None,
-             arrays: tuple[Any, ...] = ()) -> Any:
+    def call(
+        self,
+        op: str,
+        *,
+        core: int | None = None,
+        args: dict[str, Any] | None = None,
+        arrays: tuple[Any, ...] = (),
+    ) -> Any:
         """Send one request and return its decoded result; raises the server's error if it refused."""
         return self.call_many(op, [(args, arrays)], core=core)[0]
 
-    def call_many(self, op: str, requests: Sequence[tuple[dict[str, Any] | None, tuple[Any, ...]]], *,
-                  core: int | None = None, window: int = 1) -> list[Any]:
+    def call_many(
+        self,
+        op: str,
+        requests: Sequence[tuple[dict[str, Any] | None, tuple[Any, ...]]],
+        *,
+        core: int | None = None,
+        window: int = 1,
+    ) -> list[Any]:
         """Requests of one op, given as ``(args, arrays)``, with up to ``window`` of them awaiting
         their replies at once, so the round trips overlap; the decoded results, in order.
 
         After a timeout only the requests still unanswered are resent (idempotent ops only). The
         first error reply raises its error; replies still on their way are dropped as stale later."""
         if window > 1 and op not in IDEMPOTENT_OPS:
-            raise ValueError(f"only idempotent operations may overlap; {op!r} changes the core: window=1")
+            raise ValueError(
+                f"only idempotent operations may overlap; {op!r} changes the core: window=1"
+            )
         messages = [self._message(op, core, args or {}, arrays) for args, arrays in requests]
         attempts = 1 + (self.retries if op in IDEMPOTENT_OPS else 0)
         replies: dict[int | None, tuple[Reply, list[Any]]] = {}
@@ -145,8 +159,15 @@ class Connection:
             for attempt in range(1, attempts + 1):
                 if self._exchange(messages, replies, window):
                     break
-                log.warning("remote_timeout", url=self.url, op=op, attempt=attempt, of=attempts,
-                            answered=len(replies), of_requests=len(messages))
+                log.warning(
+                    "remote_timeout",
+                    url=self.url,
+                    op=op,
+                    attempt=attempt,
+                    of=attempts,
+                    answered=len(replies),
+                    of_requests=len(messages),
+                )
                 self._socket.close()
                 self._socket = self._new_socket()
             else:
@@ -157,7 +178,9 @@ class Connection:
                 raise error_from_wire(header.error)
         return [decode_tree(replies[rid][0].result, replies[rid][1]) for rid, _ in messages]
 
-    def _message(self, op: str, core: int | None, args: dict[str, Any], arrays: tuple[Any, ...]) -> tuple[int, list[Any]]:
+    def _message(
+        self, op: str, core: int | None, args: dict[str, Any], arrays: tuple[Any, ...]
+    ) -> tuple[int, list[Any]]:
         """A fresh request id and the request's frames, refused here if over the server's limit."""
         rid = next(self._ids)
         header = {"v": PROTOCOL_VERSION, "id": rid, "op": op, "token": self._token, "core": core}
@@ -170,8 +193,12 @@ class Connection:
             )
         return rid, frames
 
-    def _exchange(self, messages: list[tuple[int, list[Any]]], replies: dict[int | None, tuple[Reply, list[Any]]],
-                  window: int) -> bool:
+    def _exchange(
+        self,
+        messages: list[tuple[int, list[Any]]],
+        replies: dict[int | None, tuple[Reply, list[Any]]],
+        window: int,
+    ) -> bool:
         """Send the messages not yet in ``replies``, at most ``window`` unanswered at a time, and
         collect their replies by id; False on a timeout, True when all are in or one is an error.
 

@@ -43,19 +43,29 @@ class RemoteConfig(CoreConfig):
         None, description="a file holding the token instead (keeps it out of saved configs)"
     )
     core: int | None = Field(
-        None, ge=0, description="index of the hosted core; None: the lowest one no other remote core "
+        None,
+        ge=0,
+        description="index of the hosted core; None: the lowest one no other remote core "
         "of this process uses (so `deploy(..., cores=2)` gets two distinct cores)",
     )
-    timeout_s: float = Field(10.0, gt=0, le=3600, description="wait for each reply at most this long")
-    retries: int = Field(3, ge=0, le=100, description="resends of idempotent requests after a timeout")
+    timeout_s: float = Field(
+        10.0, gt=0, le=3600, description="wait for each reply at most this long"
+    )
+    retries: int = Field(
+        3, ge=0, le=100, description="resends of idempotent requests after a timeout"
+    )
     requests_in_flight: int = Field(
-        4, ge=1, le=64, description="matvec_many keeps up to this many batches awaiting the server at once"
+        4,
+        ge=1,
+        le=64,
+        description="matvec_many keeps up to this many batches awaiting the server at once",
     )
     server_public_key_file: Path | None = Field(
         None, description="the server's CURVE public key file: encrypts the link (ZeroMQ's TLS)"
     )
     fresh_session: bool = Field(
-        False, description="start on a fresh hosted core seeded with this core's seed (sent in "
+        False,
+        description="start on a fresh hosted core seeded with this core's seed (sent in "
         "hello): runs with the same seeds give the same figures however long the server has been "
         "up, as local cores of the hosted backend would; what the hosted core held is discarded",
     )
@@ -65,7 +75,9 @@ class RemoteConfig(CoreConfig):
     def _tcp_url(cls, url: str) -> str:
         m = _URL.match(url.strip())
         if m is None or not 1 <= int(m.group(2)) <= 65535:
-            raise ValueError(f"url must be HOST:PORT or tcp://HOST:PORT (e.g. tcp://127.0.0.1:5555), got {url!r}")
+            raise ValueError(
+                f"url must be HOST:PORT or tcp://HOST:PORT (e.g. tcp://127.0.0.1:5555), got {url!r}"
+            )
         return f"tcp://{m.group(1)}:{int(m.group(2))}"
 
     @model_validator(mode="after")
@@ -97,7 +109,9 @@ class RemoteCore(MVMCore):
             token=config.bearer_token(),
             timeout_s=config.timeout_s,
             retries=config.retries,
-            server_public_key=None if key_file is None else load_curve_keys(key_file, secret=False)[0],
+            server_public_key=None
+            if key_file is None
+            else load_curve_keys(key_file, secret=False)[0],
         )
         seed = secrets.randbits(63) if seed is None else int(seed)
         try:
@@ -119,7 +133,9 @@ class RemoteCore(MVMCore):
         super().__init__(config, seed=seed)
 
     @staticmethod
-    def _fit(config: RemoteConfig, index: int, server: Hello) -> tuple[CoreDescription, RemoteConfig]:
+    def _fit(
+        config: RemoteConfig, index: int, server: Hello
+    ) -> tuple[CoreDescription, RemoteConfig]:
         """The hosted core's description, and ``config`` with its index and shape (refused if the
         shape asked for disagrees)."""
         d = CoreDescription.model_validate(server.descriptions[index])
@@ -132,7 +148,9 @@ class RemoteCore(MVMCore):
         return d, config.model_copy(update={"core": index, "rows": d.rows, "cols": d.cols})
 
     # ------------------------------------------------------------------ the server's core
-    def _call(self, op: str, args: dict[str, Any] | None = None, arrays: tuple[Any, ...] = ()) -> Any:
+    def _call(
+        self, op: str, args: dict[str, Any] | None = None, arrays: tuple[Any, ...] = ()
+    ) -> Any:
         return self.connection.call(op, core=self.config.core, args=args, arrays=arrays)
 
     def describe(self) -> CoreDescription:
@@ -151,7 +169,9 @@ class RemoteCore(MVMCore):
     def output_gain(self) -> torch.Tensor:
         return self._call("status")["output_gain"]
 
-    def program(self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True) -> ProgramReport:
+    def program(
+        self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True
+    ) -> ProgramReport:
         """Program a block on the server's core; it decides which cells change (``only_changed``)."""
         w = self._as_matrix(weights, "weights")
         rows = self._region((row, row + w.shape[0]), self.config.rows, "rows")
@@ -160,7 +180,9 @@ class RemoteCore(MVMCore):
         return ProgramReport.model_validate(self._call("program", args, (w,)))
 
     def _program(self, weights, rows, cols, mask):
-        raise NotImplementedError("RemoteCore.program sends whole blocks; the server's core applies the mask")
+        raise NotImplementedError(
+            "RemoteCore.program sends whole blocks; the server's core applies the mask"
+        )
 
     def matvec(self, x: Any, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
         """``x @ W[rows, cols]`` on the server's core (see ``matvec_many``): one request, unless
@@ -171,7 +193,9 @@ class RemoteCore(MVMCore):
             return self._call("matvec", _span_args(rs, cs, self.shape), (x,))
         return self.matvec_many((x,), rows=rs, cols=cs)[0]
 
-    def matvec_many(self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None) -> list[torch.Tensor]:
+    def matvec_many(
+        self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None
+    ) -> list[torch.Tensor]:
         """Independent batches on the server's core, up to ``requests_in_flight`` on their way at
         once, so their round trips overlap. A 2-D float32 CPU tensor is sent as it is: the hosted
         core checks it (shape, NaN) and its errors arrive as the same exceptions, so it is not
@@ -219,7 +243,9 @@ class RemoteCore(MVMCore):
         return self._call("read", _span_args(rows, cols, self.shape))
 
     def _matvec(self, x, rows, cols):
-        raise NotImplementedError("RemoteCore.matvec_many sends whole batches; the server's core runs them")
+        raise NotImplementedError(
+            "RemoteCore.matvec_many sends whole batches; the server's core runs them"
+        )
 
     def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
         span = None if cols == slice(0, self.config.cols) else [cols.start, cols.stop]
@@ -251,7 +277,12 @@ class RemoteCore(MVMCore):
 
 def _travels_as_is(x: Any) -> bool:
     """A 2-D float32 CPU tensor goes on the wire unconverted (the hosted core checks it)."""
-    return type(x) is torch.Tensor and x.dtype == torch.float32 and x.dim() == 2 and x.device.type == "cpu"
+    return (
+        type(x) is torch.Tensor
+        and x.dtype == torch.float32
+        and x.dim() == 2
+        and x.device.type == "cpu"
+    )
 
 
 def _span_args(rows: slice, cols: slice, shape: tuple[int, int]) -> dict[str, list[int] | None]:

@@ -287,19 +287,32 @@ def _comparisons(
         yield heading
         yield "|---|---|---|---|"
         for name in (n for n, a in ABLATIONS.items() if a.learner in ("", learner)):
-            cells = [cell(at(learner, path, False, name, "0")), cell(at(learner, path, True, name)),
-                     cell(at(learner, path, False, name))]
+            cells = [
+                cell(at(learner, path, False, name, "0")),
+                cell(at(learner, path, True, name)),
+                cell(at(learner, path, False, name)),
+            ]
             yield f"| {ABLATIONS[name].label or default_title} | " + " | ".join(cells) + " |"
 
     columns = f"| fresh chip | {oldest}, corrected | {oldest}, not corrected |"
     lines = [
         f"## The ablations at {oldest}, side by side",
         "",
-        *table("maml", maml, f"| {label} (MAML, after 4 updates) {columns}",
-               "as deployed: per-task batch norm, head fresh when read", acc),
+        *table(
+            "maml",
+            maml,
+            f"| {label} (MAML, after 4 updates) {columns}",
+            "as deployed: per-task batch norm, head fresh when read",
+            acc,
+        ),
         "",
-        *table("eprop", eprop, f"| e-prop (base / shoulder ω RMSE, end effector) {columns}",
-               "as deployed: update from the chip's first run", rmse),
+        *table(
+            "eprop",
+            eprop,
+            f"| e-prop (base / shoulder ω RMSE, end effector) {columns}",
+            "as deployed: update from the chip's first run",
+            rmse,
+        ),
     ]
     return [*lines, ""]
 

@@ -23,8 +23,14 @@ from l2l.training import command_history
 from nmhw.errors import StateError
 
 AUTHORS_PATH = "online_learning_robot/checkpoints/pretrained-weights.pickle"
-SHAPES = {"W_in_lsg": (53, 800), "W_rec_lsg": (800, 800), "W_out_lsg": (800, 250),
-          "W_in_trainee": (5, 250), "W_rec_trainee": (250, 250), "W_out_trainee": (250, 2)}
+SHAPES = {
+    "W_in_lsg": (53, 800),
+    "W_rec_lsg": (800, 800),
+    "W_out_lsg": (800, 250),
+    "W_in_trainee": (5, 250),
+    "W_rec_trainee": (250, 250),
+    "W_out_trainee": (250, 2),
+}
 
 
 def authors_state(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -33,7 +39,9 @@ def authors_state(path: str | os.PathLike[str]) -> dict[str, Any]:
     weights = read_authors_weights(path)
     shapes = {k: tuple(v.shape) for k, v in weights.items()}
     if shapes != SHAPES:
-        raise StateError(f"{path}: not the authors' robot-arm weights (variables {shapes}, expected {SHAPES})")
+        raise StateError(
+            f"{path}: not the authors' robot-arm weights (variables {shapes}, expected {SHAPES})"
+        )
     w = {k: torch.from_numpy(v) for k, v in weights.items()}
     trainee, lsg = Trainee(), LearningSignalGenerator()
     with torch.no_grad():
@@ -44,12 +52,24 @@ def authors_state(path: str | os.PathLike[str]) -> dict[str, Any]:
         lsg.w_out.copy_(w["W_out_lsg"])
     # the defaults are the authors' recipe (binary code, 249 steps); the source is a config field
     config = TrainConfig(imported_from=ImportedWeights.of(path, AUTHORS_PATH))
-    return {"format": FORMAT, "config": config.model_dump(), "command": "", "commands": [],
-            "trainee": trainee.state_dict(), "lsg": lsg.state_dict(), "optimizer": None,
-            "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
+    return {
+        "format": FORMAT,
+        "config": config.model_dump(),
+        "command": "",
+        "commands": [],
+        "trainee": trainee.state_dict(),
+        "lsg": lsg.state_dict(),
+        "optimizer": None,
+        "iteration": 0,
+        "wall_time_s": 0.0,
+        "history": {},
+        "task_rng": None,
+    }
 
 
-def import_authors(path: str | os.PathLike[str], out: str | os.PathLike[str], command: str = "") -> Path:
+def import_authors(
+    path: str | os.PathLike[str], out: str | os.PathLike[str], command: str = ""
+) -> Path:
     """Write the authors' weights at ``path`` as a bundle at ``out``."""
     state = authors_state(path)
     state["command"] = command

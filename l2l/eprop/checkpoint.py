@@ -22,8 +22,13 @@ FORMAT = "l2l.eprop.checkpoint/1"
 BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_onehot.pt"
 """The meta-trained checkpoint that ships with the package."""
 
-LEGACY_RECIPE = {"lr_from_iteration": 0, "alif_threshold_gradient": True, "clamp_angles_in_loss": True,
-                 "adam_eps": 1e-8, "lsg_readout_init": "normal"}
+LEGACY_RECIPE = {
+    "lr_from_iteration": 0,
+    "alif_threshold_gradient": True,
+    "clamp_angles_in_loss": True,
+    "adam_eps": 1e-8,
+    "lsg_readout_init": "normal",
+}
 """What a checkpoint from before these recipe fields trained with; a resume keeps it."""
 
 
@@ -42,15 +47,30 @@ def commands_of(state: dict[str, Any]) -> list[Any]:
 def describe(state: dict[str, Any]) -> dict[str, Any]:
     """What ``l2l eprop info`` shows: the recipe, progress, the rate in use and the provenance."""
     config = state.get("config", {})
-    facts = {"iteration": state.get("iteration"), "wall_time_h": round(state.get("wall_time_s", 0.0) / 3600, 2),
-             "batch": config.get("batch"), "lr_in_use": state.get("lr"),
-             "lr_schedule": {k: config.get(k) for k in ("lr", "lr_from_iteration", "lr_decay", "lr_decay_every")},
-             "task": config.get("task"),
-             "recipe": {k: config.get(k) for k in ("alif_threshold_gradient", "lsg_readout_init",
-                                                    "clamp_angles_in_loss", "adam_eps", "bf16_backward",
-                                                    "bf16_moments")},
-             "resumable": state.get("optimizer") is not None, "commands": commands_of(state),
-             "imported_from": config.get("imported_from")}
+    facts = {
+        "iteration": state.get("iteration"),
+        "wall_time_h": round(state.get("wall_time_s", 0.0) / 3600, 2),
+        "batch": config.get("batch"),
+        "lr_in_use": state.get("lr"),
+        "lr_schedule": {
+            k: config.get(k) for k in ("lr", "lr_from_iteration", "lr_decay", "lr_decay_every")
+        },
+        "task": config.get("task"),
+        "recipe": {
+            k: config.get(k)
+            for k in (
+                "alif_threshold_gradient",
+                "lsg_readout_init",
+                "clamp_angles_in_loss",
+                "adam_eps",
+                "bf16_backward",
+                "bf16_moments",
+            )
+        },
+        "resumable": state.get("optimizer") is not None,
+        "commands": commands_of(state),
+        "imported_from": config.get("imported_from"),
+    }
     return facts
 
 
@@ -65,10 +85,16 @@ def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerat
 def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write the shippable form of a training checkpoint, and its metadata beside it as JSON."""
     path = save_state({**state, "optimizer": None}, path)
-    meta = {k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")}
+    meta = {
+        k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")
+    }
     meta |= {k: state[k] for k in ("lr",) if k in state}
     meta["imported_from"] = state["config"].get("imported_from")
-    meta |= {"seed": state["config"]["seed"], "batch": state["config"]["batch"],
-             "encoding": state["config"]["task"]["encoding"], "format": FORMAT}
+    meta |= {
+        "seed": state["config"]["seed"],
+        "batch": state["config"]["batch"],
+        "encoding": state["config"]["task"]["encoding"],
+        "format": FORMAT,
+    }
     atomic_write_bytes(path.with_suffix(".json"), (json.dumps(meta, indent=2) + "\n").encode())
     return path

@@ -16,57 +16,104 @@ def register(sub: argparse._SubParsersAction) -> None:
     commands = parser.add_subparsers(dest="eprop_command", required=True, metavar="COMMAND")
 
     train = commands.add_parser("train", help="meta-train the LSG and the trainee (resumable)")
-    train.add_argument("--run-dir", default="runs/eprop", help="checkpoint directory (resumes from it)")
+    train.add_argument(
+        "--run-dir", default="runs/eprop", help="checkpoint directory (resumes from it)"
+    )
     # Unset options come from the run's checkpoint when it resumes, else from TrainConfig (SPEC §4).
     train.add_argument("--iterations", type=int, help="total outer iterations (100,000)")
     train.add_argument("--batch", type=int, help="trajectories per iteration (90)")
-    train.add_argument("--lr", type=float,
-                       help="Adam's learning rate from this run's first iteration on, decaying from there (1.5e-3)")
+    train.add_argument(
+        "--lr",
+        type=float,
+        help="Adam's learning rate from this run's first iteration on, decaying from there (1.5e-3)",
+    )
     train.add_argument("--lr-decay-every", type=int, help="iterations between ×0.99 decays (500)")
     train.add_argument("--seed", type=int, help="(0)")
-    train.add_argument("--encoding", choices=["onehot", "binary"],
-                       help="target position code for the LSG (binary, the authors')")
+    train.add_argument(
+        "--encoding",
+        choices=["onehot", "binary"],
+        help="target position code for the LSG (binary, the authors')",
+    )
     train.add_argument("--steps", type=int, help="1 ms steps per run (249, the authors')")
     flag = argparse.BooleanOptionalAction
-    train.add_argument("--threshold-gradient", action=flag, dest="alif_threshold_gradient",
-                       help="let the spike's gradient reach the LSG's adaptive thresholds (off, the authors')")
-    train.add_argument("--lsg-readout-init", choices=["normal", "glorot_uniform"],
-                       help="the LSG readout's initialisation, for a fresh run (glorot_uniform, the authors')")
-    train.add_argument("--clamp-angles", action=flag, dest="clamp_angles_in_loss",
-                       help="clip predicted angles at the joint limits in the loss (off, the authors')")
+    train.add_argument(
+        "--threshold-gradient",
+        action=flag,
+        dest="alif_threshold_gradient",
+        help="let the spike's gradient reach the LSG's adaptive thresholds (off, the authors')",
+    )
+    train.add_argument(
+        "--lsg-readout-init",
+        choices=["normal", "glorot_uniform"],
+        help="the LSG readout's initialisation, for a fresh run (glorot_uniform, the authors')",
+    )
+    train.add_argument(
+        "--clamp-angles",
+        action=flag,
+        dest="clamp_angles_in_loss",
+        help="clip predicted angles at the joint limits in the loss (off, the authors')",
+    )
     train.add_argument("--adam-eps", type=float, help="Adam's ε (1e-7, the authors')")
-    train.add_argument("--bf16-backward", action=flag,
-                       help="the LSG's backward recurrence in bfloat16: faster with AMX, not exact (off)")
+    train.add_argument(
+        "--bf16-backward",
+        action=flag,
+        help="the LSG's backward recurrence in bfloat16: faster with AMX, not exact (off)",
+    )
     train.add_argument("--checkpoint-every-s", type=float, help="(180)")
-    train.add_argument("--bf16-moments", action=flag,
-                       help="save Adam's moments in bfloat16: a checkpoint under 10 MB to commit (off)")
-    train.add_argument("--init-from", help="start from this checkpoint or bundle (when run-dir has none)")
+    train.add_argument(
+        "--bf16-moments",
+        action=flag,
+        help="save Adam's moments in bfloat16: a checkpoint under 10 MB to commit (off)",
+    )
+    train.add_argument(
+        "--init-from", help="start from this checkpoint or bundle (when run-dir has none)"
+    )
     train.add_argument("--bundle", help="also write the shippable bundle here at the end")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     _common(train)
     train.set_defaults(func=_train)
 
-    pack = commands.add_parser("bundle", help="write a run's latest checkpoint as the shippable bundle (< 5 MB, without Adam moments)")
+    pack = commands.add_parser(
+        "bundle",
+        help="write a run's latest checkpoint as the shippable bundle (< 5 MB, without Adam moments)",
+    )
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
     pack.set_defaults(func=_bundle)
 
-    imp = commands.add_parser("import", help="the authors' released weights (their pickle) as a bundle")
-    imp.add_argument("file", help="the authors' pretrained-weights.pickle (read without unpickling code)")
-    imp.add_argument("--out", required=True, help="where to write the bundle (.pt, with .json beside it)")
+    imp = commands.add_parser(
+        "import", help="the authors' released weights (their pickle) as a bundle"
+    )
+    imp.add_argument(
+        "file", help="the authors' pretrained-weights.pickle (read without unpickling code)"
+    )
+    imp.add_argument(
+        "--out", required=True, help="where to write the bundle (.pt, with .json beside it)"
+    )
     imp.set_defaults(func=_import)
 
-    info = commands.add_parser("info", help="what a checkpoint or bundle holds: recipe, iterations, rate, source")
-    info.add_argument("checkpoint", nargs="?", help="checkpoint or bundle (default: the bundled one)")
+    info = commands.add_parser(
+        "info", help="what a checkpoint or bundle holds: recipe, iterations, rate, source"
+    )
+    info.add_argument(
+        "checkpoint", nargs="?", help="checkpoint or bundle (default: the bundled one)"
+    )
     info.add_argument("--json", action="store_true", help="print it as JSON")
     info.set_defaults(func=_info)
 
-    evaluate = commands.add_parser("evaluate", help="one-shot learning of held-out targets on a backend")
-    evaluate.add_argument("--backend", default="ideal",
-                          help="'software', or a registered backend: NAME or NAME:KEY=VALUE,... (backend options)")
+    evaluate = commands.add_parser(
+        "evaluate", help="one-shot learning of held-out targets on a backend"
+    )
+    evaluate.add_argument(
+        "--backend",
+        default="ideal",
+        help="'software', or a registered backend: NAME or NAME:KEY=VALUE,... (backend options)",
+    )
     evaluate.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
     evaluate.add_argument("--trajectories", type=int, default=16)
-    evaluate.add_argument("--seed", type=int, default=1234, help="seeds the test targets and the cores")
+    evaluate.add_argument(
+        "--seed", type=int, default=1234, help="seeds the test targets and the cores"
+    )
     evaluate.add_argument("--json", action="store_true", help="print the results as JSON")
     add_backend_options(evaluate)
     add_age_options(evaluate)
@@ -75,13 +122,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     report = commands.add_parser("report", help="write docs/results-eprop.md and its figures")
     report.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
-    report.add_argument("--backends", nargs="+", default=None,
-                        help="backends to compare, NAME or NAME:KEY=VALUE,... (default: all registered)")
+    report.add_argument(
+        "--backends",
+        nargs="+",
+        default=None,
+        help="backends to compare, NAME or NAME:KEY=VALUE,... (default: all registered)",
+    )
     report.add_argument("--trajectories", type=int, default=16)
     report.add_argument("--seed", type=int, default=1234)
     report.add_argument("--output", default="docs/results-eprop.md")
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
-    report.add_argument("--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)")
+    report.add_argument(
+        "--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)"
+    )
     report.add_argument("--recipes", help="quote this saved output of benchmarks/eprop_recipes.py")
     _common(report)
     report.set_defaults(func=_report)
@@ -110,18 +163,38 @@ def _train(args: argparse.Namespace) -> int:
     task = {k: getattr(args, k) for k in ("encoding", "steps") if getattr(args, k) is not None}
     if task:
         given["task"] = {**base.get("task", TrainConfig().task.model_dump()), **task}
-    if given.get("lr", base.get("lr")) != base.get("lr"):  # a new rate holds from where this run starts
+    if given.get("lr", base.get("lr")) != base.get(
+        "lr"
+    ):  # a new rate holds from where this run starts
         given["lr_from_iteration"] = None
     config = TrainConfig(**{**(LEGACY_RECIPE if base else {}), **base, **given})
-    state = train(config, args.run_dir, device=args.device, init_from=args.init_from,
-                  progress=not args.no_progress, command=args.command_line)
+    state = train(
+        config,
+        args.run_dir,
+        device=args.device,
+        init_from=args.init_from,
+        progress=not args.no_progress,
+        command=args.command_line,
+    )
     if args.bundle and state["iteration"] >= config.iterations:
         bundle(state, args.bundle)
     return 0
 
 
-CONFIG_OPTIONS = ("iterations", "batch", "lr", "lr_decay_every", "seed", "checkpoint_every_s", "alif_threshold_gradient",
-                  "lsg_readout_init", "clamp_angles_in_loss", "adam_eps", "bf16_backward", "bf16_moments")
+CONFIG_OPTIONS = (
+    "iterations",
+    "batch",
+    "lr",
+    "lr_decay_every",
+    "seed",
+    "checkpoint_every_s",
+    "alif_threshold_gradient",
+    "lsg_readout_init",
+    "clamp_angles_in_loss",
+    "adam_eps",
+    "bf16_backward",
+    "bf16_moments",
+)
 """The train options that map one to one onto TrainConfig fields."""
 
 
@@ -140,7 +213,9 @@ def _import(args: argparse.Namespace) -> int:
     from l2l.eprop.authors import import_authors
 
     path = import_authors(args.file, args.out, command=args.command_line)
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): the authors' weights, binary code, 249 steps")
+    print(
+        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): the authors' weights, binary code, 249 steps"
+    )
     return 0
 
 
@@ -148,7 +223,11 @@ def _info(args: argparse.Namespace) -> int:
     from l2l.eprop.checkpoint import BUNDLED, describe, read_checkpoint
 
     facts = describe(read_checkpoint(args.checkpoint or BUNDLED))
-    print(json.dumps(facts, indent=2) if args.json else "\n".join(f"{k}: {v}" for k, v in facts.items()))
+    print(
+        json.dumps(facts, indent=2)
+        if args.json
+        else "\n".join(f"{k}: {v}" for k, v in facts.items())
+    )
     return 0
 
 
@@ -156,9 +235,16 @@ def _evaluate(args: argparse.Namespace) -> int:
     from l2l.eprop.evaluate import evaluate, format_result
 
     _threads(args)
-    result = evaluate(args.backend, checkpoint=args.checkpoint, trajectories=args.trajectories,
-                      seed=args.seed, device=args.device, backend_config=backend_config(args, {}),
-                      drift_s=args.drift_s, drift_correct=args.drift_correct)
+    result = evaluate(
+        args.backend,
+        checkpoint=args.checkpoint,
+        trajectories=args.trajectories,
+        seed=args.seed,
+        device=args.device,
+        backend_config=backend_config(args, {}),
+        drift_s=args.drift_s,
+        drift_correct=args.drift_correct,
+    )
     print(json.dumps(result.summary(), indent=2) if args.json else format_result(result))
     return 0
 
@@ -167,8 +253,16 @@ def _report(args: argparse.Namespace) -> int:
     from l2l.eprop.report import write_report
 
     _threads(args)
-    path = write_report(args.output, checkpoint=args.checkpoint, backends=args.backends,
-                        trajectories=args.trajectories, seed=args.seed, device=args.device,
-                        benchmark=args.benchmark, authors=args.authors, recipes=args.recipes)
+    path = write_report(
+        args.output,
+        checkpoint=args.checkpoint,
+        backends=args.backends,
+        trajectories=args.trajectories,
+        seed=args.seed,
+        device=args.device,
+        benchmark=args.benchmark,
+        authors=args.authors,
+        recipes=args.recipes,
+    )
     print(f"wrote {path}")
     return 0

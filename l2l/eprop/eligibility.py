@@ -50,7 +50,13 @@ def leaky_filter(x: torch.Tensor, decay: float, *, reverse: bool = False) -> tor
     return _LeakyFilter.apply(x, float(decay), reverse)
 
 
-def weight_change(u: torch.Tensor, psi: torch.Tensor, learning_signal: torch.Tensor, alpha: float, eta: float = ETA) -> torch.Tensor:
+def weight_change(
+    u: torch.Tensor,
+    psi: torch.Tensor,
+    learning_signal: torch.Tensor,
+    alpha: float,
+    eta: float = ETA,
+) -> torch.Tensor:
     """Δθ (batch, n_in + n, n) = −η Σ_t ū_tᵀ (ψ_t ⊙ L_t) from u (B, T, n_in + n), ψ and L (B, T, n)."""
     traces = leaky_filter(u, alpha)
     return -eta * torch.bmm(traces.transpose(1, 2), psi * learning_signal)

@@ -61,7 +61,9 @@ class EvaluationResult:
         return ((path - target) ** 2).sum(-1).mean(-1).sqrt() * 100  # (N,)
 
     def rmse_velocity(self, before: bool = False) -> torch.Tensor:
-        return self._rmse_velocity(self.omega_before if before else self.omega_after, self.tasks.omega)
+        return self._rmse_velocity(
+            self.omega_before if before else self.omega_after, self.tasks.omega
+        )
 
     def omega_rms(self, before: bool = False) -> torch.Tensor:
         """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to move."""
@@ -103,9 +105,17 @@ class EvaluationResult:
         }
 
 
-def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: str, seed: int,
-                      backend_config: dict[str, Any] | None, progress: bool, drift_s: float,
-                      drift_correct: bool, first_run: str):
+def _hardware_episode(
+    trainee: Trainee,
+    learning_signal: torch.Tensor,
+    backend: str,
+    seed: int,
+    backend_config: dict[str, Any] | None,
+    progress: bool,
+    drift_s: float,
+    drift_correct: bool,
+    first_run: str,
+):
     from nmhw.deploy import deploy  # the deployment API is the only way to the cores
 
     n_traj, steps = learning_signal.shape[:2]
@@ -115,13 +125,24 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
     u_range = torch.ones(1, theta.shape[0])  # u_t = [clock, spikes] lies in [0, 1]
     # That one vector is the inputs' range, not data to measure output gains on: those keep the
     # backend's own ranges.
-    chip = deploy(trainee, backend=backend, cores=1, seed=seed, calibration=u_range,
-                  calibrate_outputs=False, backend_config=backend_config or {}, progress=progress)
+    chip = deploy(
+        trainee,
+        backend=backend,
+        cores=1,
+        seed=seed,
+        calibration=u_range,
+        calibrate_outputs=False,
+        backend_config=backend_config or {},
+        progress=progress,
+    )
     layer = getattr(chip.model, LAYER)
 
     def run(batch: int, synapses=layer):
-        return simulate(group, [x[t].expand(batch, -1) for t in range(steps)],
-                        lambda d, z: synapses(torch.cat([d, z], -1)))
+        return simulate(
+            group,
+            [x[t].expand(batch, -1) for t in range(steps)],
+            lambda d, z: synapses(torch.cat([d, z], -1)),
+        )
 
     try:
         age = chip.age(drift_s, correct=drift_correct)
@@ -141,7 +162,15 @@ def _hardware_episode(trainee: Trainee, learning_signal: torch.Tensor, backend: 
         log.info("hardware_episode", backend=backend, trajectories=n_traj, stats=chip.stats())
     finally:
         chip.close()
-    return first.z, torch.cat(z2), torch.tensor(devices), weights_before, weights_after, age, computes_on
+    return (
+        first.z,
+        torch.cat(z2),
+        torch.tensor(devices),
+        weights_before,
+        weights_after,
+        age,
+        computes_on,
+    )
 
 
 def evaluate(
@@ -186,46 +215,76 @@ def evaluate(
             trainee.cpu()
             devices = torch.zeros(trajectories, dtype=torch.long)
             w0, w1 = ep.theta.cpu(), ep.theta_updated[0].cpu()
-            age = AgeReport(drift_s=drift_s, drift_corrected=False, chip_time_s=drift_s,
-                            backend_drifts=False)
+            age = AgeReport(
+                drift_s=drift_s, drift_corrected=False, chip_time_s=drift_s, backend_drifts=False
+            )
         else:
             name, options = backend_spec(backend)
             learning_signal, _ = lsg(tasks.lsg_input)
             config = {**options, **(backend_config or {})}
             z1, z2, devices, w0, w1, age, computes_on = _hardware_episode(
-                trainee, learning_signal, name, seed, config, progress, drift_s, drift_correct,
-                first_run)
+                trainee,
+                learning_signal,
+                name,
+                seed,
+                config,
+                progress,
+                drift_s,
+                drift_correct,
+                first_run,
+            )
             extra = {"computes_on": computes_on, "label": display_label(name, config, computes_on)}
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(
-        backend=backend, tasks=tasks, omega_before=omega_before, omega_after=omega_after,
+        backend=backend,
+        tasks=tasks,
+        omega_before=omega_before,
+        omega_after=omega_after,
         paths_m={n: a.execute(omega_after).end_effector_m for n, a in arms.items()},
         paths_before_m={n: a.execute(omega_before).end_effector_m for n, a in arms.items()},
-        devices_reprogrammed=devices, weights_before=w0, weights_after=w1,
+        devices_reprogrammed=devices,
+        weights_before=w0,
+        weights_after=w1,
         encoding=task_config.encoding,
-        extra={"checkpoint_iterations": int(state["iteration"]), "seed": seed,
-               "age": age.model_dump(),
-               **({"first_run": first_run} if first_run != "chip" else {}), **extra},
+        extra={
+            "checkpoint_iterations": int(state["iteration"]),
+            "seed": seed,
+            "age": age.model_dump(),
+            **({"first_run": first_run} if first_run != "chip" else {}),
+            **extra,
+        },
     )
 
 
 def format_result(result: EvaluationResult) -> str:
     """A short human-readable table of one evaluation."""
     s = result.summary()
-    lines = [(f"backend {s['backend']}: {s['trajectories']} held-out trajectories "
-             f"(checkpoint at {s['checkpoint_iterations']} iterations, {s['encoding']} position code)")]
+    lines = [
+        (
+            f"backend {s['backend']}: {s['trajectories']} held-out trajectories "
+            f"(checkpoint at {s['checkpoint_iterations']} iterations, {s['encoding']} position code)"
+        )
+    ]
     for label, vel, pos in (
-        ("before update", s["before_update"]["rmse_velocity"], s["before_update"]["rmse_position_cm_by_arm"]),
+        (
+            "before update",
+            s["before_update"]["rmse_velocity"],
+            s["before_update"]["rmse_position_cm_by_arm"],
+        ),
         ("after update ", s["rmse_velocity"], s["rmse_position_cm_by_arm"]),
     ):
         arms = ", ".join(f"{a} {v['mean']:.2f} ± {v['std']:.2f} cm" for a, v in pos.items())
-        lines.append(f"  {label}: ω RMSE base {vel[0]:.4f}, shoulder {vel[1]:.4f} rad/s; end effector {arms}")
+        lines.append(
+            f"  {label}: ω RMSE base {vel[0]:.4f}, shoulder {vel[1]:.4f} rad/s; end effector {arms}"
+        )
     sd = s["rmse_velocity_std"]
     lines.append(f"  ω RMSE std over trajectories: {sd[0]:.4f} / {sd[1]:.4f} rad/s")
     moved, target = s["before_update"]["omega_rms"], s["target_omega_rms"]
-    lines.append(f"  commanded ω RMS before the update: {moved[0]:.3f} / {moved[1]:.3f} rad/s "
-                 f"(targets {target[0]:.3f} / {target[1]:.3f})")
+    lines.append(
+        f"  commanded ω RMS before the update: {moved[0]:.3f} / {moved[1]:.3f} rad/s "
+        f"(targets {target[0]:.3f} / {target[1]:.3f})"
+    )
     lines.append(f"  devices re-programmed per update: {s['devices_reprogrammed']:.0f}")
     lines.append(f"  chip: {AgeReport(**s['age']).describe()}")
     return "\n".join(lines)

@@ -62,11 +62,15 @@ def run_episode(
     theta = trainee.theta()
     learning_signal, lsg_spikes = lsg(tasks.lsg_input, bf16_backward=bf16_backward)
     batch = len(tasks)
-    first = spiking_run((x @ theta[:CLOCK_NEURONS]).expand(batch, -1, -1), theta[CLOCK_NEURONS:], group)
+    first = spiking_run(
+        (x @ theta[:CLOCK_NEURONS]).expand(batch, -1, -1), theta[CLOCK_NEURONS:], group
+    )
     delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
     theta1 = apply_update(theta, delta)
     second = spiking_run(x @ theta1[:, :CLOCK_NEURONS], theta1[:, CLOCK_NEURONS:], group)
-    return Episode(learning_signal, lsg_spikes, first, theta, theta1, second, trainee.velocities(second.z))
+    return Episode(
+        learning_signal, lsg_spikes, first, theta, theta1, second, trainee.velocities(second.z)
+    )
 
 
 def rate_penalty(z: torch.Tensor, rate_hz: float) -> torch.Tensor:
@@ -85,7 +89,9 @@ def meta_loss(
     mse_omega = ((omega - tasks.omega) ** 2).mean()
     mse_position = ((position - tasks.position_m) ** 2).mean()
     trainee_z = torch.cat([episode.first.z, episode.second.z], 1)
-    regulariser = rate_penalty(trainee_z, TRAINEE_RATE_HZ) + rate_penalty(episode.lsg_spikes, LSG_RATE_HZ)
+    regulariser = rate_penalty(trainee_z, TRAINEE_RATE_HZ) + rate_penalty(
+        episode.lsg_spikes, LSG_RATE_HZ
+    )
     loss = LOSS_VELOCITY_WEIGHT * mse_omega + LOSS_POSITION_WEIGHT * mse_position + regulariser
     with torch.no_grad():
         rmse_joint = ((omega - tasks.omega) ** 2).mean((0, 1)).sqrt()

@@ -40,7 +40,9 @@ def _gaussian(generator: torch.Generator, *shape: int, scale: float) -> torch.Te
 class Trainee(nn.Module):
     """The network that learns a new trajectory from one e-prop update."""
 
-    def __init__(self, generator: torch.Generator | None = None, neurons: int = TRAINEE_NEURONS) -> None:
+    def __init__(
+        self, generator: torch.Generator | None = None, neurons: int = TRAINEE_NEURONS
+    ) -> None:
         super().__init__()
         g = generator or torch.Generator().manual_seed(0)
         self.group = NeuronGroup(neurons, v_th=TRAINEE_GROUP.v_th)
@@ -83,14 +85,18 @@ class LearningSignalGenerator(nn.Module):
         self.group = group
         self.w_in = nn.Parameter(_gaussian(g, LSG_INPUTS, n, scale=1 / math.sqrt(LSG_INPUTS)))
         self.w_rec = nn.Parameter(no_autapses(_gaussian(g, n, n, scale=1 / math.sqrt(n))))
-        if readout_init == "glorot_uniform":  # the authors' Keras default: U(±√(6 / (fan_in + fan_out)))
+        if (
+            readout_init == "glorot_uniform"
+        ):  # the authors' Keras default: U(±√(6 / (fan_in + fan_out)))
             limit = math.sqrt(6 / (n + signals))
             w_out = (torch.rand(n, signals, generator=g) * 2 - 1) * limit
         else:
             w_out = _gaussian(g, n, signals, scale=1 / math.sqrt(n))
         self.w_out = nn.Parameter(w_out)
 
-    def forward(self, lsg_input: torch.Tensor, *, bf16_backward: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, lsg_input: torch.Tensor, *, bf16_backward: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Learning signals L (B, T, 250) and the LSG's spikes (B, T, 800) for inputs (B, T, 53);
         ``bf16_backward``: see :func:`~l2l.eprop.recurrent.spiking_run`."""
         # time-major products: the spiking run keeps (T, B, n) storage and hands out (B, T, n) views

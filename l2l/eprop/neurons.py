@@ -52,7 +52,9 @@ class SpikeFunction(torch.autograd.Function):
 spike = SpikeFunction.apply
 
 
-def pseudo_derivative(v_scaled: torch.Tensor, v_th: float, refractory: torch.Tensor) -> torch.Tensor:
+def pseudo_derivative(
+    v_scaled: torch.Tensor, v_th: float, refractory: torch.Tensor
+) -> torch.Tensor:
     """ψ = dz/dv as e-prop uses it: λ·max(0, 1 − |v_scaled|)/v_th, zero while refractory."""
     psi = DAMPENING * torch.clamp(1.0 - v_scaled.abs(), min=0.0) / v_th
     return psi.masked_fill(refractory, 0.0)
@@ -105,7 +107,10 @@ def initial_state(group: NeuronGroup, batch: int, like: torch.Tensor) -> NeuronS
 
 
 def neuron_step(
-    group: NeuronGroup, state: NeuronState, current: torch.Tensor, adaptive: torch.Tensor | None = None
+    group: NeuronGroup,
+    state: NeuronState,
+    current: torch.Tensor,
+    adaptive: torch.Tensor | None = None,
 ) -> tuple[NeuronState, torch.Tensor]:
     """One 1 ms step given the synaptic current I_t; returns the new state and ψ_t.
 
@@ -123,5 +128,7 @@ def neuron_step(
     v_scaled = (v - spike_threshold) / group.v_th
     refractory = state.r > 0
     z = spike(v_scaled).masked_fill(refractory, 0.0)
-    r = torch.clamp(state.r + group.refractory_steps * z.detach() - 1.0, 0.0, group.refractory_steps)
+    r = torch.clamp(
+        state.r + group.refractory_steps * z.detach() - 1.0, 0.0, group.refractory_steps
+    )
     return NeuronState(v, z, r, b), pseudo_derivative(v_scaled, group.v_th, refractory)

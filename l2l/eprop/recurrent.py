@@ -52,14 +52,21 @@ def _recurrent(out: torch.Tensor, b: torch.Tensor, i: torch.Tensor, w: torch.Ten
     Spikes are sparse (10–20 Hz: 1–2 % of entries), so the rows of w of the neurons that spiked
     are gathered and summed instead of a dense product: the same sum in another order.
     """
-    rows = w.index_select(0, i) if w.dim() == 2 else w.flatten(0, 1).index_select(0, b * w.shape[1] + i)
+    rows = (
+        w.index_select(0, i)
+        if w.dim() == 2
+        else w.flatten(0, 1).index_select(0, b * w.shape[1] + i)
+    )
     out.index_add_(0, b, rows)
 
 
-def _spike_matrix(index: torch.Tensor, shape: tuple[int, int], like: torch.Tensor, coalesced: bool) -> torch.Tensor:
+def _spike_matrix(
+    index: torch.Tensor, shape: tuple[int, int], like: torch.Tensor, coalesced: bool
+) -> torch.Tensor:
     """A sparse COO matrix of ones at ``index`` (2, nnz), built from nonzero() (valid by construction)."""
-    return torch.sparse_coo_tensor(index, like.new_ones(index.shape[1]), shape,
-                                   check_invariants=False, is_coalesced=coalesced)
+    return torch.sparse_coo_tensor(
+        index, like.new_ones(index.shape[1]), shape, check_invariants=False, is_coalesced=coalesced
+    )
 
 
 class _SpikingRun(torch.autograd.Function):
@@ -87,7 +94,9 @@ class _SpikingRun(torch.autograd.Function):
         alpha, v_th, beta, n_ref = group.alpha, group.v_th, group.beta, group.refractory_steps
         ada = slice(n - group.n_adaptive, n)
         zs = torch.empty_like(cur)
-        v_minus_a = torch.empty_like(cur)  # v_t − A_t + v_th: the spike condition is v_minus_a > v_th
+        v_minus_a = torch.empty_like(
+            cur
+        )  # v_t − A_t + v_th: the spike condition is v_minus_a > v_th
         active = torch.empty_like(cur)  # 1.0 where not refractory (float: bool kernels are slower)
         bs = cur.new_empty(steps, batch, group.n_adaptive) if group.n_adaptive else None
         v = cur.new_zeros(batch, n)
@@ -115,8 +124,12 @@ class _SpikingRun(torch.autograd.Function):
         psi = (v_minus_a - v_th).div_(v_th).abs_().neg_().add_(1.0).clamp_(min=0.0)
         psi.mul_(DAMPENING / v_th).mul_(active)
         step = torch.cat([torch.full_like(traj, k) for k, (traj, _) in enumerate(spike_index)])
-        spikes = torch.stack([step * batch + torch.cat([traj for traj, _ in spike_index]),
-                              torch.cat([neuron for _, neuron in spike_index])])
+        spikes = torch.stack(
+            [
+                step * batch + torch.cat([traj for traj, _ in spike_index]),
+                torch.cat([neuron for _, neuron in spike_index]),
+            ]
+        )
         ctx.mark_non_differentiable(spikes)
         ctx.group, ctx.bf16_backward = group, bf16_backward
         ctx.save_for_backward(w_rec, zs, v_minus_a, active, bs, psi, spikes)
@@ -140,19 +153,29 @@ class _SpikingRun(torch.autograd.Function):
         if grad_psi is not None:
             v_scaled = (v_minus_a - v_th).div_(v_th)
             inside = (v_scaled.abs() < 1.0).to(active.dtype).mul_(active)
-            slope_term = grad_psi.transpose(0, 1) * v_scaled.sign_().mul_(inside).mul_(-DAMPENING / v_th**2)
+            slope_term = grad_psi.transpose(0, 1) * v_scaled.sign_().mul_(inside).mul_(
+                -DAMPENING / v_th**2
+            )
         grad_current = torch.empty_like(zs)
         delta = delta_b = None  # dL/dv_{t+1}, dL/db_{t+1}
         for t in range(steps - 1, -1, -1):
             if delta is None:
-                g = grad_z[t].clone(memory_format=torch.contiguous_format) if grad_z is not None else zs.new_zeros(batch, n)
+                g = (
+                    grad_z[t].clone(memory_format=torch.contiguous_format)
+                    if grad_z is not None
+                    else zs.new_zeros(batch, n)
+                )
             else:
                 if shared and ctx.bf16_backward:
                     g = torch.mm(delta.to(w_t.dtype), w_t).to(delta.dtype)
                     if grad_z is not None:
                         g.add_(grad_z[t])
                 elif shared:
-                    g = torch.mm(delta, w_t) if grad_z is None else torch.addmm(grad_z[t], delta, w_t)
+                    g = (
+                        torch.mm(delta, w_t)
+                        if grad_z is None
+                        else torch.addmm(grad_z[t], delta, w_t)
+                    )
                 else:
                     g = torch.bmm(delta.unsqueeze(1), w_t).squeeze(1)
                     if grad_z is not None:
@@ -163,10 +186,16 @@ class _SpikingRun(torch.autograd.Function):
             q = g.mul_(psi[t])
             if slope_term is not None:
                 q.add_(slope_term[t])
-            delta = grad_current[t].copy_(q) if delta is None else torch.add(q, delta, alpha=alpha, out=grad_current[t])
+            delta = (
+                grad_current[t].copy_(q)
+                if delta is None
+                else torch.add(q, delta, alpha=alpha, out=grad_current[t])
+            )
             if bs is not None:
                 # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset z_{t−1}·A_t
-                new_b = q[:, ada].clone() if group.threshold_gradient else torch.zeros_like(q[:, ada])
+                new_b = (
+                    q[:, ada].clone() if group.threshold_gradient else torch.zeros_like(q[:, ada])
+                )
                 if t > 0:
                     new_b.addcmul_(zs[t - 1, :, ada], delta[:, ada])
                 new_b.mul_(-beta)
@@ -186,7 +215,9 @@ def _spike_outer_sum(spikes: torch.Tensor, later: torch.Tensor, shape: torch.Siz
     steps, batch, n = later.shape
     rows, i = spikes[:, spikes[0] < steps * batch]  # z_0 … z_{T−2}: row t·B + b meets δ_{t+1}
     out_rows = i if len(shape) == 2 else rows % batch * n + i
-    prev = _spike_matrix(torch.stack([out_rows, rows]), (math.prod(shape[:-1]), steps * batch), later, False)
+    prev = _spike_matrix(
+        torch.stack([out_rows, rows]), (math.prod(shape[:-1]), steps * batch), later, False
+    )
     return torch.sparse.mm(prev, later.flatten(0, 1)).view(shape)
 
 
@@ -206,7 +237,9 @@ class _SpikeReadout(torch.autograd.Function):
         matrix, w = ctx.saved_tensors
         steps, batch, n = ctx.shape
         grad = grad.transpose(0, 1).reshape(steps * batch, -1)
-        grad_z = (grad @ w.T).view(steps, batch, n).transpose(0, 1) if ctx.needs_input_grad[0] else None
+        grad_z = (
+            (grad @ w.T).view(steps, batch, n).transpose(0, 1) if ctx.needs_input_grad[0] else None
+        )
         grad_w = torch.sparse.mm(matrix.t(), grad) if ctx.needs_input_grad[2] else None
         return grad_z, None, grad_w
 
@@ -217,7 +250,9 @@ def spike_readout(run: Run, w: torch.Tensor) -> torch.Tensor:
     return _SpikeReadout.apply(run.z, run.spikes, w)
 
 
-def spiking_run(current: torch.Tensor, w_rec: torch.Tensor, group: NeuronGroup, *, bf16_backward: bool = False) -> Run:
+def spiking_run(
+    current: torch.Tensor, w_rec: torch.Tensor, group: NeuronGroup, *, bf16_backward: bool = False
+) -> Run:
     """A LIF/ALIF population driven by ``current`` (B, T, n) with recurrent weights ``w_rec``
     ((n, n) shared, or (B, n, n) per trajectory; diagonal already zero), as one autograd node.
 

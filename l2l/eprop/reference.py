@@ -18,7 +18,9 @@ from l2l.eprop.recurrent import Run
 from l2l.eprop.task import TaskBatch, clock
 
 
-def straightforward_episode(trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch) -> Episode:
+def straightforward_episode(
+    trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch
+) -> Episode:
     batch, steps = tasks.omega.shape[:2]
     x = clock(steps).to(tasks.omega).expand(batch, -1, -1)
 
@@ -64,6 +66,15 @@ def straightforward_episode(trainee: Trainee, lsg: LearningSignalGenerator, task
         z2.append(state.z)
         omegas.append(omega)
 
-    stack = lambda xs: torch.stack(xs, 1)
-    return Episode(stack(signals), stack(lsg_z), Run(stack(z1), stack(psi1)), theta, theta1,
-                   Run(stack(z2), stack(z2)), stack(omegas))
+    def stack(xs):
+        return torch.stack(xs, 1)
+
+    return Episode(
+        stack(signals),
+        stack(lsg_z),
+        Run(stack(z1), stack(psi1)),
+        theta,
+        theta1,
+        Run(stack(z2), stack(z2)),
+        stack(omegas),
+    )

@@ -23,11 +23,18 @@ from nmhw import available_backends
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
 STUDY = {  # SPEC §4, 4 test trajectories
     "software (32 bit)": ("0.0381 ± 0.0070", "0.0363 ± 0.0057", "2.21 ± 1.10", "—"),
-    "PCM hardware": ("0.1274 ± 0.0811", "0.0668 ± 0.0079", "6.69 ± 3.40", "7.82 ± 2.50 (real robot)"),
+    "PCM hardware": (
+        "0.1274 ± 0.0811",
+        "0.0668 ± 0.0079",
+        "6.69 ± 3.40",
+        "7.82 ± 2.50 (real robot)",
+    ),
 }
 
 
-def _figures(results: dict[str, EvaluationResult], history: dict[str, list[float]], out: Path) -> list[str]:
+def _figures(
+    results: dict[str, EvaluationResult], history: dict[str, list[float]], out: Path
+) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -42,8 +49,9 @@ def _figures(results: dict[str, EvaluationResult], history: dict[str, list[float
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
     for j, joint in enumerate(("base", "shoulder")):
-        for col, (label, omega) in enumerate((("before the update", soft.omega_before),
-                                              ("after the update", soft.omega_after))):
+        for col, (label, omega) in enumerate(
+            (("before the update", soft.omega_before), ("after the update", soft.omega_after))
+        ):
             ax = axes[j, col]
             ax.plot(steps, soft.tasks.omega[0, :, j], "k", lw=2, label="target")
             ax.plot(steps, omega[0, :, j], label="software")
@@ -60,13 +68,17 @@ def _figures(results: dict[str, EvaluationResult], history: dict[str, list[float
     names.append("eprop_velocities.png")
 
     fig = plt.figure(figsize=(11, 5))
-    for k, (label, paths) in enumerate((("before the update", "paths_before_m"), ("after the update", "paths_m"))):
+    for k, (label, paths) in enumerate(
+        (("before the update", "paths_before_m"), ("after the update", "paths_m"))
+    ):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         target = soft.tasks.position_m[0] * 100
         ax.plot(*target.T, "k", lw=2, label="target")
         ax.plot(*(getattr(soft, paths)["kinematic"][0] * 100).T, label="software")
         ax.plot(*(getattr(hw, paths)["kinematic"][0] * 100).T, "--", label=hw_name)
-        ax.plot(*(getattr(hw, paths)["physical"][0] * 100).T, ":", label=f"simulated robot ({hw_name})")
+        ax.plot(
+            *(getattr(hw, paths)["physical"][0] * 100).T, ":", label=f"simulated robot ({hw_name})"
+        )
         ax.set_title(label)
         ax.set_xlabel("x [cm]")
         ax.set_ylabel("y [cm]")
@@ -84,7 +96,12 @@ def _figures(results: dict[str, EvaluationResult], history: dict[str, list[float
         values = (w / scale).flatten().clamp(-1, 1)
         hist = torch.histc(values, bins=5, min=-1, max=1) / values.numel()
         centres = (bins[:-1] + bins[1:]) / 2
-        axes[0].bar((centres + (-0.08 if label == "before" else 0.08)).tolist(), hist.tolist(), width=0.16, label=label)
+        axes[0].bar(
+            (centres + (-0.08 if label == "before" else 0.08)).tolist(),
+            hist.tolist(),
+            width=0.16,
+            label=label,
+        )
         sorted_v = values.sort().values
         axes[1].plot(sorted_v.tolist(), torch.linspace(0, 1, len(sorted_v)).tolist(), label=label)
     change = (hw.weights_after - hw.weights_before).flatten()
@@ -97,7 +114,9 @@ def _figures(results: dict[str, EvaluationResult], history: dict[str, list[float
     axes[1].set_ylabel("cumulative fraction")
     for ax in axes[:2]:
         ax.legend()
-    fig.suptitle(f"trainee θ (input + recurrent) on {hw_name}, before and after the one-shot update")
+    fig.suptitle(
+        f"trainee θ (input + recurrent) on {hw_name}, before and after the one-shot update"
+    )
     fig.tight_layout()
     fig.savefig(out / "eprop_weights.png", dpi=110)
     plt.close(fig)
@@ -127,28 +146,43 @@ def _pm(t: torch.Tensor, digits: int) -> str:
 
 
 def _table(results: dict[str, EvaluationResult]) -> list[str]:
-    rows = [("| run | ω RMSE base [rad/s] | ω RMSE shoulder [rad/s] | end effector, kinematic arm [cm] "
-            "| end effector, simulated robot [cm] | devices re-programmed per update |"),
-            "|---|---|---|---|---|---|"]
+    rows = [
+        (
+            "| run | ω RMSE base [rad/s] | ω RMSE shoulder [rad/s] | end effector, kinematic arm [cm] "
+            "| end effector, simulated robot [cm] | devices re-programmed per update |"
+        ),
+        "|---|---|---|---|---|---|",
+    ]
     for name, r in results.items():
         for before in (True, False):
             vel = r.rmse_velocity(before=before)
             label = f"{name}, {'before' if before else 'after'} the update"
-            devices = "—" if before or name == SOFTWARE else f"{float(r.devices_reprogrammed.float().mean()):,.0f}"
-            rows.append(f"| {label} | {_pm(vel[:, 0], 4)} | {_pm(vel[:, 1], 4)} | "
-                        f"{_pm(r.rmse_position_cm('kinematic', before), 2)} | "
-                        f"{_pm(r.rmse_position_cm('physical', before), 2)} | {devices} |")
+            devices = (
+                "—"
+                if before or name == SOFTWARE
+                else f"{float(r.devices_reprogrammed.float().mean()):,.0f}"
+            )
+            rows.append(
+                f"| {label} | {_pm(vel[:, 0], 4)} | {_pm(vel[:, 1], 4)} | "
+                f"{_pm(r.rmse_position_cm('kinematic', before), 2)} | "
+                f"{_pm(r.rmse_position_cm('physical', before), 2)} | {devices} |"
+            )
     for name, (b, s, cm, robot) in STUDY.items():
         rows.append(f"| study: {name} | {b} | {s} | {cm} | {robot} | — |")
     soft = results[SOFTWARE]
     moved, target = soft.omega_rms(before=True).mean(0), soft.target_omega_rms().mean(0)
     before = soft.rmse_velocity(before=True).mean(0)
-    rows += ["", (f"Before the update (no prior for the target; in the study the arm barely moves and "
-                  f"its RMSE is ≈ 0.6 rad/s): the software trainee's RMSE is {before[0]:.3f} / "
-                  f"{before[1]:.3f} rad/s (base / shoulder), against {target[0]:.3f} / {target[1]:.3f} "
-                  f"rad/s for an arm that does not move at all (the targets' RMS); it commands an ω RMS "
-                  f"of {moved[0]:.3f} / {moved[1]:.3f} rad/s, {moved[0] / target[0]:.0%} / "
-                  f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target (the trainee sees only the clock).")]
+    rows += [
+        "",
+        (
+            f"Before the update (no prior for the target; in the study the arm barely moves and "
+            f"its RMSE is ≈ 0.6 rad/s): the software trainee's RMSE is {before[0]:.3f} / "
+            f"{before[1]:.3f} rad/s (base / shoulder), against {target[0]:.3f} / {target[1]:.3f} "
+            f"rad/s for an arm that does not move at all (the targets' RMS); it commands an ω RMS "
+            f"of {moved[0]:.3f} / {moved[1]:.3f} rad/s, {moved[0] / target[0]:.0%} / "
+            f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target (the trainee sees only the clock)."
+        ),
+    ]
     return rows
 
 
@@ -163,34 +197,57 @@ def _speed(benchmark: str | os.PathLike[str] | None) -> list[str]:
     )
 
 
-AUTHORS_IN_THEIR_CODE = ("0.051 / 0.044 rad/s and 2.37 cm on the 461 of 900 targets that stay within "
-                         "the joint limits (software; shared/authors-checkpoints/README.md)")
+AUTHORS_IN_THEIR_CODE = (
+    "0.051 / 0.044 rad/s and 2.37 cm on the 461 of 900 targets that stay within "
+    "the joint limits (software; shared/authors-checkpoints/README.md)"
+)
 
 
-def _evaluate_all(checkpoint: str | os.PathLike[str], backends: list[str], trajectories: int, seed: int,
-                  device: str) -> dict[str, EvaluationResult]:
-    return {b: evaluate(b, checkpoint=checkpoint, trajectories=trajectories, seed=seed, device=device)
-            for b in [SOFTWARE, *backends]}
+def _evaluate_all(
+    checkpoint: str | os.PathLike[str],
+    backends: list[str],
+    trajectories: int,
+    seed: int,
+    device: str,
+) -> dict[str, EvaluationResult]:
+    return {
+        b: evaluate(b, checkpoint=checkpoint, trajectories=trajectories, seed=seed, device=device)
+        for b in [SOFTWARE, *backends]
+    }
 
 
-def _authors_section(authors: str | os.PathLike[str] | None, backends: list[str], trajectories: int,
-                     seed: int, device: str) -> list[str]:
+def _authors_section(
+    authors: str | os.PathLike[str] | None,
+    backends: list[str],
+    trajectories: int,
+    seed: int,
+    device: str,
+) -> list[str]:
     """The authors' released weights (a bundle of ``l2l eprop import``) on the same targets."""
     if authors is None:
         return []
     results = _evaluate_all(authors, backends, trajectories, seed, device)
-    return ["## The authors' released weights, in our code", "",
-            (f"`{authors}`, written by `l2l eprop import ../shared/authors-checkpoints/robot-eprop.pickle "
-             f"--out {authors}` (their binary code, 249 steps), on the same {trajectories} held-out "
-             f"targets. Their own code gives {AUTHORS_IN_THEIR_CODE}."), "",
-            *_table(results), ""]
+    return [
+        "## The authors' released weights, in our code",
+        "",
+        (
+            f"`{authors}`, written by `l2l eprop import ../shared/authors-checkpoints/robot-eprop.pickle "
+            f"--out {authors}` (their binary code, 249 steps), on the same {trajectories} held-out "
+            f"targets. Their own code gives {AUTHORS_IN_THEIR_CODE}."
+        ),
+        "",
+        *_table(results),
+        "",
+    ]
 
 
 def _recipes_section(recipes: str | os.PathLike[str] | None) -> list[str]:
     section = quoted_benchmark(
-        recipes, "Recipes side by side",
+        recipes,
+        "Recipes side by side",
         "Short runs from one seed on one target stream, each recipe a set of `TrainConfig` fields, "
-        "as printed by `benchmarks/eprop_recipes.py` (its first line gives the run's size):")
+        "as printed by `benchmarks/eprop_recipes.py` (its first line gives the run's size):",
+    )
     return section + (["![eprop_recipes.png](figures/eprop_recipes.png)", ""] if section else [])
 
 
@@ -218,8 +275,11 @@ def write_report(
     figures = _figures(results, state.get("history", {}), output.parent / "figures")
     encoding = results[SOFTWARE].encoding
     config = state["config"]
-    command = shlex.join(["l2l", *sys.argv[1:]]) if Path(sys.argv[0]).name == "l2l" else (
-        f"l2l eprop report --checkpoint {source} --trajectories {trajectories} --seed {seed}")
+    command = (
+        shlex.join(["l2l", *sys.argv[1:]])
+        if Path(sys.argv[0]).name == "l2l"
+        else (f"l2l eprop report --checkpoint {source} --trajectories {trajectories} --seed {seed}")
+    )
     try:
         shown = source.resolve().relative_to(Path.cwd())
     except ValueError:
@@ -227,48 +287,68 @@ def write_report(
     lines = [
         "# Natural e-prop: one-shot robot-arm learning — results",
         "",
-        (f"Generated by `{command}` on {platform.node() or 'this machine'} "
-        f"(torch {torch.__version__}, {torch.get_num_threads()} CPU thread(s)). "
-        "Machine: 2-core CPU dev machine, torch CPU build."),
+        (
+            f"Generated by `{command}` on {platform.node() or 'this machine'} "
+            f"(torch {torch.__version__}, {torch.get_num_threads()} CPU thread(s)). "
+            "Machine: 2-core CPU dev machine, torch CPU build."
+        ),
         "",
         "## The checkpoint",
         "",
         f"- file: `{shown}`; meta-trained by "
         + ", then ".join(format_command(c) for c in command_history(commands_of(state), 0, "")),
-        (f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch {config['batch']} "
-        f"({state['iteration'] * config['batch']:,} trajectories), {state['wall_time_s'] / 3600:.2f} h of "
-        "training wall time (2-core CPU dev machine shared with other jobs, 1 torch thread)"),
+        (
+            f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch {config['batch']} "
+            f"({state['iteration'] * config['batch']:,} trajectories), {state['wall_time_s'] / 3600:.2f} h of "
+            "training wall time (2-core CPU dev machine shared with other jobs, 1 torch thread)"
+        ),
         f"- position code of the LSG's input: **{encoding}**"
-        + (" (16 one-hot regions per axis, the text's code)" if encoding == "onehot" else " (the authors' 16-bit code)"),
-        ("- the study's schedule is 100,000 iterations × 90 trajectories: "
-        "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --threads 1 --bf16-moments --run-dir runs/eprop-study` (its checkpoint is committed there, so a fresh machine resumes it) "
-        "(100,000 × the batch-90 seconds per iteration of the speed section below; resumable; "
-        "`torchrun --nproc-per-node N $(which l2l) eprop train …` splits each batch over processes)"),
+        + (
+            " (16 one-hot regions per axis, the text's code)"
+            if encoding == "onehot"
+            else " (the authors' 16-bit code)"
+        ),
+        (
+            "- the study's schedule is 100,000 iterations × 90 trajectories: "
+            "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --threads 1 --bf16-moments --run-dir runs/eprop-study` (its checkpoint is committed there, so a fresh machine resumes it) "
+            "(100,000 × the batch-90 seconds per iteration of the speed section below; resumable; "
+            "`torchrun --nproc-per-node N $(which l2l) eprop train …` splits each batch over processes)"
+        ),
         "",
         f"## One-shot learning of {trajectories} held-out targets (seed {seed})",
         "",
-        ("Mean ± std over trajectories; per trajectory the RMSE over its 250 steps. Targets are redrawn "
-        "when they would leave the joint limits (SPEC §4a [interp]), so every target is executable. "
-        "On each backend the trainee's θ_in and θ_rec (5 + 250 rows × 250 columns) sit on one core, "
-        "both 250 ms runs use the core, and only changed cells are re-programmed for the update."),
+        (
+            "Mean ± std over trajectories; per trajectory the RMSE over its 250 steps. Targets are redrawn "
+            "when they would leave the joint limits (SPEC §4a [interp]), so every target is executable. "
+            "On each backend the trainee's θ_in and θ_rec (5 + 250 rows × 250 columns) sit on one core, "
+            "both 250 ms runs use the core, and only changed cells are re-programmed for the update."
+        ),
         "",
         *_table(results),
         "",
-        ("The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
-        f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's iterations "
-        f"(at a batch of {config['batch']} instead of 90), so compare the trend, not the endpoint."),
+        (
+            "The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
+            f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's iterations "
+            f"(at a batch of {config['batch']} instead of 90), so compare the trend, not the endpoint."
+        ),
         "",
         "## Figures",
         "",
         *[f"![{n}](figures/{n})" for n in figures],
         "",
-        ("- `eprop_velocities.png`: target angular velocities of the first held-out trajectory with the "
-        "trainee's output before and after the one-shot update (software and hardware; the study's Fig. 3e)."),
-        ("- `eprop_trajectories.png`: the end effector's 3-D path — target, software, hardware, and the "
-        "simulated physical arm executing the hardware's commands (the study's Fig. 3f)."),
-        ("- `eprop_weights.png`: the trainee's weights as the core holds them before and after the "
-        "update (first trajectory), normalised to the largest |w|, in five bins, cumulatively, and the "
-        "changes of the re-programmed cells."),
+        (
+            "- `eprop_velocities.png`: target angular velocities of the first held-out trajectory with the "
+            "trainee's output before and after the one-shot update (software and hardware; the study's Fig. 3e)."
+        ),
+        (
+            "- `eprop_trajectories.png`: the end effector's 3-D path — target, software, hardware, and the "
+            "simulated physical arm executing the hardware's commands (the study's Fig. 3f)."
+        ),
+        (
+            "- `eprop_weights.png`: the trainee's weights as the core holds them before and after the "
+            "update (first trajectory), normalised to the largest |w|, in five bins, cumulatively, and the "
+            "changes of the re-programmed cells."
+        ),
         "- `eprop_training.png`: meta-loss and ω RMSE after the update during meta-training.",
         "",
         *_authors_section(authors, chosen, trajectories, seed, device),
@@ -276,16 +356,24 @@ def write_report(
         *_speed(benchmark),
         "## Interpretations made here",
         "",
-        ("- Kinematics, target generator (Wiener increments N(0, 0.065²), periodic Hann window of 120 "
-        "steps normalised to sum 1, integration step 0.01, base ±130°, shoulder ±70°) as in SPEC §4a. "
-        "Hann padding: ⌊M/2⌋ = 60 zeros in front, the reversed last 59 values behind."),
-        ("- Position code: a one-hot neuron (and the clock) fires every 10th step (100 Hz), in phase "
-        "with the clock; the workspace box that is split into 16 regions per axis is the range the tip "
-        "reaches within the joint limits."),
-        ("- Each trial starts from rest (v = z = 0, readout 0) in both runs. The LSG always runs in "
-        "software on the host; the update uses the spikes and ψ of the hardware run."),
-        ("- The simulated physical arm is a damped second-order joint model (ω_n = 8 rad/s, ζ = 0.7, "
-        "each command held 250 ms, 12-bit encoders) — a model of settling, not a fit to the real arm."),
+        (
+            "- Kinematics, target generator (Wiener increments N(0, 0.065²), periodic Hann window of 120 "
+            "steps normalised to sum 1, integration step 0.01, base ±130°, shoulder ±70°) as in SPEC §4a. "
+            "Hann padding: ⌊M/2⌋ = 60 zeros in front, the reversed last 59 values behind."
+        ),
+        (
+            "- Position code: a one-hot neuron (and the clock) fires every 10th step (100 Hz), in phase "
+            "with the clock; the workspace box that is split into 16 regions per axis is the range the tip "
+            "reaches within the joint limits."
+        ),
+        (
+            "- Each trial starts from rest (v = z = 0, readout 0) in both runs. The LSG always runs in "
+            "software on the host; the update uses the spikes and ψ of the hardware run."
+        ),
+        (
+            "- The simulated physical arm is a damped second-order joint model (ω_n = 8 rad/s, ζ = 0.7, "
+            "each command held 250 ms, 12-bit encoders) — a model of settling, not a fit to the real arm."
+        ),
         "",
     ]
     output.parent.mkdir(parents=True, exist_ok=True)

@@ -40,11 +40,11 @@ class TaskConfig(BaseModel):
     increment_std: float = Field(0.65 * math.sqrt(0.01), gt=0, description="Wiener step std, rad/s")
     hann_length: int = Field(120, ge=2, description="smoothing window length M, steps")
     encoding: Literal["onehot", "binary"] = Field(
-        "onehot", description="position code: 16 one-hot regions per axis, or the authors' 16-bit "
-        "binary code (least significant bit first)"
+        "onehot",
+        description="position code: 16 one-hot regions per axis, or the authors' 16-bit "
+        "binary code (least significant bit first)",
     )
     resample_unsafe: bool = Field(True, description="redraw targets that leave the joint limits")
-
 
 
 @dataclass(frozen=True)
@@ -57,11 +57,15 @@ class TaskBatch:
     lsg_input: torch.Tensor  # (B, T, 53) clock + position code spikes
 
     def to(self, device: torch.device | str) -> TaskBatch:
-        return TaskBatch(*(t.to(device) for t in (self.omega, self.angles, self.position_m, self.lsg_input)))
+        return TaskBatch(
+            *(t.to(device) for t in (self.omega, self.angles, self.position_m, self.lsg_input))
+        )
 
     def select(self, index: slice | torch.Tensor) -> TaskBatch:
         """The trajectories at ``index`` (a slice or index tensor)."""
-        return TaskBatch(*(t[index] for t in (self.omega, self.angles, self.position_m, self.lsg_input)))
+        return TaskBatch(
+            *(t[index] for t in (self.omega, self.angles, self.position_m, self.lsg_input))
+        )
 
     def __len__(self) -> int:
         return self.omega.shape[0]
@@ -102,7 +106,9 @@ def _velocities(n: int, config: TaskConfig, generator: torch.Generator) -> torch
     return hann_smooth(raw, config.hann_length).clamp(-math.pi, math.pi)
 
 
-def _joint_targets(n: int, limit: float, config: TaskConfig, generator: torch.Generator) -> torch.Tensor:
+def _joint_targets(
+    n: int, limit: float, config: TaskConfig, generator: torch.Generator
+) -> torch.Tensor:
     """(n, T) velocities of one joint whose integrated angle stays within ±limit."""
     if not config.resample_unsafe:
         return _velocities(n, config, generator)
@@ -115,7 +121,9 @@ def _joint_targets(n: int, limit: float, config: TaskConfig, generator: torch.Ge
         have += kept[-1].shape[0]
         if have == n:
             return torch.cat(kept)
-    raise RuntimeError("could not draw safe targets; the task settings leave almost no safe trajectory")
+    raise RuntimeError(
+        "could not draw safe targets; the task settings leave almost no safe trajectory"
+    )
 
 
 def position_code(position_m: torch.Tensor, encoding: str) -> torch.Tensor:
@@ -146,6 +154,7 @@ def sample_tasks(n: int, generator: torch.Generator, config: TaskConfig | None =
     angles = INTEGRATION_STEP * torch.cumsum(omega, dim=-2)
     position = forward_kinematics(angles)
     lsg_input = torch.cat(
-        [clock(config.steps).expand(n, -1, -1), position_code(position.float(), config.encoding)], -1
+        [clock(config.steps).expand(n, -1, -1), position_code(position.float(), config.encoding)],
+        -1,
     )
     return TaskBatch(omega.float(), angles.float(), position.float(), lsg_input)

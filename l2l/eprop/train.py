@@ -55,26 +55,40 @@ class TrainConfig(BaseModel):
     batch: int = Field(90, ge=1, description="trajectories per outer iteration")
     lr: float = Field(1.5e-3, gt=0, description="Adam's rate at iteration lr_from_iteration")
     lr_from_iteration: int | None = Field(
-        None, ge=0, description="where the rate is lr and its decay starts (None: where this run "
-        "starts, or the resumed state's own point if it ran at this lr)")
+        None,
+        ge=0,
+        description="where the rate is lr and its decay starts (None: where this run "
+        "starts, or the resumed state's own point if it ran at this lr)",
+    )
     lr_decay: float = Field(0.99, gt=0, le=1)
     lr_decay_every: int = Field(500, ge=1, description="iterations between lr decays")
-    adam_eps: float = Field(1e-7, gt=0, description="Adam's ε (the authors' Keras value; torch's is 1e-8)")
+    adam_eps: float = Field(
+        1e-7, gt=0, description="Adam's ε (the authors' Keras value; torch's is 1e-8)"
+    )
     seed: int = 0
     task: TaskConfig = AUTHORS_TASK
     alif_threshold_gradient: bool = Field(
-        False, description="let the spike's gradient reach the LSG's adaptive thresholds (the authors stop it)")
-    lsg_readout_init: ReadoutInit = Field("glorot_uniform", description="the LSG readout's initialisation")
+        False,
+        description="let the spike's gradient reach the LSG's adaptive thresholds (the authors stop it)",
+    )
+    lsg_readout_init: ReadoutInit = Field(
+        "glorot_uniform", description="the LSG readout's initialisation"
+    )
     clamp_angles_in_loss: bool = Field(
-        False, description="clip the integrated predicted angles at the joint limits in the loss")
+        False, description="clip the integrated predicted angles at the joint limits in the loss"
+    )
     bf16_backward: bool = Field(
-        False, description="the LSG's backward recurrence in bfloat16 (faster with AMX; not exact)")
+        False, description="the LSG's backward recurrence in bfloat16 (faster with AMX; not exact)"
+    )
     checkpoint_every_s: float = Field(180.0, gt=0, description="seconds between checkpoints")
     imported_from: ImportedWeights | None = Field(
-        None, description="the released weights this state started from (l2l eprop import)")
+        None, description="the released weights this state started from (l2l eprop import)"
+    )
     bf16_moments: bool = Field(
-        False, description="save Adam's moments in bfloat16 (a checkpoint under 10 MB; a resume is then "
-        "not bitwise exact)")
+        False,
+        description="save Adam's moments in bfloat16 (a checkpoint under 10 MB; a resume is then "
+        "not bitwise exact)",
+    )
 
     def lr_at(self, iteration: int) -> float:
         """Adam's rate for ``iteration``: lr at lr_from_iteration, ×lr_decay every lr_decay_every."""
@@ -86,8 +100,15 @@ def _initial_state(config: TrainConfig) -> dict[str, Any]:
     g = torch.Generator().manual_seed(config.seed)
     trainee = Trainee(g)
     lsg = LearningSignalGenerator(g, readout_init=config.lsg_readout_init)
-    return {"trainee": trainee.state_dict(), "lsg": lsg.state_dict(), "optimizer": None,
-            "iteration": 0, "wall_time_s": 0.0, "history": {}, "task_rng": None}
+    return {
+        "trainee": trainee.state_dict(),
+        "lsg": lsg.state_dict(),
+        "optimizer": None,
+        "iteration": 0,
+        "wall_time_s": 0.0,
+        "history": {},
+        "task_rng": None,
+    }
 
 
 def _lr_anchor(config: TrainConfig, state: dict[str, Any], iteration: int) -> int:
@@ -125,10 +146,15 @@ def train(
         log.warning("task_settings_differ", checkpoint=source)
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     if config.lr_from_iteration is None:
-        config = config.model_copy(update={"lr_from_iteration": _lr_anchor(config, state, iteration)})
+        config = config.model_copy(
+            update={"lr_from_iteration": _lr_anchor(config, state, iteration)}
+        )
     if config.bf16_backward and not native_bf16(dev.type):
-        log.warning("bf16_not_native", device=str(dev),
-                    advice="this device has no native bfloat16 matmuls; --no-bf16-backward is faster here")
+        log.warning(
+            "bf16_not_native",
+            device=str(dev),
+            advice="this device has no native bfloat16 matmuls; --no-bf16-backward is faster here",
+        )
     trainee, lsg = networks_from(state)
     lsg.group = replace(lsg.group, threshold_gradient=config.alif_threshold_gradient)
     trainee.to(dev)
@@ -143,31 +169,53 @@ def train(
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
     first_iteration, first_wall = iteration, wall
     commands = command_history(commands_of(state), iteration, command)
-    log.info("training_start", iteration=iteration, source=source, batch=config.batch,
-             world=ctx.world_size, lr=config.lr_at(iteration), lr_from_iteration=config.lr_from_iteration)
+    log.info(
+        "training_start",
+        iteration=iteration,
+        source=source,
+        batch=config.batch,
+        world=ctx.world_size,
+        lr=config.lr_at(iteration),
+        lr_from_iteration=config.lr_from_iteration,
+    )
 
     def optimizer_state() -> dict[str, Any]:
         saved = optimizer.state_dict()
         if config.bf16_moments:  # Adam's load_state_dict casts them back to the parameters' dtype
-            saved["state"] = {k: {name: v.to(torch.bfloat16) if name.startswith("exp_avg") else v
-                                  for name, v in st.items()} for k, st in saved["state"].items()}
+            saved["state"] = {
+                k: {
+                    name: v.to(torch.bfloat16) if name.startswith("exp_avg") else v
+                    for name, v in st.items()
+                }
+                for k, st in saved["state"].items()
+            }
         return saved
 
     def snapshot() -> dict[str, Any]:
-        return {"format": FORMAT, "config": config.model_dump(),
-                "command": commands[0]["command"] if commands else "",
-                "commands": commands,
-                "trainee": trainee.state_dict(), "lsg": lsg.state_dict(),
-                "optimizer": optimizer_state(), "iteration": iteration, "wall_time_s": wall,
-                "lr": optimizer.param_groups[0]["lr"],
-                "history": history, "task_rng": task_rng.get_state(), "world_size": ctx.world_size,
-                "history_pending": pending}
+        return {
+            "format": FORMAT,
+            "config": config.model_dump(),
+            "command": commands[0]["command"] if commands else "",
+            "commands": commands,
+            "trainee": trainee.state_dict(),
+            "lsg": lsg.state_dict(),
+            "optimizer": optimizer_state(),
+            "iteration": iteration,
+            "wall_time_s": wall,
+            "lr": optimizer.param_groups[0]["lr"],
+            "history": history,
+            "task_rng": task_rng.get_state(),
+            "world_size": ctx.world_size,
+            "history_pending": pending,
+        }
 
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
     pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     last_save = time.monotonic()
     with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
-        task_id = bar.add_task("e-prop meta-training", total=config.iterations, completed=iteration, metrics="")
+        task_id = bar.add_task(
+            "e-prop meta-training", total=config.iterations, completed=iteration, metrics=""
+        )
         while iteration < config.iterations:
             start = time.perf_counter()
             for group in optimizer.param_groups:
@@ -190,19 +238,31 @@ def train(
                 history.setdefault("iteration", []).append(float(iteration))
                 for k, v in pending.items():
                     history.setdefault(k, []).append(sum(v) / len(v))
-                log.info("iteration", iteration=iteration, **{k: round(history[k][-1], 5) for k in pending})
+                log.info(
+                    "iteration",
+                    iteration=iteration,
+                    **{k: round(history[k][-1], 5) for k in pending},
+                )
                 pending = {}
-            bar.update(task_id, completed=iteration, metrics=(
-                f"loss {metrics['loss']:.4f}  ω-RMSE {metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}"
-                f"  {metrics['rmse_cm']:.1f} cm  {(wall - first_wall) / (iteration - first_iteration):.2f} s/it"))
+            bar.update(
+                task_id,
+                completed=iteration,
+                metrics=(
+                    f"loss {metrics['loss']:.4f}  ω-RMSE {metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}"
+                    f"  {metrics['rmse_cm']:.1f} cm  {(wall - first_wall) / (iteration - first_iteration):.2f} s/it"
+                ),
+            )
             if time.monotonic() - last_save > config.checkpoint_every_s:
                 checkpointer.save(snapshot())
                 last_save = time.monotonic()
             if stop.requested():
-                log.warning("training_stopped", iteration=iteration, signal=stop.signal,
-                            resume="rerun the same command")
+                log.warning(
+                    "training_stopped",
+                    iteration=iteration,
+                    signal=stop.signal,
+                    resume="rerun the same command",
+                )
                 break
     final = snapshot()
     checkpointer.save(final)
     return final
-

@@ -220,7 +220,9 @@ class MAML:
                             grads,
                             create_graph=create_graph,
                         )
-                fast = {n: t - self.inner_lr * g for (n, t), g in zip(fast.items(), grads)}
+                fast = {
+                    n: t - self.inner_lr * g for (n, t), g in zip(fast.items(), grads, strict=True)
+                }
             outputs.append(logits({n: self.transform(n, t) for n, t in fast.items()}, inputs_q))
         return outputs
 

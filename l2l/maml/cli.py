@@ -37,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--resume", type=Path, help="start from this checkpoint instead of OUT/checkpoint.pt"
     )
     t.add_argument(
-        "--init-from", type=Path,
+        "--init-from",
+        type=Path,
         help="a fresh run starts from this checkpoint's weights (fine-tuning; a 4-bit run from a "
         "float model lays its convs onto the 4-bit grid first); ignored once OUT has a checkpoint",
     )
@@ -76,20 +77,30 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.set_defaults(func=run_train)
 
     e = cmds.add_parser("evaluate", help="few-shot adaptation on a backend, through the deploy API")
-    e.add_argument("--backend", default="ideal", help="NAME or NAME:KEY=VALUE,... (backend options)")
+    e.add_argument(
+        "--backend", default="ideal", help="NAME or NAME:KEY=VALUE,... (backend options)"
+    )
     e.add_argument("--checkpoint", type=Path, help="default: the bundled 32bit-noise model")
     e.add_argument("--tasks", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--cores", type=int, help="cores to deploy onto (default: the deploy default)")
     add_backend_options(e)
-    e.add_argument("--rounding", choices=ROUNDINGS, default="stochastic",
-                   help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
-                   "as in meta-training (default), or the nearest 4-bit level")
+    e.add_argument(
+        "--rounding",
+        choices=ROUNDINGS,
+        default="stochastic",
+        help="a 4-bit model's weights as programmed: a fresh stochastic rounding each time, "
+        "as in meta-training (default), or the nearest 4-bit level",
+    )
     add_age_options(e)
     e.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
-    e.add_argument("--draw", choices=DRAWS, default="distinct",
-                   help="test tasks of distinct classes and images (default), or drawn as the "
-                   "authors' evaluation does, to compare with their figures (SPEC §3a)")
+    e.add_argument(
+        "--draw",
+        choices=DRAWS,
+        default="distinct",
+        help="test tasks of distinct classes and images (default), or drawn as the "
+        "authors' evaluation does, to compare with their figures (SPEC §3a)",
+    )
     e.add_argument("--json", action="store_true", help="print the result as JSON")
     e.add_argument("--threads", type=int)
     e.set_defaults(func=run_evaluate)
@@ -115,7 +126,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", type=Path, default=Path("docs/results-maml.md"))
     r.add_argument("--checkpoints", type=Path, nargs="+", help="default: the bundled ones")
     r.add_argument(
-        "--backends", nargs="+", help="NAME or NAME:KEY=VALUE,... each (default: ideal quantized pcm)"
+        "--backends",
+        nargs="+",
+        help="NAME or NAME:KEY=VALUE,... each (default: ideal quantized pcm)",
     )
     r.add_argument("--tasks", type=int, default=100)
     r.add_argument(
@@ -126,15 +139,23 @@ def register(sub: argparse._SubParsersAction) -> None:
         "on this many tasks",
     )
     r.add_argument(
-        "--more-backends", nargs="+", default=["ideal", "pcm"], help="backend specs for --more-tasks"
+        "--more-backends",
+        nargs="+",
+        default=["ideal", "pcm"],
+        help="backend specs for --more-tasks",
     )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     r.add_argument("--threads", type=int)
-    r.add_argument("--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py")
-    r.add_argument("--replot", action="store_true",
-                   help="only redraw the figures drawn from OUT's saved numbers (accuracy, head "
-                   "histograms), evaluating nothing")
+    r.add_argument(
+        "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py"
+    )
+    r.add_argument(
+        "--replot",
+        action="store_true",
+        help="only redraw the figures drawn from OUT's saved numbers (accuracy, head "
+        "histograms), evaluating nothing",
+    )
     r.set_defaults(func=run_report)
 
 
@@ -231,8 +252,10 @@ def run_import(args: argparse.Namespace) -> int:
     save_state(state, args.out)
     config = state["config"]
     origin = config["imported_from"]
-    print(f"wrote {args.out}: {origin['file']} (sha256 {origin['sha256'][:12]}…), "
-          f"network {config['network']}, resize {config['resize']}")
+    print(
+        f"wrote {args.out}: {origin['file']} (sha256 {origin['sha256'][:12]}…), "
+        f"network {config['network']}, resize {config['resize']}"
+    )
     return 0
 
 

@@ -62,7 +62,9 @@ the one that holds up best on ``pcm``."""
 def bundled_checkpoint(model: str = BUNDLED_MODELS[0]) -> Path:
     """The checkpoint of one of the :data:`BUNDLED_MODELS`."""
     if model not in BUNDLED_MODELS:
-        raise ConfigError(f"no bundled MAML model {model!r}; choose one of {', '.join(BUNDLED_MODELS)}")
+        raise ConfigError(
+            f"no bundled MAML model {model!r}; choose one of {', '.join(BUNDLED_MODELS)}"
+        )
     return Path(str(resources.files("l2l") / "checkpoints" / f"maml_{model}.pt"))
 
 
@@ -107,8 +109,14 @@ class _Head:
     @classmethod
     def aged(cls, chip, layer, features, seed, drift_s, correct, backend, backend_config) -> _Head:
         """``layer``: the software head to deploy; ``features``: the body's, for its ranges."""
-        head_chip = deploy(nn.Sequential(copy.deepcopy(layer)), backend=backend, cores=1, seed=seed,
-                           calibration=features, backend_config=backend_config)
+        head_chip = deploy(
+            nn.Sequential(copy.deepcopy(layer)),
+            backend=backend,
+            cores=1,
+            seed=seed,
+            calibration=features,
+            backend_config=backend_config,
+        )
         return cls(chip, head_chip, drift_s, correct)
 
     def program(self, weight: torch.Tensor) -> int:
@@ -177,8 +185,9 @@ class EvaluationResult:
     def label(self) -> str:
         """The backend with its options, as ``--backend`` takes it (``pcm:preset=pcmlike``); a
         remote one as the hosted backend and its host (``pcm @ 127.0.0.1:5555``)."""
-        return display_label(self.backend, self.extra.get("backend_config", {}),
-                             self.extra.get("computes_on"))
+        return display_label(
+            self.backend, self.extra.get("backend_config", {}), self.extra.get("computes_on")
+        )
 
     @property
     def accuracy(self) -> list[float]:
@@ -259,7 +268,11 @@ def evaluate_on_backend(
     def stored(w: torch.Tensor) -> torch.Tensor:
         if bits != 4:
             return w
-        return stochastic_round_4bit(w, generator) if rounding == "stochastic" else nearest_round_4bit(w)
+        return (
+            stochastic_round_4bit(w, generator)
+            if rounding == "stochastic"
+            else nearest_round_4bit(w)
+        )
 
     deployed = copy.deepcopy(model)
     with torch.no_grad():
@@ -281,8 +294,16 @@ def evaluate_on_backend(
                 freeze_batch_norm(chip.model, calibration)
             if head == "aged":
                 features = chip.model.embed(calibration)
-                on_chip = _Head.aged(chip, deployed.get_submodule(HEAD), features, seed + 1,
-                                     drift_s, drift_correct, backend, backend_config or {})
+                on_chip = _Head.aged(
+                    chip,
+                    deployed.get_submodule(HEAD),
+                    features,
+                    seed + 1,
+                    drift_s,
+                    drift_correct,
+                    backend,
+                    backend_config or {},
+                )
         age = chip.age(drift_s, correct=drift_correct)
     except BaseException:
         on_chip.close()
@@ -402,7 +423,7 @@ def format_result(result: EvaluationResult) -> str:
         model += f", {result.extra['rounding']} rounding"
     drawn = ", drawn as the authors' evaluation draws them" if "draw" in result.extra else ""
     lines = [f"{result.label}, {model} model, {result.tasks} tasks{drawn} ({result.checkpoint})"]
-    for step, (a, c) in enumerate(zip(result.accuracy, result.ci95)):
+    for step, (a, c) in enumerate(zip(result.accuracy, result.ci95, strict=True)):
         lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")
     lines.append(f"  devices re-programmed per update: {result.public()['devices_per_update']}")
     if "age" in result.extra:

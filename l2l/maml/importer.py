@@ -42,7 +42,11 @@ HEAD = "kernel5"
 
 def _expect(weights: dict[str, np.ndarray], name: str, shape: tuple[int | None, ...]) -> np.ndarray:
     w = weights.get(name)
-    if w is None or w.ndim != len(shape) or any(s not in (None, n) for s, n in zip(shape, w.shape)):
+    if (
+        w is None
+        or w.ndim != len(shape)
+        or any(s not in (None, n) for s, n in zip(shape, w.shape, strict=True))
+    ):
         found = "absent" if w is None else f"{tuple(w.shape)}"
         wanted = tuple("any" if s is None else s for s in shape)
         raise StateError(

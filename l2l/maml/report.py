@@ -105,7 +105,9 @@ def _plot_training(states: dict[str, dict], path: Path) -> None:
         hist = state["history"].float()
         if not len(hist):
             continue
-        start = (state.get("initialized_from") or {}).get("iteration", 0)  # fine-tuned: after its source
+        start = (state.get("initialized_from") or {}).get(
+            "iteration", 0
+        )  # fine-tuned: after its source
         window = max(1, min(100, len(hist) // 10))
         it = start + (hist[window - 1 :, 0] if len(hist) >= window else hist[:, 0])
         (line,) = ax_loss.plot(
@@ -142,7 +144,7 @@ def _plot_accuracy(results: dict[str, list[dict]], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
-    for ax, (label, rows) in zip(axes[0], results.items()):
+    for ax, (label, rows) in zip(axes[0], results.items(), strict=True):
         for r in rows:
             steps = range(len(r["accuracy"]))
             ax.errorbar(
@@ -174,8 +176,12 @@ def _plot_histograms(results: dict[str, list[dict]], path: Path) -> None:
     models = list(results)
     backends = list(dict.fromkeys(_label(r) for rows in results.values() for r in rows))
     fig, axes = plt.subplots(
-        len(models), len(backends), figsize=(2.6 * len(backends) + 1.2, 1.9 * len(models) + 1.0),
-        squeeze=False, sharex=True, sharey=True,
+        len(models),
+        len(backends),
+        figsize=(2.6 * len(backends) + 1.2, 1.9 * len(models) + 1.0),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
     )
     steps = len(next(iter(results.values()))[0]["head_weight_histograms"]["fractions"])
     colours = plt.get_cmap("viridis")([s / max(steps - 1, 1) for s in range(steps)])
@@ -191,9 +197,13 @@ def _plot_histograms(results: dict[str, list[dict]], path: Path) -> None:
             centres = [(a + b) / 2 for a, b in itertools.pairwise(edges)]
             width = 0.8 * (edges[1] - edges[0]) / steps  # a bin's bars fill 80 % of its width
             for s, fractions in enumerate(r["head_weight_histograms"]["fractions"]):
-                ax.bar([c + (s - (steps - 1) / 2) * width for c in centres],
-                       [100 * f for f in fractions], width=width, color=colours[s],
-                       label=f"after {s} update{'s' if s != 1 else ''}")
+                ax.bar(
+                    [c + (s - (steps - 1) / 2) * width for c in centres],
+                    [100 * f for f in fractions],
+                    width=width,
+                    color=colours[s],
+                    label=f"after {s} update{'s' if s != 1 else ''}",
+                )
             ax.set_xticks(centres, [f"{c:.1f}" for c in centres])
             ax.grid(axis="y", alpha=0.3)
             if i == 0:
@@ -366,7 +376,7 @@ def write_report(
     ]
     rows = [(label, r) for label, rs in results.items() for r in rs] + larger
     for label, r in rows:
-        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95))
+        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
         lines.append(
             f"| {label} | {r.label} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
         )

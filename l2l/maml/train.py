@@ -58,7 +58,9 @@ class TrainConfig(BaseModel):
 
     bits: Literal[32, 4] = Field(32, description="32: float weights; 4: stochastic 4-bit forward")
     weight_noise: float = Field(
-        0.0, ge=0.0, le=1.0,
+        0.0,
+        ge=0.0,
+        le=1.0,
         description="σ of forward-pass weight noise, relative to each output channel's max|w| (0: off)",
     )
     iterations: int = Field(30_000, ge=0)
@@ -215,7 +217,9 @@ class MetaTrainer:
             "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
             "sampler": self.sampler.state(),
-            "weight_rng": self.forward_weights.generator.get_state() if self.forward_weights else None,
+            "weight_rng": self.forward_weights.generator.get_state()
+            if self.forward_weights
+            else None,
             "history": torch.tensor(self.history, dtype=torch.float64).reshape(-1, 3),
             "validation": torch.tensor(self.validation, dtype=torch.float64).reshape(-1, 3),
             "initialized_from": self.initialized_from,
@@ -266,10 +270,17 @@ class MetaTrainer:
         for name in sorted(SCHEDULE_FIELDS):
             before, now = state["config"].get(name, 0.0), getattr(self.config, name)
             if before != now:
-                log.warning("schedule_changed", setting=name, iteration=int(state["iteration"]),
-                            saved=before, now=now)
+                log.warning(
+                    "schedule_changed",
+                    setting=name,
+                    iteration=int(state["iteration"]),
+                    saved=before,
+                    now=now,
+                )
         self.sampler.set_state(state["sampler"])
-        saved_rng = state.get("weight_rng", state.get("quantizer"))  # "quantizer": before noise existed
+        saved_rng = state.get(
+            "weight_rng", state.get("quantizer")
+        )  # "quantizer": before noise existed
         if self.forward_weights is not None and saved_rng is not None:
             self.forward_weights.generator.set_state(saved_rng)
         self.commands = command_history(state["commands"], int(state["iteration"]), self.command)
@@ -360,7 +371,11 @@ class MetaTrainer:
                     self.save()
                     last_save = time.monotonic()
                 if stop.requested():
-                    log.warning("training_stopped", iteration=self.iteration, signal=stop.signal,
-                                resume="rerun the same command")
+                    log.warning(
+                        "training_stopped",
+                        iteration=self.iteration,
+                        signal=stop.signal,
+                        resume="rerun the same command",
+                    )
                     break
         self.save()

@@ -293,8 +293,11 @@ def load_omniglot(
         cached = sorted(cache_dir().glob(f"{prefix}-*.pt"), key=lambda p: p.stat().st_mtime)
         data = _read_cache(cached[-1]) if cached else None
         if data is not None:  # nothing to check it against: say which file stands in for them
-            log.warning("omniglot_cache_used_without_sources", path=str(cached[-1]),
-                        searched=[str(d) for d in search_dirs()])
+            log.warning(
+                "omniglot_cache_used_without_sources",
+                path=str(cached[-1]),
+                searched=[str(d) for d in search_dirs()],
+            )
             return data
     sources = {name: path or locate(name, data_dir) for name, path in found.items()}
     log.info("omniglot_sources", files={name: str(path) for name, path in sources.items()})

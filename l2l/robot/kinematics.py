@@ -73,7 +73,9 @@ def workspace_bounds(points: int = 181) -> tuple[torch.Tensor, torch.Tensor]:
     q2 = torch.linspace(-JOINT_LIMITS_RAD[1], JOINT_LIMITS_RAD[1], points, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(q1, q2, indexing="ij"), dim=-1).reshape(-1, 2)
     xyz = forward_kinematics(grid)
-    return xyz.min(dim=0).values.float(), xyz.max(dim=0).values.float()  # cached: treat as read-only
+    return xyz.min(dim=0).values.float(), xyz.max(
+        dim=0
+    ).values.float()  # cached: treat as read-only
 
 
 INTEGRATION_STEP = 0.01
@@ -81,7 +83,9 @@ INTEGRATION_STEP = 0.01
 authors' code's factor (SPEC §4a), which produced the published numbers."""
 
 
-def integrate_velocity(omega: torch.Tensor, step: float = INTEGRATION_STEP, *, clamp: bool = True) -> torch.Tensor:
+def integrate_velocity(
+    omega: torch.Tensor, step: float = INTEGRATION_STEP, *, clamp: bool = True
+) -> torch.Tensor:
     """Joint angles (…, T, 2) from angular velocities (…, T, 2), starting at 0, clipped to the
     limits unless ``clamp=False`` (the authors' loss does not clip)."""
     angles = step * torch.cumsum(omega, dim=-2)

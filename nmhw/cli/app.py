@@ -25,8 +25,11 @@ def build_parser(
     parser = argparse.ArgumentParser(prog=prog, description=description)
     if version is not None:
         parser.add_argument("--version", action="version", version=f"{prog} {version}")
-    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
-                        help="default: warning; info for a command run with --no-progress (its logs are the progress)")
+    parser.add_argument(
+        "--log-level",
+        choices=["debug", "info", "warning", "error"],
+        help="default: warning; info for a command run with --no-progress (its logs are the progress)",
+    )
     parser.add_argument("--log-json", action="store_true", help="logs as one JSON object per line")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in modules:
@@ -43,7 +46,9 @@ def run(
 ) -> int:
     """Parse, configure logging, run the chosen subcommand; expected errors become exit code 1."""
     args = parser.parse_args(argv)
-    args.command_line = shlex.join([parser.prog, *(sys.argv[1:] if argv is None else argv)])  # for provenance
+    args.command_line = shlex.join(
+        [parser.prog, *(sys.argv[1:] if argv is None else argv)]
+    )  # for provenance
     level = args.log_level or ("info" if getattr(args, "no_progress", False) else "warning")
     configure_logging(level, json=args.log_json)
     try:

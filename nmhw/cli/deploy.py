@@ -38,8 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="MODEL",
         help="torch.export archive, state_dict file (with --model) or pickled module (with --trust-pickle)",
     )
-    p.add_argument("--backend", required=True,
-                   help="registered backend (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
+    p.add_argument(
+        "--backend",
+        required=True,
+        help="registered backend (see `nmhw backends`): NAME or NAME:KEY=VALUE,...",
+    )
     add_backend_options(p)
     p.add_argument(
         "--cores",
@@ -81,7 +84,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="keep the backends' own output (ADC) ranges instead of measuring each fragment's "
         "output gain on the calibration batch",
     )
-    p.add_argument("--seed", type=int, default=0, help="seeds the cores, the default batches and a factory-built model")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the cores, the default batches and a factory-built model",
+    )
     p.add_argument(
         "--verify", action="store_true", help="compare hardware and software outputs on a batch"
     )

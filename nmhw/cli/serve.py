@@ -27,28 +27,55 @@ SIGNAL_CHECK_S = 0.5
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("serve", help="host cores for remote clients", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backend", required=True,
-                   help="registered backend to host (see `nmhw backends`): NAME or NAME:KEY=VALUE,...")
-    p.add_argument("--cores", type=int, default=DEFAULT_CORES, help="number of cores (default: %(default)s)")
+    p = sub.add_parser(
+        "serve",
+        help="host cores for remote clients",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--backend",
+        required=True,
+        help="registered backend to host (see `nmhw backends`): NAME or NAME:KEY=VALUE,...",
+    )
+    p.add_argument(
+        "--cores", type=int, default=DEFAULT_CORES, help="number of cores (default: %(default)s)"
+    )
     add_backend_options(p)
-    p.add_argument("--seed", type=int, default=None, help="core i gets seed SEED + i (default: random)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="core i gets seed SEED + i (default: random)"
+    )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
     p.add_argument("--token-file", help="file holding the bearer token clients must send")
     p.add_argument("--state-dir", help="persist core states here and restore them at start")
-    p.add_argument("--curve-secret-key-file", metavar="FILE",
-                   help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)")
+    p.add_argument(
+        "--curve-secret-key-file",
+        metavar="FILE",
+        help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)",
+    )
     p.add_argument("--workers", type=int, default=4, help="request-handling threads")
-    p.add_argument("--busy-poll-us", type=float, default=DEFAULT_BUSY_POLL_US, metavar="US",
-                   help="keep polling this long after each request before sleeping: saves the "
-                   "thread wake-up on every round trip of a busy client (0: always sleep; "
-                   "default: %(default)s)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads per operation (default 1: concurrent requests already use the cores)")
-    p.add_argument("--max-message-mib", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
-                   help="largest message accepted (default: %(default)g MiB)")
+    p.add_argument(
+        "--busy-poll-us",
+        type=float,
+        default=DEFAULT_BUSY_POLL_US,
+        metavar="US",
+        help="keep polling this long after each request before sleeping: saves the "
+        "thread wake-up on every round trip of a busy client (0: always sleep; "
+        "default: %(default)s)",
+    )
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads per operation (default 1: concurrent requests already use the cores)",
+    )
+    p.add_argument(
+        "--max-message-mib",
+        type=float,
+        default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
+        help="largest message accepted (default: %(default)g MiB)",
+    )
     p.set_defaults(func=run)
 
 
@@ -83,7 +110,9 @@ def run(args: argparse.Namespace) -> int:
     if restored:
         print(f"nmhw serve: restored core(s) {restored} from {args.state_dir}", flush=True)
     d = cores[0].describe()
-    print(f"nmhw serve: {args.cores} {args.backend} core(s) of {d.rows}x{d.cols} at {url}", flush=True)
+    print(
+        f"nmhw serve: {args.cores} {args.backend} core(s) of {d.rows}x{d.cols} at {url}", flush=True
+    )
     if not args.token_file:
         print(f"nmhw serve: token {token}", flush=True)
     if not is_loopback(args.host) and args.curve_secret_key_file is None:

@@ -97,7 +97,9 @@ def calibrate_output_gains(
         inputs = torch.cat(hw.recorded or [torch.empty(0, hw.layer.in_rows)])
         hw.recorded = None
         if inputs.shape[0] > OUTPUT_CALIBRATION_VECTORS:
-            inputs = inputs[torch.linspace(0, inputs.shape[0] - 1, OUTPUT_CALIBRATION_VECTORS).round().long()]
+            inputs = inputs[
+                torch.linspace(0, inputs.shape[0] - 1, OUTPUT_CALIBRATION_VECTORS).round().long()
+            ]
         matrix = hw.programmed_matrix()
         for f in hw.plan.fragments:
             if hw.cores[f.core].describe().output_bits is not None:
@@ -109,17 +111,23 @@ def calibrate_output_gains(
         progress(0, len(groups))
     # each core measures its groups on its own worker thread, as it runs its fragments
     futures = measured[0].executor.submit(
-        [(group[0].fragment.core, functools.partial(_best_gain, core, cols, group))
-         for core, cols, group in groups]
+        [
+            (group[0].fragment.core, functools.partial(_best_gain, core, cols, group))
+            for core, cols, group in groups
+        ]
     )
     for done, _ in enumerate(concurrent.futures.as_completed(futures), 1):
         if progress is not None:
             progress(done, len(groups))
     chosen: dict[tuple[str, tuple[int, int]], float] = {}
-    for (_, _, group), future in zip(groups, futures):
+    for (_, _, group), future in zip(groups, futures, strict=True):
         chosen.update(((p.hw.plan.name, p.fragment.index), future.result()) for p in group)
     return {
-        hw.plan.name: [chosen[(hw.plan.name, f.index)] for f in hw.plan.fragments if (hw.plan.name, f.index) in chosen]
+        hw.plan.name: [
+            chosen[(hw.plan.name, f.index)]
+            for f in hw.plan.fragments
+            if (hw.plan.name, f.index) in chosen
+        ]
         for hw in measured
     }
 
@@ -127,7 +135,8 @@ def calibrate_output_gains(
 def _measured(layers: Sequence[HardwareMVM]) -> list[HardwareMVM]:
     """The layers with a fragment on a core that digitises its outputs."""
     return [
-        hw for hw in layers
+        hw
+        for hw in layers
         if any(hw.cores[c].describe().output_bits is not None for c in hw.plan.cores)
     ]
 
@@ -154,8 +163,10 @@ class _Probe(NamedTuple):
             return self, None
         screen = torch.zeros(n, dtype=torch.bool)
         screen[torch.linspace(0, n - 1, SCREEN_VECTORS).round().long()] = True
-        return (self.of(self.hw, self.fragment, self.x[screen], self.exact[screen]),
-                self.of(self.hw, self.fragment, self.x[~screen], self.exact[~screen]))
+        return (
+            self.of(self.hw, self.fragment, self.x[screen], self.exact[screen]),
+            self.of(self.hw, self.fragment, self.x[~screen], self.exact[~screen]),
+        )
 
 
 def _column_groups(probes: list[_Probe]) -> list[tuple[MVMCore, tuple[int, int], list[_Probe]]]:
@@ -175,13 +186,13 @@ def _best_gain(core: MVMCore, cols: tuple[int, int], probes: list[_Probe]) -> fl
     """The gain of ``OUTPUT_GAINS`` with the least summed relative squared error of the probes'
     outputs (two rounds, see the module doc), set on ``cols``. Measuring leaves the columns'
     gains as they were (``MVMCore.matvec_at_gains``), so a failed measurement changes none."""
-    first, rest = zip(*(p.split() for p in probes))
-    errors = dict(zip(OUTPUT_GAINS, _squared_errors(core, OUTPUT_GAINS, first)))
+    first, rest = zip(*(p.split() for p in probes), strict=True)
+    errors = dict(zip(OUTPUT_GAINS, _squared_errors(core, OUTPUT_GAINS, first), strict=True))
     if any(r is not None for r in rest):
         best_first = sorted(OUTPUT_GAINS, key=lambda g: _relative(errors[g]))[:FINALISTS]
         finalists = [g for g in OUTPUT_GAINS if g in best_first]  # the earliest of equals wins
         more = _squared_errors(core, finalists, rest)
-        errors = {g: errors[g] + e for g, e in zip(finalists, more)}
+        errors = {g: errors[g] + e for g, e in zip(finalists, more, strict=True)}
     best = min(errors, key=lambda g: _relative(errors[g]))  # ties: the first, 1 before others
     core.set_output_gain(best, cols=cols)
     return best

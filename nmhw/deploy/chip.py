@@ -184,13 +184,18 @@ class DeployedChip:
     ) -> dict[str, list[float]]:
         layers = list(self._layers.values())
         if not progress:
-            gains = calibrate_output_gains(self.model, layers, batch, recorded=recorded,
-                                           static_batch=self.static_batch)
+            gains = calibrate_output_gains(
+                self.model, layers, batch, recorded=recorded, static_batch=self.static_batch
+            )
         else:
             with _progress_bar("column groups") as bar:
                 task = bar.add_task("calibrating output gains", total=None)
                 gains = calibrate_output_gains(
-                    self.model, layers, batch, recorded=recorded, static_batch=self.static_batch,
+                    self.model,
+                    layers,
+                    batch,
+                    recorded=recorded,
+                    static_batch=self.static_batch,
                     progress=lambda done, total: bar.update(task, completed=done, total=total),
                 )
         log.info("output_gains_calibrated", gains=gains)
@@ -238,7 +243,9 @@ class DeployedChip:
         if corrected:
             self.drift_correct()
         report = AgeReport(
-            drift_s=float(seconds), drift_corrected=corrected, chip_time_s=self.time_s,
+            drift_s=float(seconds),
+            drift_corrected=corrected,
+            chip_time_s=self.time_s,
             backend_drifts=self.drifts,
         )
         log.info("chip_aged", **report.model_dump())
@@ -357,7 +364,8 @@ def _assemble(
         cores.extend(create_core(backend, seed=s, **backend_config) for s in seeds)
         hw_model, layers = convert(model, build)
         mapping = plan_mapping(
-            [(l.name, l.rows, l.cols) for l in layers], [c.describe() for c in cores]
+            [(layer.name, layer.rows, layer.cols) for layer in layers],
+            [c.describe() for c in cores],
         )
     except BaseException:
         _close_cores(cores)
@@ -406,8 +414,9 @@ def deploy(
     try:
         batch = None if calibration is None else torch.as_tensor(calibration, dtype=torch.float32)
         if batch is not None:  # the output gains' inputs are recorded in the same pass
-            calibrate(hw_model, layers, batch, record=calibrate_outputs,
-                      static_batch=chip.static_batch)
+            calibrate(
+                hw_model, layers, batch, record=calibrate_outputs, static_batch=chip.static_batch
+            )
         reports = chip.program(progress=progress)
         if batch is not None and calibrate_outputs:
             chip._calibrate_output_gains(batch, progress, recorded=True)
@@ -457,7 +466,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
             raise StateError(
                 f"{path}: the model's layers do not match the saved mapping; pass the model it was deployed from"
             )
-        for core, core_state in zip(cores, state["cores"]):
+        for core, core_state in zip(cores, state["cores"], strict=True):
             core.load_state_dict(core_state)
         hw_model.load_state_dict(state["host_state"], strict=True)
         for hw in layers:

@@ -323,7 +323,7 @@ def _refuse_training_mode(program: torch.export.ExportedProgram) -> None:
         schema = getattr(node.target, "_schema", None) if node.op == "call_function" else None
         if schema is None:
             continue
-        given = dict(zip((a.name for a in schema.arguments), node.args)) | node.kwargs
+        given = dict(zip((a.name for a in schema.arguments), node.args, strict=False)) | node.kwargs
         training = any(given.get(name) is True for name in TRAINING_ARGUMENTS)
         if training and given.get("running_mean", ...) is not None:
             raise UnsupportedLayerError(

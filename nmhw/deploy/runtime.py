@@ -232,7 +232,7 @@ class HardwareMVM(nn.Module):
         """Sum partial results over row fragments, place them side by side over column fragments
         (on the inputs' device: ``core.matvec`` returns its result there)."""
         y = inputs.new_zeros(inputs.shape[0], self.plan.cols)
-        for f, future in zip(self.plan.fragments, futures):
+        for f, future in zip(self.plan.fragments, futures, strict=True):
             y[:, f.cols[0] : f.cols[1]] += future.result()
         return y
 

@@ -72,8 +72,8 @@ def verify(
     mode = {"now": "software"}
 
     def hook(name):
-        return lambda _m, _i, out: captured[mode["now"]].setdefault(name, []).append(
-            out.detach().clone()
+        return lambda _m, _i, out: (
+            captured[mode["now"]].setdefault(name, []).append(out.detach().clone())
         )
 
     handles = [m.register_forward_hook(hook(name)) for name, m in layers.items()]

@@ -74,8 +74,9 @@ def more_frame(size: int = FRAME_BYTES) -> bytes:
     return b"\x03" + struct.pack(">Q", size) + b"\0" * size
 
 
-def flood_unfinished_message(host: str, port: int, handshake: bytes, total_bytes: int,
-                             max_seconds: float) -> int:
+def flood_unfinished_message(
+    host: str, port: int, handshake: bytes, total_bytes: int, max_seconds: float
+) -> int:
     """Send ``handshake``, then frames with MORE set and never a last one, reconnecting whenever
     the server closes the connection, until ``total_bytes`` are accepted by the kernel or
     ``max_seconds`` pass; returns the bytes sent after handshakes."""
@@ -93,8 +94,9 @@ def flood_unfinished_message(host: str, port: int, handshake: bytes, total_bytes
     return sent
 
 
-def idle_connections(host: str, port: int, count: int,
-                     handshake: bytes = b"") -> list[socket.socket]:
+def idle_connections(
+    host: str, port: int, count: int, handshake: bytes = b""
+) -> list[socket.socket]:
     """``count`` connections that send ``handshake`` (nothing by default) and then sit idle."""
     out = []
     for _ in range(count):

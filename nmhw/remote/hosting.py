@@ -57,7 +57,11 @@ class HostedCores:
             "matvec": self._matvec,
             "drift_correct": lambda core, a, t: core.drift_correct(),
             "advance_time": self._advance_time,
-            "status": lambda core, a, t: {"time_s": core.time_s, "stats": core.stats, "output_gain": core.output_gain},
+            "status": lambda core, a, t: {
+                "time_s": core.time_s,
+                "stats": core.stats,
+                "output_gain": core.output_gain,
+            },
             "state": lambda core, a, t: core.state_dict(),
             "load_state": self._load_state,
             "set_output_gain": self._set_output_gain,
@@ -110,7 +114,13 @@ class HostedCores:
         return [c.describe().model_dump(mode="json") for c in self.cores]
 
     def execute(
-        self, op: str, index: int | None, args: dict[str, Any], tensors: list[torch.Tensor], *, wait: bool = True
+        self,
+        op: str,
+        index: int | None,
+        args: dict[str, Any],
+        tensors: list[torch.Tensor],
+        *,
+        wait: bool = True,
     ) -> Any:
         """Run core operation ``op`` on core ``index``; raises nmhw errors for bad input.
 
@@ -149,7 +159,9 @@ class HostedCores:
     def _span(span: list[int] | None) -> tuple[int, int] | None:
         return None if span is None else (span[0], span[1])
 
-    def _program(self, core: MVMCore, a: ProgramArgs, tensors: list[torch.Tensor]) -> dict[str, Any]:
+    def _program(
+        self, core: MVMCore, a: ProgramArgs, tensors: list[torch.Tensor]
+    ) -> dict[str, Any]:
         w = self._one_matrix(tensors, "program weights")
         report = core.program(w, row=a.row, col=a.col, only_changed=a.only_changed)
         return report.model_dump(mode="json")
@@ -169,7 +181,9 @@ class HostedCores:
         core.set_output_gain(tensors[0], cols=self._span(a.cols))
 
     @staticmethod
-    def _advance_time(core: MVMCore, a: AdvanceTimeArgs, tensors: list[torch.Tensor]) -> dict[str, float]:
+    def _advance_time(
+        core: MVMCore, a: AdvanceTimeArgs, tensors: list[torch.Tensor]
+    ) -> dict[str, float]:
         core.advance_time(a.seconds)
         return {"time_s": core.time_s}
 
@@ -204,10 +218,12 @@ def _check_state_types(state: dict[str, Any]) -> None:
         if not isinstance(t, torch.Tensor) or t.dtype != dtype:
             raise StateError(f"state entry {key!r} must be a {dtype} tensor")
     stats = state.get("stats")
-    if not isinstance(stats, dict) or not all(
-        type(v) in (int, float) for v in stats.values()
-    ):
+    if not isinstance(stats, dict) or not all(type(v) in (int, float) for v in stats.values()):
         raise StateError("state entry 'stats' must map counter names to numbers")
     time_s = state.get("time_s")
-    if type(state.get("seed")) is not int or type(time_s) not in (int, float) or not 0 <= time_s < math.inf:
+    if (
+        type(state.get("seed")) is not int
+        or type(time_s) not in (int, float)
+        or not 0 <= time_s < math.inf
+    ):
         raise StateError("state entries 'seed' (an int) and 'time_s' (finite, >= 0) are required")

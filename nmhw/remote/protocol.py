@@ -66,12 +66,22 @@ DTYPE_NAMES: dict[np.dtype, str] = {d: n for n, d in DTYPES.items()}
 DtypeName = Literal["float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool"]
 
 Op = Literal[
-    "hello", "program", "read", "matvec", "drift_correct", "advance_time", "status", "state",
-    "load_state", "set_output_gain",
+    "hello",
+    "program",
+    "read",
+    "matvec",
+    "drift_correct",
+    "advance_time",
+    "status",
+    "state",
+    "load_state",
+    "set_output_gain",
 ]
 IDEMPOTENT_OPS = frozenset({"hello", "read", "matvec", "status", "state"})
 """Operations a client may resend after a timeout: repeating them changes no weights."""
-MUTATING_OPS = frozenset({"program", "drift_correct", "advance_time", "load_state", "set_output_gain"})
+MUTATING_OPS = frozenset(
+    {"program", "drift_correct", "advance_time", "load_state", "set_output_gain"}
+)
 """Operations after which the server persists the core's state."""
 
 
@@ -153,7 +163,9 @@ class NoArgs(_Strict):
 
 class HelloArgs(_Strict):
     seed: int | None = Field(
-        None, ge=0, lt=2**63,
+        None,
+        ge=0,
+        lt=2**63,
         description="start a reproducible session: the header's core becomes a fresh core of "
         "its backend and config with this seed (what it held is discarded)",
     )
@@ -224,7 +236,9 @@ def encode_tree(obj: Any, arrays: list[np.ndarray], depth: int = 0) -> Any:
     if isinstance(obj, np.ndarray):
         name = DTYPE_NAMES.get(obj.dtype) or DTYPE_NAMES.get(obj.dtype.newbyteorder("<"))
         if name is None:
-            raise TypeError(f"arrays of dtype {obj.dtype} cannot travel; use one of {sorted(DTYPES)}")
+            raise TypeError(
+                f"arrays of dtype {obj.dtype} cannot travel; use one of {sorted(DTYPES)}"
+            )
         arrays.append(np.ascontiguousarray(obj, dtype=DTYPES[name]))
         return {ARRAY_KEY: len(arrays) - 1}
     # Containers pass their plain scalars through without a call per element (as deep as allowed).
@@ -240,12 +254,17 @@ def encode_tree(obj: Any, arrays: list[np.ndarray], depth: int = 0) -> Any:
     if isinstance(obj, (list, tuple)):
         if obj and depth >= MAX_TREE_DEPTH:
             raise TypeError(f"value nested deeper than {MAX_TREE_DEPTH} levels")
-        return [v if v is None or type(v) in _JSON_SCALARS else encode_tree(v, arrays, depth + 1) for v in obj]
+        return [
+            v if v is None or type(v) in _JSON_SCALARS else encode_tree(v, arrays, depth + 1)
+            for v in obj
+        ]
     if isinstance(obj, (np.integer, np.floating, np.bool_)):
         return obj.item()
     if isinstance(obj, (bool, int, float, str)):
         return obj
-    raise TypeError(f"a {type(obj).__name__} cannot travel; send tensors, numbers, strings, lists, dicts")
+    raise TypeError(
+        f"a {type(obj).__name__} cannot travel; send tensors, numbers, strings, lists, dicts"
+    )
 
 
 def decode_tree(obj: Any, arrays: Sequence[torch.Tensor], depth: int = 0) -> Any:
@@ -286,7 +305,9 @@ def check_frames(frames: Sequence[Any], max_message_bytes: int) -> list[memoryvi
     if not frames:
         raise ProtocolError("empty message")
     if len(frames) > MAX_ARRAYS + 1:
-        raise ProtocolError(f"{len(frames)} frames; a message has a header and at most {MAX_ARRAYS} arrays")
+        raise ProtocolError(
+            f"{len(frames)} frames; a message has a header and at most {MAX_ARRAYS} arrays"
+        )
     views = []
     total = 0
     for f in frames:
@@ -306,7 +327,9 @@ def read_header(view: memoryview) -> dict[str, Any]:
     try:
         header = from_json(view.tobytes())
     except ValueError:
-        raise ProtocolError("frame 0 is not a UTF-8 JSON header; is this an nmhw client/server?") from None
+        raise ProtocolError(
+            "frame 0 is not a UTF-8 JSON header; is this an nmhw client/server?"
+        ) from None
     if not isinstance(header, dict):
         raise ProtocolError("the header must be a JSON object")
     if header.get("v") != PROTOCOL_VERSION:
@@ -335,9 +358,11 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
     The tensors share the frames' memory where it is writable (a received ZeroMQ frame is, and
     belongs to its receiver alone), so nothing is copied; read-only buffers are copied."""
     if len(specs) != len(frames):
-        raise ProtocolError(f"header declares {len(specs)} arrays but {len(frames)} array frames came")
+        raise ProtocolError(
+            f"header declares {len(specs)} arrays but {len(frames)} array frames came"
+        )
     tensors = []
-    for i, (spec, frame) in enumerate(zip(specs, frames)):
+    for i, (spec, frame) in enumerate(zip(specs, frames, strict=True)):
         dtype = DTYPES[spec.dtype]
         expected = math.prod(spec.shape) * dtype.itemsize
         if frame.nbytes != expected:
@@ -345,7 +370,9 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
                 f"array {i} ({spec.dtype}, shape {spec.shape}) needs {expected} bytes, its frame has "
                 f"{frame.nbytes} (truncated or padded)"
             )
-        if spec.dtype == "bool":  # a bool frame may hold any byte; normalise to 0/1 rather than trust it
+        if (
+            spec.dtype == "bool"
+        ):  # a bool frame may hold any byte; normalise to 0/1 rather than trust it
             arr = np.frombuffer(frame, np.uint8) != 0
         else:
             arr = np.frombuffer(frame, dtype)

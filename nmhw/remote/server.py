@@ -148,14 +148,18 @@ class CoreServer:
         if not token:
             raise ConfigError("the server needs a non-empty bearer token")
         if workers < 1 or max_message_bytes < 1024 or not 0 <= busy_poll_us <= 1e6:
-            raise ConfigError("need workers >= 1, max_message_bytes >= 1024, 0 <= busy_poll_us <= 1e6")
+            raise ConfigError(
+                "need workers >= 1, max_message_bytes >= 1024, 0 <= busy_poll_us <= 1e6"
+            )
         self.busy_poll_s = busy_poll_us * 1e-6
         self.hosted = hosted
         self.host, self.port = host, int(port)
         self.workers = workers
         self.max_message_bytes = int(max_message_bytes)
         self.curve_keys = (
-            None if curve_secret_key_file is None else load_curve_keys(curve_secret_key_file, secret=True)
+            None
+            if curve_secret_key_file is None
+            else load_curve_keys(curve_secret_key_file, secret=True)
         )
         self._token = token
         self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
@@ -209,7 +213,9 @@ class CoreServer:
         frontend.copy_threshold = COPY_BELOW_BYTES
         self.url = f"tcp://{host}:{self.port}"
         if not is_loopback(self.host):
-            log.warning("listening_beyond_loopback", url=self.url, curve=self.curve_keys is not None)
+            log.warning(
+                "listening_beyond_loopback", url=self.url, curve=self.curve_keys is not None
+            )
         replies = ctx.socket(zmq.PULL)
         replies.linger = 0
         replies.bind(f"{name}-replies")
@@ -257,8 +263,9 @@ class CoreServer:
         self.stop()
 
     # ------------------------------------------------------------------ threads
-    def _serve(self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket,
-               zap: zmq.Socket) -> None:
+    def _serve(
+        self, frontend: zmq.Socket, replies: zmq.Socket, control: zmq.Socket, zap: zmq.Socket
+    ) -> None:
         """The socket's thread: answers what it can at once, queues the rest for the workers,
         and answers libzmq's questions about connecting peers (ZAP).
         For ``busy_poll_s`` after each message it polls without sleeping: a client that sends
@@ -381,7 +388,9 @@ class CoreServer:
             code = error_code(exc)
             if code == "internal":
                 log.exception("request_failed", op=op)
-                message = f"internal server error ({type(exc).__name__}); the server's log has details"
+                message = (
+                    f"internal server error ({type(exc).__name__}); the server's log has details"
+                )
             else:
                 (log.warning if code == "auth" else log.info)(
                     "request_refused", op=op, code=code, reason=str(exc)[:200]

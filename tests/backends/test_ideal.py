@@ -18,5 +18,10 @@ def test_matvec_equals_x_at_w_to_float_precision():
 def test_describes_an_exact_time_invariant_core():
     d = nmhw.create_core("ideal").describe()
     assert (d.rows, d.cols, d.weight_bits, d.input_bits, d.output_bits, d.drifts) == (
-        256, 256, None, None, None, False,
+        256,
+        256,
+        None,
+        None,
+        None,
+        False,
     )

@@ -29,7 +29,11 @@ class TestConformancePCMLike(CoreConformance):
 
 class TestConformanceOnePhaseDynamic(CoreConformance):
     backend = "pcm"
-    core_config: ClassVar[dict] = {"mvm_phases": 1, "input_scaling": "dynamic", "one_phase_asymmetry": 0.02}
+    core_config: ClassVar[dict] = {
+        "mvm_phases": 1,
+        "input_scaling": "dynamic",
+        "one_phase_asymmetry": 0.02,
+    }
 
 
 def test_describes_an_8bit_4bit_drifting_core():
@@ -60,7 +64,11 @@ def test_read_error_has_the_published_spread(preset, with_read_noise):
         sel = (x >= lo) & (x < hi)
         n = int(sel.sum())
         measured, predicted = float(err_uS[sel].square().mean()), float(expected[sel].mean())
-        assert abs(measured / predicted - 1) < 4 * math.sqrt(2 / n) + 0.03, (float(lo), measured, predicted)
+        assert abs(measured / predicted - 1) < 4 * math.sqrt(2 / n) + 0.03, (
+            float(lo),
+            measured,
+            predicted,
+        )
 
 
 @pytest.mark.parametrize("preset", PRESET_NAMES)
@@ -188,7 +196,10 @@ def test_bfloat16_array_products_match_float32():
             core.drift_correct()
             errors[dtype] = [relative_error(core.matvec(x[:n]), x[:n] @ w) for n in (8, 3000)]
         for dtype in ("bfloat16", "auto"):
-            assert errors[dtype] == pytest.approx(errors["float32"], abs=0.002), (read_noise, errors)
+            assert errors[dtype] == pytest.approx(errors["float32"], abs=0.002), (
+                read_noise,
+                errors,
+            )
 
 
 @pytest.mark.parametrize("input_scaling", ["fixed", "dynamic"])
@@ -202,13 +213,19 @@ def test_fused_cpu_kernels_compute_what_the_torch_path_does(input_scaling, array
         outputs = []
         for fused in (True, False):
             core = nmhw.create_core(
-                "pcm", seed=0, input_scaling=input_scaling, array_dtype=array_dtype, read_noise_scale=read_noise
+                "pcm",
+                seed=0,
+                input_scaling=input_scaling,
+                array_dtype=array_dtype,
+                read_noise_scale=read_noise,
             )
             core._fused = fused
             core.program(w)
             core.advance_time(DAY_S)
             core.drift_correct()
-            outputs.append(torch.cat([core.matvec(x[:8]), core.matvec(x)]) / core._effective().out_gain)
+            outputs.append(
+                torch.cat([core.matvec(x[:8]), core.matvec(x)]) / core._effective().out_gain
+            )
         codes_apart = (outputs[0] - outputs[1]).abs()
         assert float(codes_apart.max()) < 1.001, read_noise
         assert float((codes_apart > 1e-3).float().mean()) < 1e-3, read_noise
@@ -228,7 +245,9 @@ def test_fused_dac_rounds_to_bfloat16_as_torch_does():
 
 
 def test_drift_uses_each_devices_own_age():
-    core = nmhw.create_core("pcm", seed=0, preset="pcmlike", read_noise_scale=0.0, prog_noise_scale=0.0)
+    core = nmhw.create_core(
+        "pcm", seed=0, preset="pcmlike", read_noise_scale=0.0, prog_noise_scale=0.0
+    )
     w = uniform((128, 256), 5).abs() + 0.1
     core.program(w, row=0)
     core.advance_time(30 * DAY_S)
@@ -297,7 +316,9 @@ def test_fixed_inputs_clip_at_the_dac_full_scale():
 
 
 def test_output_gain_narrows_the_adc_range_finer_steps_earlier_clipping():
-    core = nmhw.create_core("pcm", seed=0, read_noise_scale=0.0, prog_noise_scale=0.0, drift_scale=0.0)
+    core = nmhw.create_core(
+        "pcm", seed=0, read_noise_scale=0.0, prog_noise_scale=0.0, drift_scale=0.0
+    )
     w = torch.full((256, 2), 0.1)
     core.program(w, col=0)
     full_scale = core.config.adc_headroom * float(torch.linalg.vector_norm(w[:, 0]))  # 6.4
@@ -364,8 +385,9 @@ def test_bad_config_is_refused():
         nmhw.create_core("pcm", adc_headroom=0)
 
 
-@pytest.mark.parametrize("fused", [True, False],
-                         ids=["one product for all gains", "a matvec per gain"])
+@pytest.mark.parametrize(
+    "fused", [True, False], ids=["one product for all gains", "a matvec per gain"]
+)
 def test_matvec_at_gains_is_matvec_at_each_gain_and_keeps_the_gains(fused, monkeypatch):
     """The results match a matvec at each gain (error against the exact product alike), the
     columns keep their gains, and a failure midway leaves them as they were."""
@@ -382,7 +404,7 @@ def test_matvec_at_gains_is_matvec_at_each_gain_and_keeps_the_gains(fused, monke
     together = a.matvec_at_gains(x, gains, **region)
     assert torch.equal(a.output_gain, before) and a.stats["mvms"] - mvms == 4 * 512
     exact = x @ w[:, :200]
-    for gain, y in zip(gains, together):
+    for gain, y in zip(gains, together, strict=True):
         b.set_output_gain(gain, cols=(0, 200))
         alone = b.matvec(x, **region)
         assert y.shape == alone.shape
@@ -419,7 +441,9 @@ def test_matvec_at_gains_draws_what_matvecs_at_each_gain_draw():
         b.set_output_gain(gain)
         alone.append(b.matvec(x))
     b.set_output_gain(1.0)
-    for y, z in zip(together, alone):  # float rounding of the scales; rarely one ADC step
+    for y, z in zip(
+        together, alone, strict=True
+    ):  # float rounding of the scales; rarely one ADC step
         close = (y - z).abs() <= 1e-5 * z.abs() + 1e-7
         assert close.float().mean() > 0.999
     assert torch.equal(a.matvec(x[:5]), b.matvec(x[:5]))  # the generators stayed in step
@@ -431,7 +455,10 @@ def test_when_every_device_drifts_alike_the_correction_undoes_a_year():
     published state dependence and spread, most of the year's error stays."""
     w, x = uniform((256, 256), 1), uniform((256, 256), 2)
     added = {}
-    for name, options in (("published", {}), ("alike", {"nu_state_x": 0.5, "nu_spread_scale": 0.0})):
+    for name, options in (
+        ("published", {}),
+        ("alike", {"nu_state_x": 0.5, "nu_spread_scale": 0.0}),
+    ):
         core = nmhw.create_core("pcm", seed=0, **options)
         core.program(w)
         fresh = relative_error(core.matvec(x), x @ w)

@@ -181,7 +181,9 @@ def test_pcm_plans_like_ideal_and_reports_a_plausible_error(omniglot, images):
 
 
 @pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
-def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_software(omniglot, images, tmp_path):
+def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_software(
+    omniglot, images, tmp_path
+):
     from nmhw.deploy.calibration import OUTPUT_GAINS
 
     fixed = deploy(omniglot, backend="pcm", calibration=images, calibrate_outputs=False, seed=4)
@@ -209,7 +211,7 @@ def test_output_gains_are_measured_on_the_batch_and_bring_the_chip_nearer_softwa
     before = [core.output_gain.clone() for core in chip.cores]
     chip.save(tmp_path / "chip.pt")
     loaded = load_chip(tmp_path / "chip.pt", omniglot)
-    assert all(torch.equal(a, b.output_gain) for a, b in zip(before, loaded.cores))
+    assert all(torch.equal(a, b.output_gain) for a, b in zip(before, loaded.cores, strict=True))
     for c in (fixed, chip, loaded):
         c.close()
 
@@ -223,7 +225,9 @@ def test_fragments_sharing_columns_share_one_gain_and_a_failed_measurement_is_un
     assert a.col == b.col  # stacked in one column stripe of the core
     gains = chip.cores[0].output_gain
     shared = gains[b.col : b.col + b.n_cols]
-    assert bool((shared == shared[0]).all()) and bool((gains[a.col : a.col + a.n_cols] == shared[0]).all())
+    assert bool((shared == shared[0]).all()) and bool(
+        (gains[a.col : a.col + a.n_cols] == shared[0]).all()
+    )
     calls = {"n": 0}
     real = type(chip.cores[0]).matvec_at_gains
 

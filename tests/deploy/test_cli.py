@@ -30,7 +30,10 @@ def test_exported_omniglot_report(capsys, exported, tmp_path):
     )
     assert report["cores_used"] == 2
     assert report["devices_total"] == 342_720
-    assert [(l["name"], l["rows"], l["cols"], len(l["fragments"])) for l in report["layers"]] == [
+    assert [
+        (layer["name"], layer["rows"], layer["cols"], len(layer["fragments"]))
+        for layer in report["layers"]
+    ] == [
         ("features.0", 10, 56, 1),
         ("features.3", 505, 56, 2),
         ("features.6", 505, 56, 2),
@@ -41,7 +44,7 @@ def test_exported_omniglot_report(capsys, exported, tmp_path):
         assert sorted(f["core"] for f in layer["fragments"]) == [0, 1]
     # --batch (default 32) inputs of the archive's shape, run 16 at a time as exported
     assert report["verify"]["relative_error"] < 1e-4 and report["verify"]["batch"] == 32
-    assert set(report["verify"]["layers"]) == {l["name"] for l in report["layers"]}
+    assert set(report["verify"]["layers"]) == {layer["name"] for layer in report["layers"]}
     assert saved.is_file() and report["saved"] == str(saved)
 
 
@@ -78,8 +81,18 @@ def test_output_gains_are_calibrated_unless_asked_not_to(capsys, tmp_path, flag)
     from nmhw.io import load_state
 
     saved = tmp_path / "chip.pt"
-    report = deploy_json(capsys, "--model", FACTORY, "--input-shape", "1,28,28", "--backend", "pcm",
-                         "--save", str(saved), *flag)
+    report = deploy_json(
+        capsys,
+        "--model",
+        FACTORY,
+        "--input-shape",
+        "1,28,28",
+        "--backend",
+        "pcm",
+        "--save",
+        str(saved),
+        *flag,
+    )
     gains = torch.cat([core["output_gain"] for core in load_state(saved)["cores"]])
     assert bool((gains == 1).all()) == bool(flag)
     reported = [f["output_gain"] for layer in report["layers"] for f in layer["fragments"]]
@@ -175,12 +188,14 @@ def test_bad_options(capsys):
 
 
 @pytest.mark.parametrize("dynamic", [False, True], ids=["static batch", "dynamic batch"])
-def test_an_export_archive_verifies_on_batch_inputs_of_its_input_shape(capsys, omniglot, tmp_path,
-                                                                       dynamic):
+def test_an_export_archive_verifies_on_batch_inputs_of_its_input_shape(
+    capsys, omniglot, tmp_path, dynamic
+):
     path = tmp_path / "omniglot.pt2"
     shapes = {"x": {0: torch.export.Dim("batch", min=2)}} if dynamic else None
-    torch.export.save(torch.export.export(omniglot, (torch.rand(4, 1, 28, 28),),
-                                          dynamic_shapes=shapes), path)
+    torch.export.save(
+        torch.export.export(omniglot, (torch.rand(4, 1, 28, 28),), dynamic_shapes=shapes), path
+    )
     report = deploy_json(capsys, str(path), "--backend", "ideal", "--verify", "--batch", "10")
     # a static archive runs 4 at a time: 10 inputs become 12
     assert report["verify"]["batch"] == (10 if dynamic else 12)
@@ -195,8 +210,9 @@ def test_batch_help_says_what_verification_uses(capsys):
 
 
 @pytest.mark.parametrize("where", ["directory", "under-a-file"])
-def test_save_to_an_unwritable_path_is_refused_before_programming(where, capsys, exported, tmp_path,
-                                                                  monkeypatch):
+def test_save_to_an_unwritable_path_is_refused_before_programming(
+    where, capsys, exported, tmp_path, monkeypatch
+):
     """Before: a traceback, after every core had been programmed."""
     (tmp_path / "file").write_text("")
     target = tmp_path if where == "directory" else tmp_path / "file" / "chip.pt"
@@ -217,15 +233,24 @@ def build():
 """
 
 
-def test_a_factory_in_the_working_directory_is_found_and_deployed_in_eval_mode(capsys, tmp_path,
-                                                                               monkeypatch):
+def test_a_factory_in_the_working_directory_is_found_and_deployed_in_eval_mode(
+    capsys, tmp_path, monkeypatch
+):
     """Before: `--model mymodels:build` was not found from the working directory (the installed
     script's sys.path lacks it), and a factory's model was deployed with Dropout active."""
     (tmp_path / "mymodels_wd.py").write_text(DROPOUT_FACTORY)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
-    report = deploy_json(capsys, "--model", "mymodels_wd:build", "--input-shape", "8",
-                         "--backend", "ideal", "--verify")
+    report = deploy_json(
+        capsys,
+        "--model",
+        "mymodels_wd:build",
+        "--input-shape",
+        "8",
+        "--backend",
+        "ideal",
+        "--verify",
+    )
     assert report["verify"]["relative_error"] < 1e-4
     assert str(tmp_path) not in sys.path
 

@@ -142,8 +142,13 @@ except ModelLoadError as exc:
 def test_a_2_gib_bomb_is_refused_in_about_a_second_and_under_1_gb(exported, tmp_path):
     """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s)."""
     bomb = _bomb(tmp_path / "bomb.pt2", exported, 2048)
-    run = subprocess.run([sys.executable, "-c", REFUSE_IN_A_PROCESS, str(bomb)],
-                         capture_output=True, text=True, timeout=120, check=False)
+    run = subprocess.run(
+        [sys.executable, "-c", REFUSE_IN_A_PROCESS, str(bomb)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     seconds, peak_kib, message = run.stdout.split(" ", 2)
     assert "decompression bomb" in message
     print(f"refused in {float(seconds):.3f} s, process peak RSS {int(peak_kib) / 1024:.0f} MiB")

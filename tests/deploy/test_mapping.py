@@ -26,7 +26,7 @@ OMNIGLOT = [
 
 def assert_valid(mapping, shapes):
     by_core = {}
-    for (name, rows, cols), plan in zip(shapes, mapping.layers):
+    for (name, rows, cols), plan in zip(shapes, mapping.layers, strict=True):
         assert (plan.name, plan.rows, plan.cols) == (name, rows, cols)
         covered = set()
         for f in plan.fragments:

@@ -51,7 +51,7 @@ def test_im2col_matrix_reproduces_the_layer(module, shape):
 
 def test_omniglot_layers_in_order_with_bias_rows(omniglot):
     layers = layers_of(omniglot)
-    assert [(l.name, l.rows, l.cols) for l in layers] == [
+    assert [(layer.name, layer.rows, layer.cols) for layer in layers] == [
         ("features.0", 10, 56),
         ("features.3", 505, 56),
         ("features.6", 505, 56),
@@ -71,7 +71,7 @@ def test_swapped_model_keeps_structure_and_leaves_the_original_alone(omniglot):
 def test_exported_program_is_parsed_from_its_graph(omniglot, images):
     ep = torch.export.export(omniglot, (images,))
     new, layers = convert(ep, lambda layer: _Exact(layer))
-    assert [(l.name, l.op, l.rows, l.cols) for l in layers] == [
+    assert [(layer.name, layer.op, layer.rows, layer.cols) for layer in layers] == [
         ("features.0", "conv2d", 10, 56),
         ("features.3", "conv2d", 505, 56),
         ("features.6", "conv2d", 505, 56),
@@ -130,7 +130,7 @@ class _Attention(nn.Module):
 def test_graph_matmuls_between_activations_stay_on_the_host():
     x, model = torch.randn(2, 4, 4), _Attention()
     new, layers = convert(torch.export.export(model, (x,)), lambda layer: _Exact(layer))
-    assert [l.name for l in layers] == ["q"]
+    assert [layer.name for layer in layers] == ["q"]
     torch.testing.assert_close(new(x), model(x))
 
 

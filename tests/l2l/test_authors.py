@@ -14,8 +14,13 @@ from nmhw.errors import StateError
 def test_reads_both_released_files_with_their_shapes(authors_checkpoints):
     robot = read_authors_weights(authors_checkpoints / "robot-eprop.pickle")
     assert {k: v.shape for k, v in robot.items()} == {
-        "W_in_lsg": (53, 800), "W_rec_lsg": (800, 800), "W_out_lsg": (800, 250),
-        "W_in_trainee": (5, 250), "W_rec_trainee": (250, 250), "W_out_trainee": (250, 2)}
+        "W_in_lsg": (53, 800),
+        "W_rec_lsg": (800, 800),
+        "W_out_lsg": (800, 250),
+        "W_in_trainee": (5, 250),
+        "W_rec_trainee": (250, 250),
+        "W_out_trainee": (250, 2),
+    }
     omniglot = read_authors_weights(authors_checkpoints / "omniglot-maml.pickle")
     assert list(omniglot) == ["kernel1", "kernel2", "kernel3", "kernel4", "kernel5"]
     assert omniglot["kernel2"].shape == (3, 3, 56, 56) and omniglot["kernel5"].shape == (56, 5)
@@ -27,11 +32,14 @@ class _RunsCode:
         return (os.system, ("touch SHOULD-NOT-EXIST",))
 
 
-@pytest.mark.parametrize("payload", [
-    _RunsCode(),
-    {"w": functools.partial(print, initial_value=np.zeros(2))},  # a partial of a callable
-    {"w": np.array([object()], dtype=object)},
-])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        _RunsCode(),
+        {"w": functools.partial(print, initial_value=np.zeros(2))},  # a partial of a callable
+        {"w": np.array([object()], dtype=object)},
+    ],
+)
 def test_refuses_anything_off_the_allow_list_in_one_line(tmp_path, payload, monkeypatch):
     monkeypatch.chdir(tmp_path)
     path = tmp_path / "hostile.pickle"

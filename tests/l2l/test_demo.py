@@ -8,8 +8,20 @@ from l2l.cli import main
 
 
 def test_demo_json_reports_both_tasks_on_both_runs(omniglot_dir, capsys):
-    code = main(["demo", "--backend", "quantized", "--tasks", "2", "--trajectories", "1",
-                 "--data-dir", str(omniglot_dir), "--json"])
+    code = main(
+        [
+            "demo",
+            "--backend",
+            "quantized",
+            "--tasks",
+            "2",
+            "--trajectories",
+            "1",
+            "--data-dir",
+            str(omniglot_dir),
+            "--json",
+        ]
+    )
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["maml"]) == {"ideal", "quantized"}

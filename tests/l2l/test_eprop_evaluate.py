@@ -16,8 +16,11 @@ from nmhw.errors import NmhwError
 def checkpoint(tmp_path_factory):
     """A checkpoint after one iteration on 40 ms runs (fast; the behaviour, not the skill, is tested)."""
     path = tmp_path_factory.mktemp("eprop")
-    state = train(TrainConfig(iterations=1, batch=2, task=TaskConfig(steps=40, hann_length=20)),
-                  path / "run", progress=False)
+    state = train(
+        TrainConfig(iterations=1, batch=2, task=TaskConfig(steps=40, hann_length=20)),
+        path / "run",
+        progress=False,
+    )
     with torch.no_grad():  # learning signals large enough that the update changes the second run
         state["lsg"]["w_out"] *= 100.0
     return bundle(state, path / "bundle.pt")
@@ -52,15 +55,37 @@ def test_arms_and_summary(checkpoint):
     # the motion measures are RMS of the commanded and the target velocities
     expected = (result.omega_before[0] ** 2).mean(0).sqrt()
     torch.testing.assert_close(result.omega_rms(before=True)[0], expected)
-    assert s["before_update"]["omega_rms"] == pytest.approx(result.omega_rms(before=True).mean(0).tolist())
+    assert s["before_update"]["omega_rms"] == pytest.approx(
+        result.omega_rms(before=True).mean(0).tolist()
+    )
     assert min(s["target_omega_rms"]) > 0
 
 
 def test_cli_json(checkpoint, capsys):
-    assert main(["eprop", "evaluate", "--backend", "ideal", "--checkpoint", str(checkpoint),
-                 "--trajectories", "2", "--json"]) == 0
+    assert (
+        main(
+            [
+                "eprop",
+                "evaluate",
+                "--backend",
+                "ideal",
+                "--checkpoint",
+                str(checkpoint),
+                "--trajectories",
+                "2",
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
-    assert {"backend", "trajectories", "rmse_velocity", "rmse_position_cm", "devices_reprogrammed"} <= set(out)
+    assert {
+        "backend",
+        "trajectories",
+        "rmse_velocity",
+        "rmse_position_cm",
+        "devices_reprogrammed",
+    } <= set(out)
     assert out["backend"] == "ideal" and out["trajectories"] == 2 and len(out["rmse_velocity"]) == 2
 
 
@@ -69,7 +94,9 @@ def test_backend_spec_carries_options(checkpoint):
     spec = evaluate("pcm:preset=pcmlike", checkpoint=checkpoint, trajectories=1)
     assert spec.backend == "pcm:preset=pcmlike"
     assert not torch.equal(spec.omega_after, plain.omega_after)  # another device model ran
-    same = evaluate("pcm", checkpoint=checkpoint, trajectories=1, backend_config={"preset": "pcmlike"})
+    same = evaluate(
+        "pcm", checkpoint=checkpoint, trajectories=1, backend_config={"preset": "pcmlike"}
+    )
     torch.testing.assert_close(same.omega_after, spec.omega_after)
 
 
@@ -83,12 +110,22 @@ def test_report_writes_page_and_figures(checkpoint, tmp_path):
 
     bench = tmp_path / "bench.txt"
     bench.write_text("batch  fast s/it\n   16  0.50\n")
-    page = write_report(tmp_path / "docs" / "results-eprop.md", checkpoint=checkpoint, backends=["ideal"],
-                        trajectories=2, benchmark=bench)
+    page = write_report(
+        tmp_path / "docs" / "results-eprop.md",
+        checkpoint=checkpoint,
+        backends=["ideal"],
+        trajectories=2,
+        benchmark=bench,
+    )
     text = page.read_text()
     assert "| ideal, after the update |" in text and "study: PCM hardware" in text
     assert "0.50" in text and "onehot" in text
-    for name in ("eprop_velocities.png", "eprop_trajectories.png", "eprop_weights.png", "eprop_training.png"):
+    for name in (
+        "eprop_velocities.png",
+        "eprop_trajectories.png",
+        "eprop_weights.png",
+        "eprop_training.png",
+    ):
         assert (tmp_path / "docs" / "figures" / name).stat().st_size > 1000
 
 
@@ -108,7 +145,9 @@ def test_a_real_arm_driver_plugs_in(checkpoint):
     arm = Recorder()
     result = evaluate("software", checkpoint=checkpoint, trajectories=2, arms={"real": arm})
     assert set(result.paths_m) == {"real"} and len(arm.sent) == 2  # before and after the update
-    assert result.summary()["rmse_position_cm"] == pytest.approx(float(result.rmse_position_cm("real").mean()))
+    assert result.summary()["rmse_position_cm"] == pytest.approx(
+        float(result.rmse_position_cm("real").mean())
+    )
 
 
 def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm(checkpoint):
@@ -116,16 +155,22 @@ def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm(checkpoint):
     drift changes what the pcm chip commands, with or without the correction."""
     today = evaluate("pcm", checkpoint=checkpoint, trajectories=2)
     for correct in (True, False):
-        fresh = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=0,
-                         drift_correct=correct)
+        fresh = evaluate(
+            "pcm", checkpoint=checkpoint, trajectories=2, drift_s=0, drift_correct=correct
+        )
         assert torch.equal(fresh.omega_before, today.omega_before)
         assert torch.equal(fresh.omega_after, today.omega_after)
-        assert fresh.summary()["age"] == {"drift_s": 0.0, "drift_corrected": False,
-                                          "chip_time_s": 0.0, "backend_drifts": True}
+        assert fresh.summary()["age"] == {
+            "drift_s": 0.0,
+            "drift_corrected": False,
+            "chip_time_s": 0.0,
+            "backend_drifts": True,
+        }
     year = 365 * 86400.0
     for correct in (True, False):
-        aged = evaluate("pcm", checkpoint=checkpoint, trajectories=2, drift_s=year,
-                        drift_correct=correct)
+        aged = evaluate(
+            "pcm", checkpoint=checkpoint, trajectories=2, drift_s=year, drift_correct=correct
+        )
         assert not torch.equal(aged.omega_before, today.omega_before)
         assert aged.summary()["age"]["drift_corrected"] is correct
         assert aged.summary()["age"]["chip_time_s"] == year
@@ -133,11 +178,31 @@ def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm(checkpoint):
 
 def test_age_changes_nothing_on_a_backend_without_drift(checkpoint, capsys):
     fresh = evaluate("ideal", checkpoint=checkpoint, trajectories=2)
-    assert main(["eprop", "evaluate", "--backend", "ideal", "--checkpoint", str(checkpoint),
-                 "--trajectories", "2", "--drift-s", "86400", "--json"]) == 0
+    assert (
+        main(
+            [
+                "eprop",
+                "evaluate",
+                "--backend",
+                "ideal",
+                "--checkpoint",
+                str(checkpoint),
+                "--trajectories",
+                "2",
+                "--drift-s",
+                "86400",
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
-    assert out["age"] == {"drift_s": 86400.0, "drift_corrected": False, "chip_time_s": 86400.0,
-                          "backend_drifts": False}
+    assert out["age"] == {
+        "drift_s": 86400.0,
+        "drift_corrected": False,
+        "chip_time_s": 86400.0,
+        "backend_drifts": False,
+    }
     assert out["rmse_velocity"] == fresh.summary()["rmse_velocity"]
 
 

@@ -15,13 +15,17 @@ from l2l.eprop.task import TaskConfig, sample_tasks
 def _small(seed=0):
     g = torch.Generator().manual_seed(seed)
     trainee = Trainee(g, neurons=24).double()
-    lsg = LearningSignalGenerator(g, signals=24, group=NeuronGroup(30, v_th=1.3, n_adaptive=9)).double()
+    lsg = LearningSignalGenerator(
+        g, signals=24, group=NeuronGroup(30, v_th=1.3, n_adaptive=9)
+    ).double()
     with torch.no_grad():  # learning signals large enough that the update changes the second run
         lsg.w_out.mul_(300.0)
         lsg.w_in.mul_(4.0)
     config = TaskConfig(steps=60, hann_length=20)
     tasks = sample_tasks(3, g, config)
-    tasks = type(tasks)(*(t.double() for t in (tasks.omega, tasks.angles, tasks.position_m, tasks.lsg_input)))
+    tasks = type(tasks)(
+        *(t.double() for t in (tasks.omega, tasks.angles, tasks.position_m, tasks.lsg_input))
+    )
     return trainee, lsg, tasks
 
 
@@ -42,13 +46,15 @@ def test_fast_episode_gradients_match_autograd_through_plain_loop(seed):
     assert (fast.theta_updated - fast.theta).abs().max() > 1e-3
     assert torch.equal(fast.second.z, plain.second.z)
     torch.testing.assert_close(loss_fast, loss_plain, rtol=1e-10, atol=0)
-    for gf, gp in zip(grads_fast, grads_plain):
+    for gf, gp in zip(grads_fast, grads_plain, strict=True):
         assert gp.abs().max() > 0
         torch.testing.assert_close(gf, gp, rtol=1e-7, atol=1e-9 * gp.abs().max().item())
 
 
-@pytest.mark.parametrize("per_trajectory,adaptive,threshold_gradient",
-                         [(False, 0, True), (True, 0, True), (False, 5, True), (False, 5, False)])
+@pytest.mark.parametrize(
+    "per_trajectory,adaptive,threshold_gradient",
+    [(False, 0, True), (True, 0, True), (False, 5, True), (False, 5, False)],
+)
 def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive, threshold_gradient):
     torch.manual_seed(0)
     group = NeuronGroup(12, v_th=0.6, n_adaptive=adaptive, threshold_gradient=threshold_gradient)
@@ -56,13 +62,24 @@ def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive, thresho
     shape = (3, 12, 12) if per_trajectory else (12, 12)
     w = (torch.randn(*shape) * 0.4).double().requires_grad_()
     fast = spiking_run(current, no_autapses(w), group)
-    plain = simulate(group, current.unbind(1), lambda d, z: d + (
-        torch.bmm(z.unsqueeze(1), no_autapses(w)).squeeze(1) if per_trajectory else z @ no_autapses(w)))
+    plain = simulate(
+        group,
+        current.unbind(1),
+        lambda d, z: (
+            d
+            + (
+                torch.bmm(z.unsqueeze(1), no_autapses(w)).squeeze(1)
+                if per_trajectory
+                else z @ no_autapses(w)
+            )
+        ),
+    )
     assert torch.equal(fast.z, plain.z)
     gz, gp = torch.randn_like(fast.z), torch.randn_like(fast.psi)
     for a, b in zip(
         torch.autograd.grad((fast.z * gz).sum() + (fast.psi * gp).sum(), (current, w)),
         torch.autograd.grad((plain.z * gz).sum() + (plain.psi * gp).sum(), (current, w)),
+        strict=True,
     ):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
@@ -72,8 +89,10 @@ def test_stopping_the_threshold_gradient_changes_only_the_gradients():
     torch.manual_seed(2)
     current = (torch.randn(3, 40, 12) * 0.8 + 0.3).double().requires_grad_()
     w = no_autapses(torch.randn(12, 12).double() * 0.4)
-    runs = [spiking_run(current, w, NeuronGroup(12, v_th=0.6, n_adaptive=6, threshold_gradient=flag))
-            for flag in (True, False)]
+    runs = [
+        spiking_run(current, w, NeuronGroup(12, v_th=0.6, n_adaptive=6, threshold_gradient=flag))
+        for flag in (True, False)
+    ]
     assert torch.equal(runs[0].z, runs[1].z) and runs[0].z.sum() > 0
     g = torch.randn_like(runs[0].z)
     with_grad, stopped = (torch.autograd.grad((run.z * g).sum(), current)[0] for run in runs)
@@ -90,7 +109,9 @@ def test_spiking_run_refractoriness_and_strided_weights():
     w = no_autapses(theta[:, 5:])
     run = spiking_run(current, w, group)
     assert torch.equal(run.z, spiking_run(current, w.contiguous(), group).z)
-    plain = simulate(group, current.unbind(1), lambda d, z: d + torch.bmm(z.unsqueeze(1), w).squeeze(1))
+    plain = simulate(
+        group, current.unbind(1), lambda d, z: d + torch.bmm(z.unsqueeze(1), w).squeeze(1)
+    )
     assert torch.equal(run.z, plain.z)
     torch.testing.assert_close(run.psi, plain.psi, rtol=1e-12, atol=1e-12)
     no_refractory = NeuronGroup(12, v_th=0.6, refractory_steps=0)
@@ -102,7 +123,7 @@ def test_leaky_filter_matches_loop(reverse):
     x = torch.randn(2, 30, 4, dtype=torch.float64, requires_grad=True)
     y = leaky_filter(x, 0.9, reverse=reverse)
     acc, expected = torch.zeros(2, 4, dtype=torch.float64), []
-    for t in (range(29, -1, -1) if reverse else range(30)):
+    for t in range(29, -1, -1) if reverse else range(30):
         acc = 0.9 * acc + x[:, t]
         expected.append(acc)
     expected = torch.stack(expected[::-1] if reverse else expected, 1)
@@ -115,10 +136,13 @@ def test_bf16_backward_keeps_forward_and_approximates_gradients():
     trainee, lsg, tasks = _small()
     exact, loss_exact, grads_exact = _loss_and_grads(run_episode, trainee, lsg, tasks)
     approx, loss_approx, grads_approx = _loss_and_grads(
-        lambda *a: run_episode(*a, bf16_backward=True), trainee, lsg, tasks)
+        lambda *a: run_episode(*a, bf16_backward=True), trainee, lsg, tasks
+    )
     assert torch.equal(exact.second.z, approx.second.z)
     assert torch.equal(loss_exact, loss_approx)
-    for ge, ga in zip(grads_exact, grads_approx):
+    for ge, ga in zip(grads_exact, grads_approx, strict=True):
         assert (ge - ga).norm() <= 1e-2 * ge.norm()
     lsg_w_rec = len(list(trainee.parameters())) + 1
-    assert not torch.equal(grads_exact[lsg_w_rec], grads_approx[lsg_w_rec])  # the option is in effect
+    assert not torch.equal(
+        grads_exact[lsg_w_rec], grads_approx[lsg_w_rec]
+    )  # the option is in effect

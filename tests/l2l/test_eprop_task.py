@@ -10,7 +10,9 @@ def test_clock_fires_five_neurons_in_turn_at_100_hz():
     x = clock(250)
     assert x.shape == (250, 5) and x.sum() == 25
     for k in range(5):
-        assert torch.nonzero(x[:, k]).flatten().tolist() == [50 * k + d for d in (0, 10, 20, 30, 40)]
+        assert torch.nonzero(x[:, k]).flatten().tolist() == [
+            50 * k + d for d in (0, 10, 20, 30, 40)
+        ]
 
 
 def test_clock_of_the_authors_249_step_trials_keeps_the_50_ms_windows():
@@ -58,7 +60,7 @@ def test_onehot_code_has_three_active_regions_firing_at_100_hz():
 def test_binary_code_is_the_authors_16_bit_code():
     p = torch.tensor([[[0.5, -0.25, 0.0]]])
     code = position_code(p, "binary").view(3, 16)
-    for c, bits in zip((0.5, -0.25, 0.0), code):
+    for c, bits in zip((0.5, -0.25, 0.0), code, strict=True):
         value = int(sum(int(b) << i for i, b in enumerate(bits)))  # neuron k carries bit k
         assert value == math.floor((c + 1) * 2**15)
 

@@ -28,8 +28,12 @@ def test_resumed_run_continues_exactly(tmp_path):
 
 
 def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path):
-    state = train(TrainConfig(iterations=1, batch=2, task=SHORT), tmp_path / "run", progress=False,
-                  command="l2l eprop train --iterations 1 --batch 2")
+    state = train(
+        TrainConfig(iterations=1, batch=2, task=SHORT),
+        tmp_path / "run",
+        progress=False,
+        command="l2l eprop train --iterations 1 --batch 2",
+    )
     trainee, lsg = networks_from(state)
     rec = trainee.synapses.weight[:, 5:]
     assert torch.count_nonzero(torch.diagonal(rec)) == 0
@@ -39,17 +43,40 @@ def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path
     meta = read_checkpoint(path)
     assert meta["iteration"] == 1 and meta["config"]["seed"] == 0 and meta["wall_time_s"] > 0
     assert meta["command"] == "l2l eprop train --iterations 1 --batch 2"
-    cont = train(TrainConfig(iterations=2, batch=2, task=SHORT), tmp_path / "cont", init_from=path, progress=False)
+    cont = train(
+        TrainConfig(iterations=2, batch=2, task=SHORT),
+        tmp_path / "cont",
+        init_from=path,
+        progress=False,
+    )
     assert cont["iteration"] == 2
 
 
 @pytest.mark.slow
 def test_cli_train_writes_checkpoint_and_bundle(tmp_path):
-    rc = main(["eprop", "train", "--run-dir", str(tmp_path), "--iterations", "1", "--batch", "2",
-               "--no-progress", "--bundle", str(tmp_path / "b.pt"), "--encoding", "binary"])
+    rc = main(
+        [
+            "eprop",
+            "train",
+            "--run-dir",
+            str(tmp_path),
+            "--iterations",
+            "1",
+            "--batch",
+            "2",
+            "--no-progress",
+            "--bundle",
+            str(tmp_path / "b.pt"),
+            "--encoding",
+            "binary",
+        ]
+    )
     assert rc == 0
     assert read_checkpoint(tmp_path / "b.pt")["config"]["task"]["encoding"] == "binary"
-    assert main(["eprop", "bundle", "--run-dir", str(tmp_path), "--output", str(tmp_path / "c.pt")]) == 0
+    assert (
+        main(["eprop", "bundle", "--run-dir", str(tmp_path), "--output", str(tmp_path / "c.pt")])
+        == 0
+    )
     assert read_checkpoint(tmp_path / "c.pt")["iteration"] == 1
 
 
@@ -75,7 +102,9 @@ def _rank_train(rank: int, world: int, port: int, run_dir: str) -> None:
     import torch.distributed as dist
 
     torch.set_num_threads(1)
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
+    )
     train(TrainConfig(iterations=1, batch=4, task=SHORT), run_dir, progress=False)
     dist.barrier()  # no rank tears the group down while another still uses it (gloo aborts)
     dist.destroy_process_group()
@@ -88,8 +117,13 @@ def test_two_processes_train_like_one(tmp_path):
     import torch.multiprocessing as mp
 
     single = train(TrainConfig(iterations=1, batch=4, task=SHORT), tmp_path / "one", progress=False)
-    mp.start_processes(_rank_train, args=(2, _free_port(), str(tmp_path / "two")), nprocs=2,
-                       join=True, start_method="spawn")
+    mp.start_processes(
+        _rank_train,
+        args=(2, _free_port(), str(tmp_path / "two")),
+        nprocs=2,
+        join=True,
+        start_method="spawn",
+    )
     two = read_checkpoint(tmp_path / "two" / "checkpoint.pt")
     assert two["world_size"] == 2 and two["iteration"] == 1
     a, b = _params(single), _params(two)
@@ -126,10 +160,20 @@ def test_a_resume_with_other_settings_is_recorded(tmp_path):
     config = TrainConfig(iterations=1, batch=1, task=SHORT)
     first, lower = "l2l eprop train --iterations 1", "l2l eprop train --iterations 3 --lr 1e-4"
     train(config, tmp_path, progress=False, command=first)
-    train(config.model_copy(update={"iterations": 2}), tmp_path, progress=False, command=first)  # no entry
-    state = train(config.model_copy(update={"iterations": 3, "lr": 1e-4}), tmp_path, progress=False, command=lower)
+    train(
+        config.model_copy(update={"iterations": 2}), tmp_path, progress=False, command=first
+    )  # no entry
+    state = train(
+        config.model_copy(update={"iterations": 3, "lr": 1e-4}),
+        tmp_path,
+        progress=False,
+        command=lower,
+    )
     assert state["command"] == first
-    assert state["commands"] == [{"iteration": 0, "command": first}, {"iteration": 2, "command": lower}]
+    assert state["commands"] == [
+        {"iteration": 0, "command": first},
+        {"iteration": 2, "command": lower},
+    ]
     path = bundle(state, tmp_path / "b.pt")
     assert read_checkpoint(path)["commands"] == state["commands"]
 
@@ -146,8 +190,21 @@ def test_cli_resume_keeps_the_run_settings(tmp_path):
 def test_lr_given_on_resume_is_the_rate_from_there_on(tmp_path):
     """--lr on a resume is not decayed again by the iterations already done (issue 16)."""
     run = tmp_path / "run"
-    common = ["eprop", "train", "--run-dir", str(run), "--batch", "2", "--steps", "130",
-              "--no-progress", "--checkpoint-every-s", "1e9", "--lr-decay-every", "2"]
+    common = [
+        "eprop",
+        "train",
+        "--run-dir",
+        str(run),
+        "--batch",
+        "2",
+        "--steps",
+        "130",
+        "--no-progress",
+        "--checkpoint-every-s",
+        "1e9",
+        "--lr-decay-every",
+        "2",
+    ]
     assert main([*common, "--iterations", "4"]) == 0
     first = read_checkpoint(run / "checkpoint.pt")
     assert first["config"]["lr_from_iteration"] == 0
@@ -167,5 +224,7 @@ def test_lr_given_on_resume_is_the_rate_from_there_on(tmp_path):
 
 def test_lr_schedule_decays_from_its_anchor():
     config = TrainConfig(lr=1e-3, lr_from_iteration=1000, lr_decay=0.5, lr_decay_every=500)
-    assert [config.lr_at(i) for i in (1000, 1499, 1500, 2000)] == pytest.approx([1e-3, 1e-3, 5e-4, 2.5e-4])
+    assert [config.lr_at(i) for i in (1000, 1499, 1500, 2000)] == pytest.approx(
+        [1e-3, 1e-3, 5e-4, 2.5e-4]
+    )
     assert TrainConfig(lr=1e-3).lr_at(600) == pytest.approx(0.99e-3)

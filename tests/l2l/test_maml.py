@@ -18,7 +18,10 @@ def _batch(
     tasks: int = 3, ways: int = 5, shots: int = 5, queries: int = 5, seed: int = 0
 ) -> TaskBatch:
     g = torch.Generator().manual_seed(seed)
-    labels = lambda k: torch.arange(ways).repeat_interleave(k).expand(tasks, -1)
+
+    def labels(k):
+        return torch.arange(ways).repeat_interleave(k).expand(tasks, -1)
+
     return TaskBatch(
         support_x=torch.rand(tasks, ways * shots, 1, 28, 28, generator=g),
         support_y=labels(shots),
@@ -57,7 +60,7 @@ def test_batched_tasks_equal_tasks_run_alone():
     assert torch.allclose(loss, reference, atol=1e-6)
     chunked, _ = MAML(model, inner_steps=2, inner_lr=0.1, task_chunk=1).meta_loss(batch)
     assert torch.allclose(chunked, loss, atol=1e-6)
-    for g, r in zip(_grads(model, loss), _grads(model, reference)):
+    for g, r in zip(_grads(model, loss), _grads(model, reference), strict=True):
         assert torch.allclose(g, r, atol=1e-5, rtol=1e-4)
 
 
@@ -84,7 +87,7 @@ def test_shared_body_path_equals_generic_path():
     generic, _ = MAML(model, inner_steps=2, embed=None).meta_loss(batch)
     assert MAML(model).head == "head" and MAML(model, embed=None).head is None
     assert torch.allclose(fast, generic, atol=1e-6)
-    for g, r in zip(_grads(model, fast), _grads(model, generic)):
+    for g, r in zip(_grads(model, fast), _grads(model, generic), strict=True):
         assert torch.allclose(g, r, atol=1e-5, rtol=1e-4)
 
 

@@ -17,7 +17,10 @@ from l2l.omniglot.tasks import TaskBatch
 
 def _batch(tasks: int, shots: int = 5, queries: int = 5, seed: int = 0) -> TaskBatch:
     g = torch.Generator().manual_seed(seed)
-    labels = lambda k: torch.arange(5).repeat_interleave(k).expand(tasks, -1)
+
+    def labels(k):
+        return torch.arange(5).repeat_interleave(k).expand(tasks, -1)
+
     return TaskBatch(
         torch.rand(tasks, 5 * shots, 1, 28, 28, generator=g),
         labels(shots),
@@ -49,7 +52,7 @@ def _per_task_loop(model: OmniglotCNN, batch: TaskBatch, steps: int, lr: float, 
                 torch.func.functional_call(model.head, head, (h_s,)), batch.support_y[t]
             )
             grads = torch.autograd.grad(loss, list(head.values()), create_graph=not first_order)
-            head = {n: p - lr * g for (n, p), g in zip(head.items(), grads)}
+            head = {n: p - lr * g for (n, p), g in zip(head.items(), grads, strict=True)}
         logits = torch.func.functional_call(model.head, head, (h_q,))
         losses.append(F.cross_entropy(logits, batch.query_y[t]))
     return torch.stack(losses).mean()
@@ -62,7 +65,7 @@ def _grads(module: nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
 def _assert_close_grads(got: list[torch.Tensor], want: list[torch.Tensor]) -> None:
     """Elementwise within 3e-5 of each tensor's largest entry: float32 rounding alone puts any
     two implementations ~1e-5 apart here (each is ~5e-6 from a float64 reference)."""
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         assert g.shape == w.shape
         assert (g - w).abs().max() <= 3e-5 * w.abs().max()
 
@@ -91,7 +94,7 @@ def test_second_order_head_gradient_is_exact():
     )
     loss, _ = MAML(model, inner_steps=4, inner_lr=0.5).meta_loss(batch)
     reference = _per_task_loop(model, batch, steps=4, lr=0.5, first_order=False)
-    for g, w in zip(_grads(model, loss), _grads(model, reference)):
+    for g, w in zip(_grads(model, loss), _grads(model, reference), strict=True):
         torch.testing.assert_close(g, w, atol=1e-10, rtol=1e-9)
 
 
@@ -105,14 +108,18 @@ def test_4bit_transform_matches_generic_autograd_path(first_order):
     changes that weight's 4-bit level and the gradients with it."""
     model = _model(seed=1).double()
     batch = _batch(tasks=3, shots=3, queries=4)  # support and query sizes differ
-    batch = TaskBatch(batch.support_x.double(), batch.support_y, batch.query_x.double(), batch.query_y)
+    batch = TaskBatch(
+        batch.support_x.double(), batch.support_y, batch.query_x.double(), batch.query_y
+    )
     results = []
     for embed in ("embed_groups", None):
         maml = MAML(
             model,
             inner_steps=2,
             first_order=first_order,
-            weight_transform=ForwardWeights(model, bits=4, noise=0.0, seed=7, device=torch.device("cpu")),
+            weight_transform=ForwardWeights(
+                model, bits=4, noise=0.0, seed=7, device=torch.device("cpu")
+            ),
             embed=embed,
         )
         loss, _ = maml.meta_loss(batch)
@@ -151,6 +158,7 @@ def test_embed_groups_equals_embed_per_group():
     for g, w in zip(
         _grads(model.features, (grouped * weights).sum()),
         _grads(model.features, (alone * weights).sum()),
+        strict=True,
     ):
         torch.testing.assert_close(g, w, atol=1e-10, rtol=1e-9)
 

@@ -54,7 +54,9 @@ def test_a_4bit_model_from_a_float_one_at_nearest_levels(run_dir, tmp_path, caps
     assert main(["maml", "info", str(out / "checkpoint.pt")]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["iterations"] == 2 and info["config"]["bits"] == 4
-    assert info["initialized_from"]["model"] == "32-bit" and info["initialized_from"]["iteration"] == 2
+    assert (
+        info["initialized_from"]["model"] == "32-bit" and info["initialized_from"]["iteration"] == 2
+    )
     evaluate = ["maml", "evaluate", "--checkpoint", str(out / "checkpoint.pt"), "--tasks", "2",
                 "--rounding", "nearest", "--json"]  # fmt: skip
     assert main(evaluate) == 0

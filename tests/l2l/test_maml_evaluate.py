@@ -80,9 +80,13 @@ def test_nearest_rounding_programs_the_nearest_levels_every_time():
     assert levels.tolist() == [-1.0, -0.5, 0.0, 0.125, 0.375, 0.875, 0.875]
     with torch.no_grad():
         model.head.weight.fill_(0.0626)  # just past half a level (1/16); tiny updates keep it there
-    kept = evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="nearest", inner_lr=1e-5)
+    kept = evaluate_on_backend(
+        model, batch, backend="ideal", bits=4, rounding="nearest", inner_lr=1e-5
+    )
     assert max(kept.devices_per_update) == 0
-    drawn = evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="stochastic", inner_lr=1e-5)
+    drawn = evaluate_on_backend(
+        model, batch, backend="ideal", bits=4, rounding="stochastic", inner_lr=1e-5
+    )
     assert min(drawn.devices_per_update) > 0  # about half the cells flip between 0 and 1/8
     with pytest.raises(ValueError, match="rounding"):
         evaluate_on_backend(model, batch, backend="ideal", bits=4, rounding="up")
@@ -99,7 +103,9 @@ def test_checkpoint_round_trip(tmp_path):
     trainer.run(progress=False)
     meta = load_meta_trained(tmp_path / "c.pt")
     assert meta.iteration == 0 and meta.config["bits"] == 32
-    for a, b in zip(meta.model.state_dict().values(), trainer.model.state_dict().values()):
+    for a, b in zip(
+        meta.model.state_dict().values(), trainer.model.state_dict().values(), strict=True
+    ):
         assert torch.equal(a, b)
     (tmp_path / "bad.pt").write_bytes(b"x")
     with pytest.raises(StateError):
@@ -122,8 +128,12 @@ def test_age_0_is_todays_evaluation_exactly_and_a_year_changes_pcm():
     fresh = _pcm_run(model, batch, drift_s=0.0, drift_correct=True)
     assert torch.equal(fresh.per_task, today.per_task)
     assert torch.equal(fresh.histograms, today.histograms)
-    assert fresh.public()["age"] == {"drift_s": 0.0, "drift_corrected": False, "chip_time_s": 0.0,
-                                     "backend_drifts": True}
+    assert fresh.public()["age"] == {
+        "drift_s": 0.0,
+        "drift_corrected": False,
+        "chip_time_s": 0.0,
+        "backend_drifts": True,
+    }
     year = 365 * 86400.0
     aged = _pcm_run(model, batch, drift_s=year, drift_correct=False)
     assert aged.public()["age"]["drift_corrected"] is False

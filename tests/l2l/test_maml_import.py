@@ -33,7 +33,9 @@ def authors_maml() -> Path:
 def _random_weights(seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     shapes = [(3, 3, 1, 56), *[(3, 3, 56, 56)] * 3]
-    weights = {n: rng.normal(size=s).astype(np.float32) for n, s in zip(KERNELS, shapes)}
+    weights = {
+        n: rng.normal(size=s).astype(np.float32) for n, s in zip(KERNELS, shapes, strict=True)
+    }
     return weights | {"kernel5": rng.normal(size=(56, 5)).astype(np.float32)}
 
 

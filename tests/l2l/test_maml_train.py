@@ -54,7 +54,9 @@ def test_killed_run_resumes_exactly(tmp_path, bits, noise):
     resumed.load_state_dict(state)
     resumed.run(progress=False)
 
-    for (name, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+    for (name, a), b in zip(
+        full.model.state_dict().items(), resumed.model.state_dict().values(), strict=True
+    ):
         assert torch.equal(a, b), name
     assert full.history == resumed.history and full.validation == resumed.validation
     assert ckpt.load()["iteration"] == 3
@@ -90,14 +92,25 @@ def test_resume_refuses_other_settings(tmp_path):
 def test_resume_may_step_the_meta_learning_rate():
     trainer = MetaTrainer(_tiny(iterations=1), _images())
     trainer.run(progress=False)
-    same, lower = MetaTrainer(_tiny(iterations=2), _images()), MetaTrainer(_tiny(iterations=2, meta_lr=1e-4), _images())
+    same, lower = (
+        MetaTrainer(_tiny(iterations=2), _images()),
+        MetaTrainer(_tiny(iterations=2, meta_lr=1e-4), _images()),
+    )
     for t in (same, lower):
         t.load_state_dict(trainer.state_dict())
         t.run(progress=False)
     assert [g["lr"] for g in lower.optimizer.param_groups] == [1e-4]
     assert lower.state_dict()["config"]["meta_lr"] == 1e-4
-    step = {n: (a - b).abs().sum() for (n, a), b in zip(same.model.named_parameters(), trainer.model.parameters())}
-    small = {n: (a - b).abs().sum() for (n, a), b in zip(lower.model.named_parameters(), trainer.model.parameters())}
+    step = {
+        n: (a - b).abs().sum()
+        for (n, a), b in zip(same.model.named_parameters(), trainer.model.parameters(), strict=True)
+    }
+    small = {
+        n: (a - b).abs().sum()
+        for (n, a), b in zip(
+            lower.model.named_parameters(), trainer.model.parameters(), strict=True
+        )
+    }
     assert all(small[n] < step[n] for n in step)  # Adam's step scales with the rate
 
 
@@ -122,12 +135,19 @@ def test_weight_noise_scales_with_each_output_channel_and_spares_vectors():
 def test_resume_may_add_weight_noise_and_records_it():
     trainer = MetaTrainer(_tiny(iterations=1), _images(), command="l2l maml train")
     trainer.run(progress=False)
-    noisy = MetaTrainer(_tiny(iterations=2, weight_noise=0.05), _images(), command="l2l maml train --weight-noise 0.05")
+    noisy = MetaTrainer(
+        _tiny(iterations=2, weight_noise=0.05),
+        _images(),
+        command="l2l maml train --weight-noise 0.05",
+    )
     noisy.load_state_dict(trainer.state_dict())
     noisy.run(progress=False)
     state = noisy.state_dict()
     assert state["config"]["weight_noise"] == 0.05 and state["weight_rng"] is not None
-    assert state["commands"][-1] == {"iteration": 1, "command": "l2l maml train --weight-noise 0.05"}
+    assert state["commands"][-1] == {
+        "iteration": 1,
+        "command": "l2l maml train --weight-noise 0.05",
+    }
 
 
 def _free_port() -> int:
@@ -203,8 +223,11 @@ def test_a_fresh_4bit_run_starts_from_a_float_model_and_records_it(tmp_path):
     state = tuned.state_dict()
     assert state["iteration"] == 1
     assert state["initialized_from"] == {
-        "path": "float.pt", "model": "32-bit", "iteration": 2,
-        "elapsed_s": source.elapsed_s, "commands": source.state_dict()["commands"],
+        "path": "float.pt",
+        "model": "32-bit",
+        "iteration": 2,
+        "elapsed_s": source.elapsed_s,
+        "commands": source.state_dict()["commands"],
     }
     resumed = MetaTrainer(_tiny(bits=4, iterations=2), _images())
     resumed.load_state_dict(state)

@@ -201,8 +201,11 @@ def test_a_named_folder_without_the_data_is_an_error_and_not_hidden_by_the_cache
     _fake_tree(isolated / "raw")
     og.load_omniglot(isolated / "raw")  # a cache now exists
     (isolated / "wrong").mkdir()
-    with pytest.raises(og.DataNotFoundError, match=r"--data-dir .*wrong: neither that folder nor "
-                       r"its omniglot/ subfolder holds images_background\.zip"):
+    with pytest.raises(
+        og.DataNotFoundError,
+        match=r"--data-dir .*wrong: neither that folder nor "
+        r"its omniglot/ subfolder holds images_background\.zip",
+    ):
         og.load_omniglot(isolated / "wrong")
     monkeypatch.setenv("NMHW_DATA_DIR", str(isolated / "wrong"))
     with pytest.raises(og.DataNotFoundError, match="NMHW_DATA_DIR=.*wrong: .*or its parent"):
@@ -220,7 +223,9 @@ def test_the_folder_of_the_zips_and_its_parent_are_both_accepted_and_the_files_l
     sources = [kw["files"] for event, kw in events if event == "omniglot_sources"]
     assert sources == [{n: str(isolated / "data" / "omniglot" / n) for n in og.ZIP_NAMES}] * 2
     assert [e for e, _ in events if e.startswith("omniglot_cache")] == [
-        "omniglot_cached", "omniglot_cache_used"]  # the same files: the same cache
+        "omniglot_cached",
+        "omniglot_cache_used",
+    ]  # the same files: the same cache
 
 
 def test_the_cache_is_keyed_on_the_source_files(isolated):

@@ -65,8 +65,11 @@ VARIES = {"wall_time_s", "elapsed_s", "command", "commands"}
 def run(kind: str, run_dir, *, kill_after_save: int = 0, hang_at_save: int = 0) -> None:
     """Run to the end, or SIGKILL the process once its ``kill_after_save``-th checkpoint is
     written (it is then in its next iteration) or while it writes its ``hang_at_save``-th."""
-    proc = subprocess.Popen([sys.executable, "-c", RUN, kind, str(run_dir), str(hang_at_save)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", RUN, kind, str(run_dir), str(hang_at_save)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         saves = 0
         for line in proc.stdout:
@@ -91,7 +94,7 @@ def assert_bitwise_equal(a, b, where: str = "state") -> None:
             assert_bitwise_equal(a[k], b[k], f"{where}.{k}")
     elif isinstance(a, (list, tuple)):
         assert isinstance(b, (list, tuple)) and len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_bitwise_equal(x, y, f"{where}[{i}]")
     elif isinstance(a, torch.Tensor):
         assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where

@@ -15,7 +15,9 @@ from l2l.robot import (
 
 
 def test_tip_at_zero_angles():
-    torch.testing.assert_close(forward_kinematics(torch.zeros(4)), torch.tensor([0.92, -0.033, 0.3585]))
+    torch.testing.assert_close(
+        forward_kinematics(torch.zeros(4)), torch.tensor([0.92, -0.033, 0.3585])
+    )
 
 
 def test_forward_kinematics_matches_closed_forms():
@@ -24,8 +26,13 @@ def test_forward_kinematics_matches_closed_forms():
     q2 = (torch.rand(200, generator=g, dtype=torch.float64) * 2 - 1) * JOINT_LIMITS_RAD[1]
     r = 0.05 + 0.87 * torch.cos(q2)
     expected = torch.stack(
-        [r * torch.cos(q1) - 0.033 * torch.sin(q1), -r * torch.sin(q1) - 0.033 * torch.cos(q1),
-         0.3585 + 0.87 * torch.sin(q2)], -1)
+        [
+            r * torch.cos(q1) - 0.033 * torch.sin(q1),
+            -r * torch.sin(q1) - 0.033 * torch.cos(q1),
+            0.3585 + 0.87 * torch.sin(q2),
+        ],
+        -1,
+    )
     torch.testing.assert_close(forward_kinematics(torch.stack([q1, q2], -1)), expected)
 
 
@@ -61,7 +68,9 @@ def test_physical_arm_settles_on_a_held_command():
     assert ((q[0, -1] - 0.5).abs() <= band + 1e-6).all()
     torch.testing.assert_close(q[0, -1], q[0, -5])  # at rest
     exact = SimulatedPhysicalArm(PhysicalArmConfig(encoder_resolution_rad=0.0, deadband_rad=0.0))
-    torch.testing.assert_close(exact.follow(step)[0, -1], torch.tensor([0.5, 0.5]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        exact.follow(step)[0, -1], torch.tensor([0.5, 0.5]), atol=1e-4, rtol=0
+    )
 
 
 def test_physical_arm_tracks_a_slow_trajectory_closely_but_not_exactly():

@@ -29,9 +29,16 @@ START_TIMEOUT_S = 60.0
 
 
 @contextlib.contextmanager
-def thread_server(backend: str = "ideal", cores: int = 2, *, state_dir: Path | None = None,
-                  port: int = 0, same_seed: bool = False, seeds: list[int] | None = None,
-                  **options) -> Iterator[CoreServer]:
+def thread_server(
+    backend: str = "ideal",
+    cores: int = 2,
+    *,
+    state_dir: Path | None = None,
+    port: int = 0,
+    same_seed: bool = False,
+    seeds: list[int] | None = None,
+    **options,
+) -> Iterator[CoreServer]:
     seeds = seeds or [0 if same_seed else i for i in range(cores)]
     hosted = HostedCores([nmhw.create_core(backend, seed=s) for s in seeds], state_dir=state_dir)
     hosted.restore()
@@ -71,19 +78,36 @@ class ServeProcess:
     """`nmhw serve` in a subprocess; ``url`` once it printed it."""
 
     def __init__(self, *args: str, token_file: Path, max_open_files: int | None = None) -> None:
-        limit = "" if max_open_files is None else (  # as `ulimit -n` would
-            "import resource; "
-            f"resource.setrlimit(resource.RLIMIT_NOFILE, ({max_open_files},) * 2); "
+        limit = (
+            ""
+            if max_open_files is None
+            # as `ulimit -n` would
+            else (
+                "import resource; "
+                f"resource.setrlimit(resource.RLIMIT_NOFILE, ({max_open_files},) * 2); "
+            )
         )
         code = f"{limit}import sys; from nmhw.cli import main; sys.exit(main())"
-        cmd = [sys.executable, "-c", code, "serve", "--host", "127.0.0.1",
-               "--token-file", str(token_file), *args]
+        cmd = [
+            sys.executable,
+            "-c",
+            code,
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--token-file",
+            str(token_file),
+            *args,
+        ]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, env=env)
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+        )
         self.lines: list[str] = []
         lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True).start()
+        threading.Thread(
+            target=lambda: [lines.put(x) for x in self.proc.stdout], daemon=True
+        ).start()
         deadline = time.monotonic() + START_TIMEOUT_S
         while (remaining := deadline - time.monotonic()) > 0 and self.proc.poll() is None:
             try:

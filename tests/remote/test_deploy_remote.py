@@ -21,7 +21,9 @@ def test_omniglot_on_remote_cores_equals_local_ideal(model_and_images, token_fil
     model, images = model_and_images
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the server runs one thread too: same kernels, same round-off
-    server = ServeProcess("--backend", "ideal", "--cores", "2", "--port", "0", token_file=token_file)
+    server = ServeProcess(
+        "--backend", "ideal", "--cores", "2", "--port", "0", token_file=token_file
+    )
     try:
         local = deploy(model, backend="ideal", cores=2, calibration=images)
         config = {"url": server.url, "token_file": str(token_file), "timeout_s": 30.0}
@@ -58,7 +60,7 @@ def test_pcm_behind_the_server_calibrates_and_runs_as_local_pcm(model_and_images
         config = {"url": server.url, "token": TOKEN, "timeout_s": 30.0}
         chip = deploy(model, backend="remote", cores=2, calibration=images, backend_config=config)
         try:
-            for a, b in zip(chip.cores, local.cores):
+            for a, b in zip(chip.cores, local.cores, strict=True):
                 assert torch.equal(a.output_gain, b.output_gain)
             assert set(torch.cat([c.output_gain for c in chip.cores]).tolist()) != {1.0}
             with torch.no_grad():
@@ -76,8 +78,9 @@ def test_a_fresh_session_makes_runs_against_a_long_lived_server_repeatable(model
 
     def run(server, **session):
         config = {"url": server.url, "token": TOKEN, "timeout_s": 30.0, **session}
-        chip = deploy(model, backend="remote", cores=2, calibration=images, seed=3,
-                      backend_config=config)
+        chip = deploy(
+            model, backend="remote", cores=2, calibration=images, seed=3, backend_config=config
+        )
         try:
             with torch.no_grad():
                 out = chip(images)

@@ -34,8 +34,18 @@ def serve(token_file):
     servers = []
 
     def start(**options) -> ServeProcess:
-        servers.append(ServeProcess("--backend", "ideal", "--cores", "1", "--port", "0",
-                                    token_file=token_file, **options))
+        servers.append(
+            ServeProcess(
+                "--backend",
+                "ideal",
+                "--cores",
+                "1",
+                "--port",
+                "0",
+                token_file=token_file,
+                **options,
+            )
+        )
         return servers[-1]
 
     yield start

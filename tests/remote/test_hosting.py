@@ -34,7 +34,6 @@ def test_a_damaged_state_file_is_a_state_error_on_restore(tmp_path):
         hosted(1, tmp_path).restore()
 
 
-
 def test_a_session_starts_a_fresh_core_of_the_same_config_and_persists_it(tmp_path):
     import torch
 

@@ -45,9 +45,15 @@ def test_every_dtype_round_trips_exactly(dtype):
 
 def test_a_core_state_like_tree_round_trips():
     state = {
-        "format": "x", "seed": 2**62, "time_s": 1.5, "stats": {"mvms": 3},
-        "generator": torch.Generator().get_state(), "target": torch.rand(4, 5),
-        "programmed": torch.rand(4, 5) > 0.5, "tensors": {"w": torch.rand(4, 5)}, "list": [1, None, True],
+        "format": "x",
+        "seed": 2**62,
+        "time_s": 1.5,
+        "stats": {"mvms": 3},
+        "generator": torch.Generator().get_state(),
+        "target": torch.rand(4, 5),
+        "programmed": torch.rand(4, 5) > 0.5,
+        "tensors": {"w": torch.rand(4, 5)},
+        "list": [1, None, True],
     }
     out = round_trip(state)
     for key in ("generator", "target", "programmed"):
@@ -58,7 +64,9 @@ def test_a_core_state_like_tree_round_trips():
     }
 
 
-@pytest.mark.parametrize("bad", [object(), {1: 2}, {"$array": 0}, torch.zeros(2, dtype=torch.complex64)])
+@pytest.mark.parametrize(
+    "bad", [object(), {1: 2}, {"$array": 0}, torch.zeros(2, dtype=torch.complex64)]
+)
 def test_values_that_cannot_travel_are_refused_before_sending(bad):
     with pytest.raises(TypeError):
         pack({"v": PROTOCOL_VERSION}, result=bad)
@@ -97,7 +105,16 @@ def test_bool_frames_are_normalised_to_zero_and_one():
         ([b'{"v": 1}'] + [b""] * 100, "at most 64 arrays"),
         ([b"[" * 100_000], "not a UTF-8 JSON header"),
     ],
-    ids=["empty", "binary", "not-object", "version", "no-version", "oversized", "many-frames", "deep"],
+    ids=[
+        "empty",
+        "binary",
+        "not-object",
+        "version",
+        "no-version",
+        "oversized",
+        "many-frames",
+        "deep",
+    ],
 )
 def test_malformed_messages_are_refused(frames, match):
     with pytest.raises(ProtocolError, match=match):
@@ -110,8 +127,18 @@ BAD_REQUEST_HEADERS = {
     "float-id": {"v": PROTOCOL_VERSION, "id": 7.0, "op": "read"},
     "unknown-op": {"v": PROTOCOL_VERSION, "id": 7, "op": "__import__"},
     "extra-field": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "extra": 1},
-    "bad-dtype": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "arrays": [{"dtype": "object", "shape": [1]}]},
-    "negative-shape": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "arrays": [{"dtype": "float32", "shape": [-1]}]},
+    "bad-dtype": {
+        "v": PROTOCOL_VERSION,
+        "id": 7,
+        "op": "read",
+        "arrays": [{"dtype": "object", "shape": [1]}],
+    },
+    "negative-shape": {
+        "v": PROTOCOL_VERSION,
+        "id": 7,
+        "op": "read",
+        "arrays": [{"dtype": "float32", "shape": [-1]}],
+    },
     "negative-core": {"v": PROTOCOL_VERSION, "id": 7, "op": "read", "core": -1},
 }
 
@@ -124,13 +151,29 @@ def test_request_headers_are_validated_strictly(header):
 
 GOOD_REQUEST_HEADERS = [
     {"v": PROTOCOL_VERSION, "id": 7, "op": "hello"},
-    {"v": PROTOCOL_VERSION, "id": 7, "op": "matvec", "token": "t", "core": 0, "args": {"rows": None, "cols": [0, 5]},
-     "arrays": [{"dtype": "float32", "shape": [2, 5]}]},
-    {"v": PROTOCOL_VERSION, "id": 2**40, "op": "advance_time", "core": 1, "args": {"seconds": float("nan")}},
+    {
+        "v": PROTOCOL_VERSION,
+        "id": 7,
+        "op": "matvec",
+        "token": "t",
+        "core": 0,
+        "args": {"rows": None, "cols": [0, 5]},
+        "arrays": [{"dtype": "float32", "shape": [2, 5]}],
+    },
+    {
+        "v": PROTOCOL_VERSION,
+        "id": 2**40,
+        "op": "advance_time",
+        "core": 1,
+        "args": {"seconds": float("nan")},
+    },
 ]
 
 
-@pytest.mark.parametrize("header", [*GOOD_REQUEST_HEADERS, *BAD_REQUEST_HEADERS.values(), {"v": 2, "id": 7, "op": "hello"}])
+@pytest.mark.parametrize(
+    "header",
+    [*GOOD_REQUEST_HEADERS, *BAD_REQUEST_HEADERS.values(), {"v": 2, "id": 7, "op": "hello"}],
+)
 def test_the_one_pass_header_parse_accepts_exactly_what_the_step_by_step_path_does(header):
     frame = memoryview(to_json(header, inf_nan_mode="constants"))
     try:

@@ -55,7 +55,10 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
         (["--backend", "ideal", "--backend-config", "{"], "not JSON"),
         (["--backend", "ideal", "--backend-config", '{"g_max_uS": 1}'], "invalid configuration"),
         (["--backend", "nonesuch"], "no backend named"),
-        (["--backend", "ideal:g_max_uS=1"], "invalid configuration"),  # a spec's options reach the config
+        (
+            ["--backend", "ideal:g_max_uS=1"],
+            "invalid configuration",
+        ),  # a spec's options reach the config
         (["--backend", "ideal", "--cores", "0"], "--cores"),
         (["--backend", "ideal", "--token-file", "/nonexistent/token"], "token file"),
     ],
@@ -66,13 +69,16 @@ def test_bad_options_are_refused_before_serving(argv, message, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(platform.machine() != "x86_64" or sys.platform != "linux",
-                    reason="tgkill by its x86-64 Linux number")
+@pytest.mark.skipif(
+    platform.machine() != "x86_64" or sys.platform != "linux",
+    reason="tgkill by its x86-64 Linux number",
+)
 def test_sigterm_delivered_to_another_thread_still_stops_the_server(token_file):
     """Before: the main thread waited without a timeout, so a SIGTERM that the kernel handed to a
     worker thread only flagged the handler, and the server ran on (seen once under load)."""
-    server = ServeProcess("--backend", "ideal", "--cores", "1", "--port", "0",
-                          token_file=token_file)
+    server = ServeProcess(
+        "--backend", "ideal", "--cores", "1", "--port", "0", token_file=token_file
+    )
     try:
         pid = server.proc.pid
         tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid]

@@ -32,8 +32,9 @@ from .conftest import TOKEN, assert_still_serving, remote, thread_server
 REPLY_WAIT_MS = 5000
 
 
-def raw_request(url: str, frames: list, wait_ms: int = REPLY_WAIT_MS,
-                password: str | None = TOKEN) -> dict | None:
+def raw_request(
+    url: str, frames: list, wait_ms: int = REPLY_WAIT_MS, password: str | None = TOKEN
+) -> dict | None:
     """Send arbitrary frames from a fresh socket that authenticates at the handshake with
     ``password`` (None: not at all); the reply header, or None if none came."""
     sock = zmq.Context.instance().socket(zmq.DEALER)
@@ -124,9 +125,37 @@ def test_garbage_bytes_on_the_tcp_port_do_not_harm_the_server(server):
         ([b"\x00\x01garbage"], "protocol"),
         ([b'{"v": 99, "id": 1, "op": "read"}'], "protocol"),
         ([json.dumps({"v": PROTOCOL_VERSION, "id": 1}).encode()], "auth"),
-        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "read", "token": TOKEN, "core": 0, "args": {"rows": [0]}}).encode()], "protocol"),
-        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "shutdown", "token": TOKEN}).encode()], "protocol"),
-        ([json.dumps({"v": PROTOCOL_VERSION, "id": 1, "op": "read", "token": TOKEN, "core": "0"}).encode()], "protocol"),
+        (
+            [
+                json.dumps(
+                    {
+                        "v": PROTOCOL_VERSION,
+                        "id": 1,
+                        "op": "read",
+                        "token": TOKEN,
+                        "core": 0,
+                        "args": {"rows": [0]},
+                    }
+                ).encode()
+            ],
+            "protocol",
+        ),
+        (
+            [
+                json.dumps(
+                    {"v": PROTOCOL_VERSION, "id": 1, "op": "shutdown", "token": TOKEN}
+                ).encode()
+            ],
+            "protocol",
+        ),
+        (
+            [
+                json.dumps(
+                    {"v": PROTOCOL_VERSION, "id": 1, "op": "read", "token": TOKEN, "core": "0"}
+                ).encode()
+            ],
+            "protocol",
+        ),
     ],
     ids=["binary", "version", "no-token", "bad-args", "unknown-op", "str-core"],
 )
@@ -148,11 +177,17 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
     limit = 64 * 1024
     with thread_server(max_message_bytes=limit) as server:
         # One frame over libzmq's MAXMSGSIZE: the connection is dropped before Python sees it.
-        assert raw_request(server.url, request("matvec", arrays=(torch.zeros(100, 256),)), 1000) is None
+        assert (
+            raw_request(server.url, request("matvec", arrays=(torch.zeros(100, 256),)), 1000)
+            is None
+        )
         # Frames each under the limit but together over it: an error reply.
         frames = request("matvec", arrays=(torch.zeros(40, 256), torch.zeros(40, 256)))
         reply = raw_request(server.url, frames)
-        assert reply["error"]["code"] == "protocol" and "exceeds the limit" in reply["error"]["message"]
+        assert (
+            reply["error"]["code"] == "protocol"
+            and "exceeds the limit" in reply["error"]["message"]
+        )
         core = remote(server)
         # The client splits a batch too large for one message and gets every row back.
         w = torch.rand(256, 256)
@@ -162,8 +197,12 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
             core.program(w[row : row + 60], row=row)
         x = torch.rand(300, 256)
         assert torch.allclose(core.matvec(x), x @ w, rtol=1e-5, atol=1e-5)
-        xs = [torch.rand(130, 256), torch.rand(3, 256), torch.rand(200, 256)]  # chunks in one stream
-        for x, y in zip(xs, core.matvec_many(xs)):
+        xs = [
+            torch.rand(130, 256),
+            torch.rand(3, 256),
+            torch.rand(200, 256),
+        ]  # chunks in one stream
+        for x, y in zip(xs, core.matvec_many(xs), strict=True):
             assert torch.allclose(y, x @ w, rtol=1e-5, atol=1e-5)
         core.close()
         assert_still_serving(server)
@@ -271,7 +310,9 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
     port = router.bind_to_random_port("tcp://127.0.0.1")
 
     def reply(peer: bytes, rid: int, result: str) -> None:
-        router.send_multipart([peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)])
+        router.send_multipart(
+            [peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)]
+        )
 
     def serve() -> None:
         peer, header = router.recv_multipart()
@@ -387,7 +428,7 @@ def test_matvec_many_keeps_several_requests_in_flight_and_returns_each_its_own_r
         xs = [torch.rand(n, 256, generator=g) for n in (1, 7, 100, 2, 50, 9, 30, 4, 8, 16)]
         ys = core.matvec_many(xs)
         assert counting.most_outstanding == 4 and counting.outstanding == 0
-        assert all(torch.equal(y, x @ w) for x, y in zip(xs, ys))
+        assert all(torch.equal(y, x @ w) for x, y in zip(xs, ys, strict=True))
     finally:
         core.close()
 
@@ -403,7 +444,9 @@ def test_an_error_inside_matvec_many_raises_it_and_the_core_keeps_serving(server
             core.matvec_many(xs)
         x = torch.rand(5, 256)  # the replies still on their way are dropped as stale
         assert torch.equal(core.matvec(x), x @ w)
-        assert [torch.equal(y, x @ w) for x, y in zip(xs[3:], core.matvec_many(xs[3:]))] == [True] * 3
+        assert [
+            torch.equal(y, x @ w) for x, y in zip(xs[3:], core.matvec_many(xs[3:]), strict=True)
+        ] == [True] * 3
     finally:
         core.close()
 
@@ -432,13 +475,17 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent(router):
                 got.append((request["args"]["n"], request["id"]))
             seen[attempt] = [n for n, _ in got]
             for n, rid in got[:2]:
-                router.send_multipart([peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=n)])
+                router.send_multipart(
+                    [peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=n)]
+                )
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=0.5, retries=1)
     try:
-        results = connection.call_many("status", [({"n": n}, ()) for n in range(4)], core=0, window=4)
+        results = connection.call_many(
+            "status", [({"n": n}, ()) for n in range(4)], core=0, window=4
+        )
         assert results == [0, 1, 2, 3]
         assert seen == [[0, 1, 2, 3], [2, 3]]
     finally:
@@ -498,7 +545,10 @@ def test_curve_encrypted_link(tmp_path):
             remote(server, timeout_s=0.5, retries=0)
         with pytest.raises(AuthenticationError, match="at the handshake"):  # nor another token
             remote(server, server_public_key_file=public, token=TOKEN + "x", timeout_s=5.0)
-    with pytest.raises(ConfigError, match="only a public key"), thread_server(curve_secret_key_file=public):
+    with (
+        pytest.raises(ConfigError, match="only a public key"),
+        thread_server(curve_secret_key_file=public),
+    ):
         pass
 
 
@@ -524,8 +574,15 @@ def test_busy_poll_out_of_range_is_refused():
 @pytest.mark.parametrize("shape", [[0, 10**30], [0, 1 << 40], [2**31, 0]])
 def test_a_huge_declared_shape_is_a_protocol_error(server, shape):
     """Before: an empty frame declared as [0, 10**30] failed inside numpy, as `internal`."""
-    header = {"v": PROTOCOL_VERSION, "id": 1, "op": "matvec", "token": TOKEN, "core": 0,
-              "args": {}, "arrays": [{"dtype": "float32", "shape": shape}]}
+    header = {
+        "v": PROTOCOL_VERSION,
+        "id": 1,
+        "op": "matvec",
+        "token": TOKEN,
+        "core": 0,
+        "args": {},
+        "arrays": [{"dtype": "float32", "shape": shape}],
+    }
     reply = raw_request(server.url, [json.dumps(header).encode(), b""])
     assert reply["error"]["code"] == "protocol", reply
     assert_still_serving(server)
