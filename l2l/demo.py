@@ -19,7 +19,7 @@ from rich.table import Table
 from l2l.eprop import evaluate as eprop
 from l2l.maml import evaluate as maml
 from l2l.omniglot.data import DATA_DIR_HELP
-from nmhw.cli.options import backend_spec
+from nmhw.registry import BackendSpec
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
 STUDY_EPROP = {
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
     for spec in dict.fromkeys(["ideal", args.backend]):
-        name, config = backend_spec(spec)
+        name, config = BackendSpec.parse(spec)
         console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{spec}[/] ({args.tasks} tasks) …")
         r = maml.evaluate_checkpoint(
             args.maml_checkpoint,
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         )
         results["maml"][spec] = r.public()
     for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
-        name, config = backend_spec(spec)
+        name, config = BackendSpec.parse(spec)
         console.print(
             f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …"
         )

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata as md
+import json
 import warnings
 from collections.abc import Iterable
-from typing import Any
+from typing import Any, NamedTuple
 
 import pluggy
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -23,6 +24,54 @@ from nmhw.errors import BackendNotFoundError, ConfigError, PluginError
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
+
+
+def parse_backend_options(options: Iterable[str], what: str = "backend option") -> dict[str, Any]:
+    """``["preset=pcmlike", "adc_headroom=2"]`` → ``{"preset": "pcmlike", "adc_headroom": 2}``:
+    values are read as JSON when they parse (numbers, booleans), else kept as strings."""
+    config: dict[str, Any] = {}
+    for option in options:
+        key, sep, value = option.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"{what} {option!r}: write it as KEY=VALUE")
+        try:
+            config[key] = json.loads(value)
+        except json.JSONDecodeError:
+            config[key] = value
+    return config
+
+
+class BackendSpec(NamedTuple):
+    """A backend named with its options, one syntax everywhere: ``pcm:preset=pcmlike,adc_headroom=2``.
+
+    A (name, options) pair, so ``name, options = BackendSpec.parse(text)`` reads naturally."""
+
+    name: str
+    options: dict[str, Any]
+
+    @classmethod
+    def parse(cls, text: str) -> BackendSpec:
+        """``"pcm:preset=pcmlike,adc_headroom=2"`` → ``("pcm", {...})``; a bare name has none."""
+        name, _, options = text.partition(":")
+        if not name:
+            raise ConfigError(f"backend {text!r}: write it as NAME or NAME:KEY=VALUE,...")
+        split = options.split(",") if options else []
+        return cls(name, parse_backend_options(split, what=f"backend {text!r}:"))
+
+    def __str__(self) -> str:
+        """The inverse of :meth:`parse`, for labels."""
+        if not self.options:
+            return self.name
+        return self.name + ":" + ",".join(f"{k}={v}" for k, v in self.options.items())
+
+    def label(self, computes_on: str | None = None) -> str:
+        """The backend's name for tables: its spec, or for one that reaches cores elsewhere
+        (``computes_on``, what its cores describe, differs from ``name``) the hosted backend and
+        the host, ``pcm @ 127.0.0.1:5555``, without tokens or file paths."""
+        if computes_on is None or computes_on == self.name:
+            return str(self)
+        host = str(self.options.get("url", "")).removeprefix("tcp://")
+        return f"{computes_on} @ {host}" if host else f"{computes_on} via {self.name}"
 
 
 class BackendInfo(BaseModel):

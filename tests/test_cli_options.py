@@ -4,12 +4,12 @@ import pytest
 
 from l2l.cli import main as l2l_main
 from nmhw.cli import main as nmhw_main
-from nmhw.cli.options import backend_options, backend_spec, format_backend_spec
 from nmhw.errors import ConfigError
+from nmhw.registry import BackendSpec, parse_backend_options
 
 
 def test_values_are_json_when_they_parse():
-    assert backend_options(["preset=pcmlike", "adc_headroom=2", "x=1e-3", "flag=true"]) == {
+    assert parse_backend_options(["preset=pcmlike", "adc_headroom=2", "x=1e-3", "flag=true"]) == {
         "preset": "pcmlike",
         "adc_headroom": 2,
         "x": 1e-3,
@@ -18,16 +18,16 @@ def test_values_are_json_when_they_parse():
 
 
 def test_spec_round_trips_through_its_label():
-    name, config = backend_spec("pcm:preset=pcmlike,adc_headroom=2.5")
+    name, config = BackendSpec.parse("pcm:preset=pcmlike,adc_headroom=2.5")
     assert (name, config) == ("pcm", {"preset": "pcmlike", "adc_headroom": 2.5})
-    assert backend_spec(format_backend_spec(name, config)) == (name, config)
-    assert backend_spec("ideal") == ("ideal", {})
+    assert BackendSpec.parse(str(BackendSpec(name, config))) == (name, config)
+    assert BackendSpec.parse("ideal") == ("ideal", {})
 
 
 @pytest.mark.parametrize("bad", [":preset=x", "pcm:preset", "pcm:=3", "pcm:preset=a,,b=2"])
 def test_malformed_specs_say_how_to_write_them(bad):
     with pytest.raises(ConfigError, match="KEY=VALUE"):
-        backend_spec(bad)
+        BackendSpec.parse(bad)
 
 
 COMMANDS_WITH_ONE_BACKEND = [
@@ -105,12 +105,10 @@ def test_backend_lists_default_to_every_local_backend_and_keep_their_options():
 
 
 def test_a_remote_backend_is_labelled_by_the_hosted_backend_and_host():
-    from nmhw.cli.options import display_label
-
     config = {"url": "tcp://127.0.0.1:5555", "token_file": "/home/me/secret-token"}
-    assert display_label("remote", config, "pcm") == "pcm @ 127.0.0.1:5555"
-    assert display_label("pcm", {"preset": "pcmlike"}, "pcm") == "pcm:preset=pcmlike"
-    assert display_label("ideal", {}) == "ideal"
+    assert BackendSpec("remote", config).label("pcm") == "pcm @ 127.0.0.1:5555"
+    assert BackendSpec("pcm", {"preset": "pcmlike"}).label("pcm") == "pcm:preset=pcmlike"
+    assert BackendSpec("ideal", {}).label() == "ideal"
 
 
 @pytest.mark.parametrize(

@@ -27,9 +27,9 @@ from l2l.eprop.checkpoint import BUNDLED
 from l2l.eprop.report import STUDY
 from l2l.maml.evaluate import bundled_checkpoint, evaluate_checkpoint
 from l2l.reporting import quoted_benchmark
-from nmhw.cli.options import backend_spec
 from nmhw.io import atomic_write_bytes
 from nmhw.logs import get_logger
+from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 
@@ -147,7 +147,7 @@ def _evaluate(
     backend: str,
     data_dir: str | os.PathLike[str] | None,
 ) -> dict[str, Any]:
-    name, options = backend_spec(backend)
+    name, options = BackendSpec.parse(backend)
     ablation = ABLATIONS[run.ablation]
     options = {**options, **ablation.backend_options}
     age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ablation.options}
@@ -350,7 +350,7 @@ def write_report(
     digests = {p: _sha256(p) for p in [*maml, eprop]}
     saved = json.loads(results_path.read_text())["runs"] if reuse and results_path.is_file() else {}
     done: dict[str, dict[str, Any]] = {}
-    for run in _runs(maml, eprop, ages, backend_spec(backend)[0]):
+    for run in _runs(maml, eprop, ages, BackendSpec.parse(backend)[0]):
         count, seed = (tasks, maml_seed) if run.learner == "maml" else (trajectories, eprop_seed)
         key = run.key(digests[run.checkpoint], count, seed, backend)
         if key not in saved:

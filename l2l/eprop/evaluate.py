@@ -25,9 +25,9 @@ from l2l.eprop.networks import Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
-from nmhw.cli.options import backend_spec, display_label
 from nmhw.deploy import AgeReport
 from nmhw.logs import get_logger
+from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 SOFTWARE = "software"
@@ -219,7 +219,7 @@ def evaluate(
                 drift_s=drift_s, drift_corrected=False, chip_time_s=drift_s, backend_drifts=False
             )
         else:
-            name, options = backend_spec(backend)
+            name, options = BackendSpec.parse(backend)
             learning_signal, _ = lsg(tasks.lsg_input)
             config = {**options, **(backend_config or {})}
             z1, z2, devices, w0, w1, age, computes_on = _hardware_episode(
@@ -233,7 +233,10 @@ def evaluate(
                 drift_correct,
                 first_run,
             )
-            extra = {"computes_on": computes_on, "label": display_label(name, config, computes_on)}
+            extra = {
+                "computes_on": computes_on,
+                "label": BackendSpec(name, config).label(computes_on),
+            }
         omega_before, omega_after = trainee.velocities(z1), trainee.velocities(z2)
     arms = dict(arms) if arms else {name: make_robot(name) for name in ARMS_BY_NAME}
     return EvaluationResult(

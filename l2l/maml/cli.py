@@ -12,8 +12,9 @@ from l2l.drift import add_age_options
 from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS
-from nmhw.cli.options import add_backend_options, backend_config, backend_spec
+from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.logs import get_logger
+from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 
@@ -213,7 +214,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from l2l.maml.evaluate import evaluate_checkpoint, format_result
 
     _threads(args)
-    backend, options = backend_spec(args.backend)
+    backend, options = BackendSpec.parse(args.backend)
     result = evaluate_checkpoint(
         args.checkpoint,
         backend=backend,

@@ -33,12 +33,12 @@ from l2l.maml.train import TrainConfig, model_label, require_maml_checkpoint
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import Resize, load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
-from nmhw.cli.options import display_label
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import AgeReport, deploy
 from nmhw.errors import ConfigError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
+from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 
@@ -185,9 +185,8 @@ class EvaluationResult:
     def label(self) -> str:
         """The backend with its options, as ``--backend`` takes it (``pcm:preset=pcmlike``); a
         remote one as the hosted backend and its host (``pcm @ 127.0.0.1:5555``)."""
-        return display_label(
-            self.backend, self.extra.get("backend_config", {}), self.extra.get("computes_on")
-        )
+        spec = BackendSpec(self.backend, self.extra.get("backend_config", {}))
+        return spec.label(self.extra.get("computes_on"))
 
     @property
     def accuracy(self) -> list[float]:

@@ -23,9 +23,8 @@ from l2l.maml.evaluate import (
 from l2l.maml.train import model_label
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
-from nmhw.cli.options import backend_spec, display_label
 from nmhw.io import atomic_write_bytes, load_state
-from nmhw.registry import available_backends
+from nmhw.registry import BackendSpec, available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
 
@@ -137,7 +136,7 @@ def _plot_training(states: dict[str, dict], path: Path) -> None:
 
 def _label(r: dict) -> str:
     """A saved result's backend label (results saved before labels were saved have none)."""
-    return r.get("label") or display_label(r["backend"], r.get("backend_config") or {})
+    return r.get("label") or BackendSpec(r["backend"], r.get("backend_config") or {}).label()
 
 
 def _plot_accuracy(results: dict[str, list[dict]], path: Path) -> None:
@@ -267,7 +266,7 @@ def write_report(
         checkpoints = [p for p in map(bundled_checkpoint, BUNDLED_MODELS) if p.is_file()]
     registered = available_backends()
     backends = backends or [b for b in DEFAULT_BACKENDS if b in registered]
-    specs = {spec: backend_spec(spec) for spec in [*backends, *more_backends]}
+    specs = {spec: BackendSpec.parse(spec) for spec in [*backends, *more_backends]}
     states = {}
     for path in checkpoints:
         state = load_state(path)

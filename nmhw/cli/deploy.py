@@ -15,7 +15,7 @@ import json
 import torch
 from rich.console import Console
 
-from nmhw.cli.options import add_backend_options, backend_config, backend_spec
+from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
@@ -23,6 +23,7 @@ from nmhw.deploy.loading import LoadedModel, exported_batch
 from nmhw.deploy.report import mapping_report, print_report
 from nmhw.errors import ConfigError
 from nmhw.io import check_writable, load_state
+from nmhw.registry import BackendSpec
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -151,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
     loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
     calibration, check = _batches(args, loaded)
-    backend, options = backend_spec(args.backend)
+    backend, options = BackendSpec.parse(args.backend)
     chip = deploy(
         loaded.model,
         backend=backend,

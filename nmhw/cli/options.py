@@ -12,46 +12,15 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Iterable
 from typing import Any
 
 from nmhw.errors import ConfigError
-
-
-def backend_options(options: Iterable[str], what: str = "--backend-option") -> dict[str, Any]:
-    """``["preset=pcmlike", "adc_headroom=2"]`` → ``{"preset": "pcmlike", "adc_headroom": 2}``."""
-    config: dict[str, Any] = {}
-    for option in options:
-        key, sep, value = option.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"{what} {option!r}: write it as KEY=VALUE")
-        try:
-            config[key] = json.loads(value)
-        except json.JSONDecodeError:
-            config[key] = value
-    return config
-
-
-def backend_spec(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"pcm:preset=pcmlike,adc_headroom=2"`` → ``("pcm", {...})``; a bare name has no options."""
-    name, _, options = spec.partition(":")
-    if not name:
-        raise ConfigError(f"backend {spec!r}: write it as NAME or NAME:KEY=VALUE,...")
-    return name, backend_options(options.split(",") if options else [], what=f"backend {spec!r}:")
-
-
-def format_backend_spec(name: str, config: dict[str, Any]) -> str:
-    """The inverse of :func:`backend_spec`, for labels."""
-    if not config:
-        return name
-    return name + ":" + ",".join(f"{k}={v}" for k, v in config.items())
+from nmhw.registry import BackendSpec, local_backends, parse_backend_options
 
 
 def add_backend_list(parser: argparse.ArgumentParser) -> None:
     """``--backend NAME[:KEY=VALUE,...]``, repeatable, for commands that compare backends; the
     default, every registered local backend, is named in ``--help``."""
-    from nmhw.registry import local_backends
-
     parser.add_argument(
         "--backend",
         action="append",
@@ -65,19 +34,7 @@ def add_backend_list(parser: argparse.ArgumentParser) -> None:
 
 def backend_list(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
     """The ``--backend`` specs of :func:`add_backend_list` as (name, options), in order."""
-    from nmhw.registry import local_backends
-
-    return [backend_spec(spec) for spec in args.backends or local_backends()]
-
-
-def display_label(name: str, config: dict[str, Any], computes_on: str | None = None) -> str:
-    """A backend's name for tables: its spec, or for one that reaches cores elsewhere
-    (``computes_on``, what its cores describe, differs from ``name``) the hosted backend and
-    the host, ``pcm @ 127.0.0.1:5555``, without tokens or file paths."""
-    if computes_on is None or computes_on == name:
-        return format_backend_spec(name, config)
-    host = str(config.get("url", "")).removeprefix("tcp://")
-    return f"{computes_on} @ {host}" if host else f"{computes_on} via {name}"
+    return [BackendSpec.parse(spec) for spec in args.backends or local_backends()]
 
 
 def add_backend_options(parser: argparse.ArgumentParser) -> None:
@@ -111,4 +68,4 @@ def backend_config(args: argparse.Namespace, spec_options: dict[str, Any]) -> di
                 "--backend-config must be a JSON object of the backend's config fields"
             )
         config.update(given)
-    return {**config, **backend_options(args.backend_option)}
+    return {**config, **parse_backend_options(args.backend_option, what="--backend-option")}

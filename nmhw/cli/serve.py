@@ -13,10 +13,10 @@ import signal
 
 import torch
 
-from nmhw.cli.options import add_backend_options, backend_config, backend_spec
+from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES
 from nmhw.errors import ConfigError
-from nmhw.registry import create_core
+from nmhw.registry import BackendSpec, create_core
 from nmhw.remote.hosting import HostedCores
 from nmhw.remote.keys import new_token, read_token_file
 from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if args.threads < 1:
         raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)
-    backend, options = backend_spec(args.backend)
+    backend, options = BackendSpec.parse(args.backend)
     config = backend_config(args, options)
     cores = [
         create_core(backend, seed=None if args.seed is None else args.seed + i, **config)
