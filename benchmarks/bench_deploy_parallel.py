@@ -1,6 +1,7 @@
 """The deployed Omniglot CNN on two cores: cores in parallel vs the same mapping core after core.
 
-    python benchmarks/bench_deploy_parallel.py [--backend quantized] [--batch 500] [--repeats 15] [--threads 1]
+    python benchmarks/bench_deploy_parallel.py [--backend quantized] [--batch 500] [--repeats 15]
+                                               [--threads 1]
 
 Deploys ``l2l.models.omniglot_cnn`` onto 2 cores (each 505-row conv split across both), then
 times full forward passes with ``chip.parallel = True`` (each core's fragments on its own worker
@@ -75,7 +76,8 @@ def main() -> None:
     )
     par, seq = statistics.median(times[True]), statistics.median(times[False])
     print(
-        f"machine: {platform.machine()} {torch.get_num_threads()} torch thread(s), torch {torch.__version__}"
+        f"machine: {platform.machine()} {torch.get_num_threads()} torch thread(s), "
+        f"torch {torch.__version__}"
     )
     print(f"backend {args.backend}, batch {args.batch}, {args.repeats} repeats, seed {args.seed}")
     print(f"cores in parallel : median {par * 1e3:8.1f} ms per forward")

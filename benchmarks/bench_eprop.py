@@ -72,7 +72,8 @@ def main() -> None:
     trainee, lsg = Trainee(g), LearningSignalGenerator(g)
     print(
         f"{platform.machine()} ({_cpu_model()}), {os.cpu_count()} CPUs, torch {torch.__version__}, "
-        f"{args.threads} thread(s), median of {args.repeats}, load average {os.getloadavg()[0]:.2f} at start; "
+        f"{args.threads} thread(s), median of {args.repeats}, "
+        f"load average {os.getloadavg()[0]:.2f} at start; "
         f"bfloat16 native: {native_bf16('cpu')}"
     )
     print("s/it = wall-clock seconds (CPU seconds) per outer iteration")
@@ -108,7 +109,8 @@ def main() -> None:
         if batch == 90:
             for c, (wall, _) in measured.items():
                 print(
-                    f"      {c}: {SCHEDULE_ITERATIONS:,} iterations ≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h"
+                    f"      {c}: {SCHEDULE_ITERATIONS:,} iterations "
+                    f"≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h"
                 )
         if args.bf16_backward:
             agreements[batch] = gradient_agreement(trainee, lsg, tasks)

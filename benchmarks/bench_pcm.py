@@ -1,6 +1,7 @@
 """Speed of the ``pcm`` core against ``ideal`` on one 256 × 256 array, measured side by side.
 
-    python benchmarks/bench_pcm.py [--threads 2] [--repeats 30] [--preset hermes] [--batches 1 100 4096]
+    python benchmarks/bench_pcm.py [--threads 2] [--repeats 30] [--preset hermes]
+                                   [--batches 1 100 4096]
 
 Prints median matvec times of ``ideal`` and ``pcm`` at batch 1, 100 and 4096 (timed in alternating
 blocks, so machine load hits all alike) and their ratio (goal: ≤ 3× at batch ≥ 100), the same for a
@@ -64,7 +65,8 @@ def main() -> None:
         report = core.program(w)
         times.append(time.perf_counter() - t0)
     print(
-        f"program-and-verify of 256 × 256 (262,144 devices): median {statistics.median(times) * 1e3:.0f} ms "
+        f"program-and-verify of 256 × 256 (262,144 devices): "
+        f"median {statistics.median(times) * 1e3:.0f} ms "
         f"over {len(times)} arrays; {report.counters['pulses']:.0f} pulses, "
         f"{report.counters['devices_unconverged']:.0f} devices out of budget"
     )

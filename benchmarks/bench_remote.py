@@ -10,8 +10,9 @@ then
    remote without the network (both ends' code in this process, no sockets), a bare ZeroMQ
    echo of the same bytes (the transport alone) and the same round trip to a process that
    does nothing but ``x @ W`` (a floor for remote over ZeroMQ), the same two round trips as raw
-   bytes over a Unix-domain socket (the floor for any same-host transport), timed in alternating blocks
-   (``benchmarks/timing.py``) so machine load hits all alike; medians and their ratios to local;
+   bytes over a Unix-domain socket (the floor for any same-host transport), timed in alternating
+   blocks (``benchmarks/timing.py``) so machine load hits all alike; medians and their ratios to
+   local;
 2. *streams*: ``matvec_many`` over ``--stream`` independent batches, local and remote with each
    number of requests in flight (``--in-flight``), per matvec;
 3. *load*: ``--clients`` threads, each with its own remote core (core ``k % 2``), each sending
@@ -101,7 +102,9 @@ w = torch.rand(256, 256)
 while True:
     frames = sock.recv_multipart(copy=False)
     if sys.argv[1] == "matvec":  # the header goes back as it came, the batch times w
-        frames[2] = (torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(-1, 256)) @ w).numpy()
+        frames[2] = (
+            torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(-1, 256)) @ w
+        ).numpy()
     sock.send_multipart(frames, copy=False)
 """
 
@@ -147,7 +150,9 @@ while True:
         break
     data = memoryview(buffer)[:n]
     if sys.argv[1] == "matvec":
-        data = (torch.from_numpy(np.frombuffer(buffer, np.float32, n // 4).reshape(-1, 256)) @ w).numpy()
+        data = (
+            torch.from_numpy(np.frombuffer(buffer, np.float32, n // 4).reshape(-1, 256)) @ w
+        ).numpy()
     conn.send_bytes(data)
 """
 
@@ -225,7 +230,8 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
         zip(calls, block_medians([lambda f=f: f(x) for f in calls.values()], repeats), strict=True)
     )
     print(
-        f"overhead at batch {batch}, medians of {repeats} calls each, in alternating blocks of {BLOCK}:"
+        f"overhead at batch {batch}, medians of {repeats} calls each, "
+        f"in alternating blocks of {BLOCK}:"
     )
     for name in calls:
         print(f"  {name:24s} {med[name] * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local")
@@ -237,7 +243,8 @@ def overhead(url: str, token_file: Path, batch: int, repeats: int, seed: int) ->
 def streamed(
     url: str, token_file: Path, batch: int, stream: int, depths: list[int], repeats: int, seed: int
 ) -> None:
-    """``matvec_many`` over ``stream`` batches: local, and remote with each number of requests in flight."""
+    """``matvec_many`` over ``stream`` batches: local, and remote with each number of requests
+    in flight."""
     g = torch.Generator().manual_seed(seed + 2)
     w = torch.rand(256, 256, generator=g) * 2 - 1
     xs = [torch.rand(batch, 256, generator=g) * 2 - 1 for _ in range(stream)]
@@ -266,7 +273,8 @@ def streamed(
     )
     for name in cores:
         print(
-            f"  {name:24s} {med[name] / stream * 1e6:8.1f} us   {med[name] / med['local']:6.2f} x local"
+            f"  {name:24s} {med[name] / stream * 1e6:8.1f} us   "
+            f"{med[name] / med['local']:6.2f} x local"
         )
     for name, core in cores.items():
         if name != "local":
@@ -331,13 +339,15 @@ def load(
         f"(stop after {max_seconds:g} s)"
     )
     print(
-        f"  completed {done}/{clients * requests}, errors {len(errors)}, wrong results {sum(mismatches)}"
+        f"  completed {done}/{clients * requests}, errors {len(errors)}, "
+        f"wrong results {sum(mismatches)}"
     )
     for e in errors[:5]:
         print(f"  {e}")
     if done:
         print(
-            f"  wall {wall:.2f} s: {done / wall:.0f} requests/s, {done * batch / wall:.0f} vectors/s"
+            f"  wall {wall:.2f} s: {done / wall:.0f} requests/s, "
+            f"{done * batch / wall:.0f} vectors/s"
         )
         p50, p95, p99 = np.percentile(lat, [50, 95, 99])
         print(f"  latency ms: p50 {p50:.2f}  p95 {p95:.2f}  p99 {p99:.2f}  max {lat.max():.2f}")
@@ -374,7 +384,8 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"torch {torch.__version__}, "
         f"load average {os.getloadavg()[0]:.2f}, seed {args.seed}, threads {args.threads}, "
         f"server busy poll {args.busy_poll_us:g} µs"
     )

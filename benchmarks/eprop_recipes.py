@@ -91,7 +91,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(
-        f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {args.threads} thread(s); "
+        f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
+        f"{args.threads} thread(s); "
         f"{args.iterations} iterations at batch {args.batch}, seed {args.seed}"
     )
     histories, rows = {}, []
@@ -137,7 +138,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name, spi, best, last, rate, vel, cm, vel0, div in rows:
         print(
-            f"| {name} | {spi:.2f} | {best:.3f} | {last:.3f} | {rate:.1f} | {vel[0]:.3f} / {vel[1]:.3f}"
+            f"| {name} | {spi:.2f} | {best:.3f} | {last:.3f} | {rate:.1f} "
+            f"| {vel[0]:.3f} / {vel[1]:.3f}"
             f" (before {vel0[0]:.2f} / {vel0[1]:.2f}) | {cm:.2f} | {'yes' if div else 'no'} |"
         )
     if args.figure:

@@ -49,7 +49,8 @@ def main() -> None:
     meta = load_meta_trained(checkpoint)
     table = Table(
         title=f"Query accuracy (%) after each on-chip update: model {model_label(meta.config)} "
-        f"({checkpoint}, {meta.iteration} meta-iterations), {args.tasks} test tasks, seed {args.seed}"
+        f"({checkpoint}, {meta.iteration} meta-iterations), {args.tasks} test tasks, "
+        f"seed {args.seed}"
     )
     for column in (
         "backend",

@@ -25,7 +25,8 @@ MAX_FILE_BYTES = 64 * 2**20
 
 
 class _Variable:
-    """Stands in for TensorFlow's ``ResourceVariable``: a name the partial points at, never called."""
+    """Stands in for TensorFlow's ``ResourceVariable``: a name the partial points at, never
+    called."""
 
 
 class _DType:

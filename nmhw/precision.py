@@ -14,7 +14,8 @@ import torch
 
 @functools.cache
 def native_bf16(device_type: str = "cpu") -> bool:
-    """Whether bfloat16 matmuls are native (fast) on ``device_type``; ``torch.cpu`` has the probes."""
+    """Whether bfloat16 matmuls are native (fast) on ``device_type``; ``torch.cpu`` has the
+    probes."""
     if device_type == "cuda":
         return True
     probes = (

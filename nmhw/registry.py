@@ -42,7 +42,8 @@ def parse_backend_options(options: Iterable[str], what: str = "backend option") 
 
 
 class BackendSpec(NamedTuple):
-    """A backend named with its options, one syntax everywhere: ``pcm:preset=pcmlike,adc_headroom=2``.
+    """A backend named with its options, one syntax everywhere:
+    ``pcm:preset=pcmlike,adc_headroom=2``.
 
     A (name, options) pair, so ``name, options = BackendSpec.parse(text)`` reads naturally."""
 
@@ -196,7 +197,10 @@ class Registry:
 
     def _conflict_message(self, name: str) -> str:
         who = " and ".join(f"{i.origin} (plugin {i.plugin})" for i in self._conflicts[name])
-        return f"several plugins register a backend named {name!r}: {who}; uninstall or rename all but one"
+        return (
+            f"several plugins register a backend named {name!r}: {who}; "
+            "uninstall or rename all but one"
+        )
 
     def _problem(self, message: str) -> None:
         self.problems.append(message)

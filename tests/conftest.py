@@ -1,4 +1,5 @@
-"""Shared fixtures: the Omniglot data directory and the authors' weights when the shared copy exists."""
+"""Shared fixtures: the Omniglot data directory and the authors' weights when the shared copy
+exists."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ SHARED_OMNIGLOT = SHARED / "data" / "omniglot"
 
 @pytest.fixture(scope="session")
 def authors_checkpoints() -> Path:
-    """The study authors' released weight pickles (../shared/authors-checkpoints); skip if absent."""
+    """The study authors' released weight pickles (../shared/authors-checkpoints); skip if
+    absent."""
     folder = SHARED / "authors-checkpoints"
     if not (folder / "robot-eprop.pickle").is_file():
         pytest.skip("the authors' weights not found: place them in ../shared/authors-checkpoints")

@@ -57,6 +57,7 @@ def weight_change(
     alpha: float,
     eta: float = ETA,
 ) -> torch.Tensor:
-    """Δθ (batch, n_in + n, n) = −η Σ_t ū_tᵀ (ψ_t ⊙ L_t) from u (B, T, n_in + n), ψ and L (B, T, n)."""
+    """Δθ (batch, n_in + n, n) = −η Σ_t ū_tᵀ (ψ_t ⊙ L_t) from u (B, T, n_in + n), ψ and L
+    (B, T, n)."""
     traces = leaky_filter(u, alpha)
     return -eta * torch.bmm(traces.transpose(1, 2), psi * learning_signal)

@@ -66,7 +66,8 @@ class EvaluationResult:
         )
 
     def omega_rms(self, before: bool = False) -> torch.Tensor:
-        """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to move."""
+        """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to
+        move."""
         return ((self.omega_before if before else self.omega_after) ** 2).mean(1).sqrt()
 
     def target_omega_rms(self) -> torch.Tensor:
@@ -266,7 +267,8 @@ def format_result(result: EvaluationResult) -> str:
     lines = [
         (
             f"backend {s['backend']}: {s['trajectories']} held-out trajectories "
-            f"(checkpoint at {s['checkpoint_iterations']} iterations, {s['encoding']} position code)"
+            f"(checkpoint at {s['checkpoint_iterations']} iterations, "
+            f"{s['encoding']} position code)"
         )
     ]
     for label, vel, pos in (

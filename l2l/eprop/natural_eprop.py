@@ -55,7 +55,8 @@ def run_episode(
     trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch, *, bf16_backward: bool = False
 ) -> Episode:
     """One episode; ``bf16_backward`` runs the LSG's backward recurrence in bfloat16 (forward and
-    loss unchanged, LSG input/recurrent gradients ≈ 0.04 % off; see :func:`~l2l.eprop.recurrent.spiking_run`)."""
+    loss unchanged, LSG input/recurrent gradients ≈ 0.04 % off; see
+    :func:`~l2l.eprop.recurrent.spiking_run`)."""
     steps = tasks.omega.shape[1]
     x = clock(steps).to(tasks.omega)
     group = trainee.group

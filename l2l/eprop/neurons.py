@@ -9,8 +9,9 @@ with α = e^{−δt/τ_m}, ρ = e^{−δt/τ_a}. Gradients of the spike use the 
 ψ_t = λ·max(0, 1 − |(v_t − A_t)/v_th|)/v_th (zero while refractory), which is also the
 postsynaptic factor of e-prop's eligibility traces. A group with ``threshold_gradient=False``
 treats the adaptive threshold A_t as a constant inside the spike function, as the authors' code
-does (their custom gradient returns None for it); the reset term −z_{t−1} A_t keeps its gradient. The recurrent weights' diagonal is held at
-0 (no autapses) by whoever owns the weights (:func:`no_autapses`).
+does (their custom gradient returns None for it); the reset term −z_{t−1} A_t keeps its gradient.
+The recurrent weights' diagonal is held at 0 (no autapses) by whoever owns the weights
+(:func:`no_autapses`).
 """
 
 from __future__ import annotations

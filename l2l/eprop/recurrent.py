@@ -34,7 +34,8 @@ def simulate(
     drive: Sequence[torch.Tensor],
     current: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
 ) -> Run:
-    """Run ``group`` for ``len(drive)`` steps; step t's current is ``current(drive[t], z_{t−1})``."""
+    """Run ``group`` for ``len(drive)`` steps; step t's current is
+    ``current(drive[t], z_{t−1})``."""
     state = initial_state(group, drive[0].shape[0], drive[0])
     adaptive = group.adaptive_mask(drive[0]) if group.n_adaptive else None
     zs, psis = [], []
@@ -63,14 +64,16 @@ def _recurrent(out: torch.Tensor, b: torch.Tensor, i: torch.Tensor, w: torch.Ten
 def _spike_matrix(
     index: torch.Tensor, shape: tuple[int, int], like: torch.Tensor, coalesced: bool
 ) -> torch.Tensor:
-    """A sparse COO matrix of ones at ``index`` (2, nnz), built from nonzero() (valid by construction)."""
+    """A sparse COO matrix of ones at ``index`` (2, nnz), built from nonzero() (valid by
+    construction)."""
     return torch.sparse_coo_tensor(
         index, like.new_ones(index.shape[1]), shape, check_invariants=False, is_coalesced=coalesced
     )
 
 
 class _SpikingRun(torch.autograd.Function):
-    """Forward: the neuron equations for all T steps. Backward, with q_t = ∂L/∂z_t·ψ_t + ∂L/∂ψ_t·ψ'_t:
+    """Forward: the neuron equations for all T steps. Backward, with
+    q_t = ∂L/∂z_t·ψ_t + ∂L/∂ψ_t·ψ'_t:
 
         δv_t = q_t + α δv_{t+1}
         δb_t = −β (q_t + z_{t−1} δv_t) + ρ δb_{t+1}                   (ALIF neurons; without
@@ -192,7 +195,8 @@ class _SpikingRun(torch.autograd.Function):
                 else torch.add(q, delta, alpha=alpha, out=grad_current[t])
             )
             if bs is not None:
-                # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset z_{t−1}·A_t
+                # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset
+                # z_{t−1}·A_t
                 new_b = (
                     q[:, ada].clone() if group.threshold_gradient else torch.zeros_like(q[:, ada])
                 )

@@ -69,7 +69,8 @@ class TrainConfig(BaseModel):
     task: TaskConfig = AUTHORS_TASK
     alif_threshold_gradient: bool = Field(
         False,
-        description="let the spike's gradient reach the LSG's adaptive thresholds (the authors stop it)",
+        description="let the spike's gradient reach the LSG's adaptive thresholds "
+        "(the authors stop it)",
     )
     lsg_readout_init: ReadoutInit = Field(
         "glorot_uniform", description="the LSG readout's initialisation"
@@ -91,7 +92,8 @@ class TrainConfig(BaseModel):
     )
 
     def lr_at(self, iteration: int) -> float:
-        """Adam's rate for ``iteration``: lr at lr_from_iteration, ×lr_decay every lr_decay_every."""
+        """Adam's rate for ``iteration``: lr at lr_from_iteration, ×lr_decay every
+        lr_decay_every."""
         start = self.lr_from_iteration or 0
         return self.lr * self.lr_decay ** (max(iteration - start, 0) // self.lr_decay_every)
 
@@ -248,8 +250,10 @@ def train(
                 task_id,
                 completed=iteration,
                 metrics=(
-                    f"loss {metrics['loss']:.4f}  ω-RMSE {metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}"
-                    f"  {metrics['rmse_cm']:.1f} cm  {(wall - first_wall) / (iteration - first_iteration):.2f} s/it"
+                    f"loss {metrics['loss']:.4f}  ω-RMSE "
+                    f"{metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}"
+                    f"  {metrics['rmse_cm']:.1f} cm  "
+                    f"{(wall - first_wall) / (iteration - first_iteration):.2f} s/it"
                 ),
             )
             if time.monotonic() - last_save > config.checkpoint_every_s:

@@ -30,7 +30,8 @@ from l2l.omniglot.tasks import TaskBatch
 from nmhw.errors import ConfigError
 
 WeightTransform = Callable[[str, torch.Tensor], torch.Tensor]
-"""(parameter name, tensor) → what the forward pass uses; adapted tensors carry a leading tasks axis."""
+"""(parameter name, tensor) → what the forward pass uses; adapted tensors carry a leading tasks
+axis."""
 
 
 class _Method(nn.Module):

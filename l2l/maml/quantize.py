@@ -20,7 +20,8 @@ GRID_FIT_QUANTILE = 0.95
 percentiles and the max, the 95th kept the bundled 32-bit + noise model most accurate at its
 nearest levels before any fine-tuning (``l2l maml evaluate --rounding nearest``)."""
 ROUNDINGS = ("stochastic", "nearest")
-"""How 4-bit weights meet the grid when programmed for evaluation (``l2l maml evaluate --rounding``)."""
+"""How 4-bit weights meet the grid when programmed for evaluation
+(``l2l maml evaluate --rounding``)."""
 
 
 def _on_grid(scaled: torch.Tensor) -> torch.Tensor:

@@ -61,7 +61,8 @@ class TrainConfig(BaseModel):
         0.0,
         ge=0.0,
         le=1.0,
-        description="σ of forward-pass weight noise, relative to each output channel's max|w| (0: off)",
+        description="σ of forward-pass weight noise, relative to each output channel's max|w| "
+        "(0: off)",
     )
     iterations: int = Field(30_000, ge=0)
     meta_batch: int = Field(40, ge=1)

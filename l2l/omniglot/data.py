@@ -285,7 +285,8 @@ def load_omniglot(
     refresh: bool = False,
 ) -> Omniglot:
     """The preprocessed dataset, from the cache file made with ``resize`` from the same source
-    files if there is one, else built and cached (see the module doc for which folders are searched)."""
+    files if there is one, else built and cached (see the module doc for which folders are
+    searched)."""
     _require_resize(resize)
     prefix = f"{CACHE_PREFIX}-{resize}"
     found = {name: find(name, data_dir) for name in ZIP_NAMES}
