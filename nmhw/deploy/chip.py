@@ -334,11 +334,9 @@ class AgeReport(BaseModel):
 
 
 def _close_cores(cores: Sequence[MVMCore]) -> None:
-    """Close every core that has a ``close()`` (a remote core's connection); others hold nothing."""
+    """Close every core (a remote core's connection; others hold nothing)."""
     for core in cores:
-        close = getattr(core, "close", None)
-        if close is not None:
-            close()
+        core.close()
 
 
 def _assemble(
