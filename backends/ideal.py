@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from nmhw import MVMCore, hookimpl
+from nmhw import SimulatedCore, hookimpl
 
 
-class IdealCore(MVMCore):
+class IdealCore(SimulatedCore):
     """Exact float32 weights, exact inputs and outputs, no drift."""
 
     name = "ideal"

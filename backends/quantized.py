@@ -12,14 +12,14 @@ from __future__ import annotations
 import torch
 from pydantic import Field
 
-from nmhw import CoreConfig, MVMCore, hookimpl
+from nmhw import CoreConfig, SimulatedCore, hookimpl
 
 
 class QuantizedConfig(CoreConfig):
     weight_bits: int = Field(4, ge=2, le=16, description="signed weight resolution in bits")
 
 
-class QuantizedCore(MVMCore):
+class QuantizedCore(SimulatedCore):
     """Signed 4-bit (configurable) weights per column, stochastic rounding, exact I/O."""
 
     name = "quantized"
@@ -28,9 +28,11 @@ class QuantizedCore(MVMCore):
 
     def __init__(self, config=None, *, seed=None):
         super().__init__(config, seed=seed)
-        self.weight_bits = self.config.weight_bits
         self.levels = torch.zeros(self.shape, dtype=torch.int16, device=self.device)
         self.step = torch.zeros(self.shape, dtype=torch.float32, device=self.device)
+
+    def describe(self):
+        return self._description(weight_bits=self.config.weight_bits)
 
     def _program(self, weights, rows, cols, mask):
         top = 2 ** (self.config.weight_bits - 1) - 1

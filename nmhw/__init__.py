@@ -13,6 +13,7 @@ from nmhw.errors import (
 )
 from nmhw.hookspecs import hookimpl
 from nmhw.registry import BackendInfo, available_backends, create_core
+from nmhw.simulated import SimulatedCore
 
 try:
     __version__ = version("nmhw")
@@ -30,6 +31,7 @@ __all__ = [
     "NmhwError",
     "PluginError",
     "ProgramReport",
+    "SimulatedCore",
     "StateError",
     "__version__",
     "available_backends",

@@ -12,9 +12,3 @@ DEFAULT_CORES = 2
 DEVICES_PER_CELL = 4
 """A 4R8T unit cell holds four PCM devices (two per polarity); the study counts all four
 whenever a cell is (re-)programmed."""
-
-DAC_BITS = 8
-"""Signed pulse-width-modulated input resolution."""
-
-ADC_BITS = 8
-"""Output resolution after the local digital unit."""

@@ -9,10 +9,10 @@ in weight units, whatever the device does underneath (conductances, DAC/ADC, cor
 Inputs are meant to lie in [-1, 1], the DAC's full scale; cores with finite ``input_bits`` clip
 what lies outside, so callers (the deployment stack) scale inputs with a calibrated range.
 
-Public methods live here and do the shared work (validation, stats, logging, the clock, state);
-a backend implements exactly four underscore methods — ``_program``, ``_read``, ``_matvec``,
-``_drift_correct`` — and declares its own frozen config model and the tensors it keeps (one
-whose outputs are digitised also honours ``output_gain``, see ``set_output_gain``).
+This module is the interface only: what planners and the deployment stack may call, the data
+models that cross it, and the input checks every implementation makes (so all refuse the same
+inputs with the same errors). A simulation builds on :class:`nmhw.simulated.SimulatedCore`; a
+proxy for a core elsewhere (``remote``) implements ``MVMCore`` directly.
 """
 
 from __future__ import annotations
@@ -25,21 +25,17 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from typing_extensions import Self
 
 from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL
-from nmhw.errors import CoreInputError, StateError
-from nmhw.logs import get_logger
-
-log = get_logger(__name__)
+from nmhw.errors import CoreInputError
 
 Region = slice | tuple[int, int] | None
 """A contiguous index range: ``slice(start, stop)``, ``(start, stop)`` or ``None`` (all)."""
 
-STATE_FORMAT = "nmhw.core/1"
-
 
 class CoreConfig(BaseModel):
-    """Settings every core has; each backend subclasses this with its own fields (units in names)."""
+    """Settings every core has; each backend subclasses it with its own fields (units in names)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -49,18 +45,27 @@ class CoreConfig(BaseModel):
 
 
 class CoreDescription(BaseModel):
-    """What a core can do — the only thing planning code may look at (cf. Qiskit's ``Target``)."""
+    """What a core can do — the only thing planning code may look at (cf. Qiskit's ``Target``).
+
+    The defaults describe an exact core that does not drift, with the study's 4-device cells."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     backend: str = Field(description="the backend that computes (a proxy names the one it reaches)")
     rows: int
     cols: int
-    weight_bits: int | None = Field(description="weight resolution; None for exact")
-    input_bits: int | None = Field(description="DAC resolution; None for exact inputs")
-    output_bits: int | None = Field(description="ADC resolution; None for exact outputs")
-    drifts: bool = Field(description="whether stored weights change with time")
-    devices_per_cell: int = DEVICES_PER_CELL
+    weight_bits: int | None = Field(None, description="weight resolution; None for exact")
+    input_bits: int | None = Field(None, description="DAC resolution; None for exact inputs")
+    output_bits: int | None = Field(None, description="ADC resolution; None for exact outputs")
+    drifts: bool = Field(False, description="whether stored weights change with time")
+    devices_per_cell: int = Field(
+        DEVICES_PER_CELL, ge=1, description="devices written whenever a cell is programmed"
+    )
+
+    @property
+    def exact(self) -> bool:
+        """Whether products are exact to float precision: no finite weight, input or output bits."""
+        return self.weight_bits is None and self.input_bits is None and self.output_bits is None
 
     @property
     def cells(self) -> int:
@@ -88,23 +93,18 @@ class ProgramReport(BaseModel):
 
 
 class MVMCore(abc.ABC):
-    """One crossbar core. Subclass it, set ``name``, ``Config`` and the four ``_`` methods.
+    """One crossbar core, as the deployment stack and planners use it.
 
-    Class attributes a backend sets:
-      * ``name`` — the registry key (``nmhw.create_core(name)``);
-      * ``Config`` — its frozen pydantic config (a ``CoreConfig`` subclass);
-      * ``state_tensors`` — names of tensor attributes that ``state_dict`` must save;
-      * ``weight_bits``, ``input_bits``, ``output_bits``, ``drifts`` — for ``describe()``
-        (instance attributes may override them when they depend on the config).
+    An implementation sets the class attributes ``name`` (the registry key,
+    ``nmhw.create_core(name)``) and ``Config`` (its frozen pydantic config, a ``CoreConfig``
+    subclass), is built as ``Core(config, seed=seed)`` (``seed``: what its randomness derives
+    from, drawn at random if None) and implements the abstract operations.
+    A core that holds a connection or other resources releases them in ``close()``; ``with`` a
+    core closes it.
     """
 
     name: ClassVar[str]
     Config: ClassVar[type[CoreConfig]] = CoreConfig
-    state_tensors: ClassVar[tuple[str, ...]] = ()
-    weight_bits: int | None = None
-    input_bits: int | None = None
-    output_bits: int | None = None
-    drifts: bool = False
 
     def __init__(self, config: CoreConfig | None = None, *, seed: int | None = None) -> None:
         config = self.Config() if config is None else config
@@ -113,128 +113,46 @@ class MVMCore(abc.ABC):
                 f"{type(self).__name__} needs a {self.Config.__name__}, got {type(config).__name__}"
             )
         self.config = config
-        self.device = torch.device(config.device)
         self.seed = secrets.randbits(63) if seed is None else int(seed)
-        self.generator = torch.Generator(device=self.device).manual_seed(self.seed)
-        self._time_s = 0.0
-        self._stats: dict[str, float] = {
-            "mvms": 0,
-            "matvec_calls": 0,
-            "program_calls": 0,
-            "cells_programmed": 0,
-            "devices_programmed": 0,
-            "drift_corrections": 0,
-        }
-        shape = (config.rows, config.cols)
-        self.target = torch.zeros(shape, dtype=torch.float32, device=self.device)
-        self.programmed = torch.zeros(shape, dtype=torch.bool, device=self.device)
-        self._output_gain = torch.ones(config.cols, dtype=torch.float32, device=self.device)
 
-    # ------------------------------------------------------------------ the four operations
+    # ------------------------------------------------------------------ description
     @abc.abstractmethod
-    def _program(
-        self, weights: torch.Tensor, rows: slice, cols: slice, mask: torch.Tensor
-    ) -> Mapping[str, float] | None:
-        """Write ``weights`` (float32, shape of the region) into ``[rows, cols]`` where ``mask``.
-
-        Cells outside ``mask`` keep their state untouched. Return counters to add to the report
-        and to ``stats`` (e.g. ``{"pulses": 1234}``), or ``None``.
-        """
-
-    @abc.abstractmethod
-    def _read(self, rows: slice, cols: slice) -> torch.Tensor:
-        """The region's weights as the array holds them now (device state and read noise)."""
-
-    @abc.abstractmethod
-    def _matvec(self, x: torch.Tensor, rows: slice, cols: slice) -> torch.Tensor:
-        """``x @ W[rows, cols]`` as the hardware computes it; ``x`` is (batch, n_rows) float32."""
-
-    @abc.abstractmethod
-    def _drift_correct(self) -> None:
-        """Re-estimate the per-column output correction against the current device state."""
-
-    # ------------------------------------------------------------------ public API
     def describe(self) -> CoreDescription:
         """This core's capabilities, for planners that must not depend on the class."""
-        return CoreDescription(
-            backend=self.name,
-            rows=self.config.rows,
-            cols=self.config.cols,
-            weight_bits=self.weight_bits,
-            input_bits=self.input_bits,
-            output_bits=self.output_bits,
-            drifts=self.drifts,
-        )
 
     @property
     def shape(self) -> tuple[int, int]:
         return (self.config.rows, self.config.cols)
 
     @property
+    @abc.abstractmethod
     def time_s(self) -> float:
         """Simulated seconds since the core was created (programming times are on this clock)."""
-        return self._time_s
 
     @property
+    @abc.abstractmethod
     def stats(self) -> dict[str, float]:
         """Cumulative counters: at least ``mvms`` (one per input vector), ``cells_programmed``
         and ``devices_programmed``; backends add their own (pulses, modelled time and energy)."""
-        return dict(self._stats)
 
+    # ------------------------------------------------------------------ weights and products
+    @abc.abstractmethod
     def program(
         self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True
     ) -> ProgramReport:
         """Program a block of weights with its top-left corner at ``(row, col)``.
 
         With ``only_changed`` (the default, as on the chip's learning step) cells whose target
-        equals what they already hold are not touched; a cell never programmed is always written.
-        """
-        w = self._as_matrix(weights, "weights")
-        n_rows, n_cols = w.shape
-        rows = self._region((row, row + n_rows), self.config.rows, "rows")
-        cols = self._region((col, col + n_cols), self.config.cols, "cols")
-        if only_changed:
-            mask = ~self.programmed[rows, cols] | (self.target[rows, cols] != w)
-        else:
-            mask = torch.ones_like(w, dtype=torch.bool)
-        counters = dict(self._program(w, rows, cols, mask) or {}) if bool(mask.any()) else {}
-        self.target[rows, cols] = torch.where(mask, w, self.target[rows, cols])
-        self.programmed[rows, cols] = True
-        cells = int(mask.sum())
-        report = ProgramReport(
-            row=row,
-            col=col,
-            rows=n_rows,
-            cols=n_cols,
-            cells_programmed=cells,
-            devices_programmed=cells * DEVICES_PER_CELL,
-            counters=counters,
-        )
-        self._count(
-            program_calls=1, cells_programmed=cells, devices_programmed=report.devices_programmed
-        )
-        self._count(**counters)
-        log.debug(
-            "program", backend=self.name, row=row, col=col, shape=(n_rows, n_cols), cells=cells
-        )
-        return report
+        equals what they already hold are not touched; a cell never programmed is always
+        written. Each written cell counts ``describe().devices_per_cell`` devices."""
 
+    @abc.abstractmethod
     def read(self, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
         """The weights of a region as the array holds them now, shape (|rows|, |cols|)."""
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
-        return self._read(rs, cs)
 
+    @abc.abstractmethod
     def matvec(self, x: Any, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
-        """``x @ W[rows, cols]`` for x of shape (batch, |rows|) or (|rows|,)."""
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
-        xt, squeeze = self._as_batch(x, rs)
-        out_device = xt.device
-        y = self._matvec(xt.to(self.device), rs, cs)
-        self._count(mvms=xt.shape[0], matvec_calls=1)
-        y = y.to(out_device)
-        return y[0] if squeeze else y
+        """``x @ W[rows, cols]`` for x of shape (batch, |rows|) or (|rows|,), on x's device."""
 
     def matvec_many(
         self, xs: Iterable[Any], *, rows: Region = None, cols: Region = None
@@ -252,7 +170,7 @@ class MVMCore(abc.ABC):
         result per gain; the columns keep their own gains. It is what output calibration
         measures. This default sets each gain and runs ``matvec``; a backend whose converters
         follow an analog product (``pcm``) overrides it to compute that product once."""
-        cs = self._region(cols, self.config.cols, "cols")
+        cs = check_region(cols, self.config.cols, "cols")
         previous = self.output_gain[cs]
         try:
             out = []
@@ -263,217 +181,146 @@ class MVMCore(abc.ABC):
         finally:
             self.set_output_gain(previous, cols=cs)
 
+    # ------------------------------------------------------------------ converters and time
+    @abc.abstractmethod
     def set_output_gain(self, gain: Any, *, cols: Region = None) -> None:
         """Narrow the output converters' range of these columns by ``gain`` (> 1: finer steps
-        that clip sooner; 1: the backend's own range), one value or one per column.
+        that clip sooner; 1: the backend's own range), one value or one per column
+        (:func:`check_gain`).
 
         It is the knob that calibration turns for the most precise products on real data
         (``nmhw.deploy`` measures it); cores with exact outputs (``output_bits`` None) keep it
         without effect. It stays through re-programming and is part of the state."""
-        cs = self._region(cols, self.config.cols, "cols")
-        if isinstance(gain, (int, float)) and not isinstance(gain, bool):
-            gain = torch.tensor(float(gain))
-        g = self._as_tensor(gain, "gain")
-        n = cs.stop - cs.start
-        if g.dim() == 0:
-            g = g.expand(n)
-        if tuple(g.shape) != (n,):
-            raise CoreInputError(
-                f"gain must be one number or {n} of them (one per column {cs.start}:{cs.stop}), "
-                f"got shape {tuple(g.shape)}"
-            )
-        if not bool((g > 0).all()):
-            raise CoreInputError(
-                "gain must be positive (1 is the backend's own range); got values <= 0"
-            )
-        self._set_output_gain(g.to(self.device), cs)
-
-    def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
-        """Store checked gains; a backend that caches what depends on them extends this."""
-        self._output_gain[cols] = gain
 
     @property
+    @abc.abstractmethod
     def output_gain(self) -> torch.Tensor:
         """Each column's output gain (``set_output_gain``), a copy."""
-        return self._output_gain.clone()
 
+    @abc.abstractmethod
     def drift_correct(self) -> None:
         """Recalibrate the per-column output correction (a no-op where nothing drifts)."""
-        self._drift_correct()
-        self._count(drift_corrections=1)
 
+    @abc.abstractmethod
     def advance_time(self, seconds: float) -> None:
         """Let ``seconds`` of simulated time pass (drift acts on the devices' ages)."""
-        seconds = float(seconds)
-        if not np.isfinite(seconds) or seconds < 0:
-            raise CoreInputError(
-                f"advance_time needs a finite number of seconds >= 0, got {seconds}"
-            )
-        if not np.isfinite(self._time_s + seconds):
-            raise CoreInputError(
-                f"advance_time({seconds:g}) would take the clock past the largest finite time "
-                f"(now {self._time_s:g} s); the clock is unchanged"
-            )
-        self._time_s += seconds
 
-    # ------------------------------------------------------------------ state
+    # ------------------------------------------------------------------ state and lifetime
+    @abc.abstractmethod
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to restore this core exactly: config, clock, RNG, device state.
+        """Everything needed to restore this core exactly, as tensors and plain Python values
+        (so it loads with ``torch.load(weights_only=True)``)."""
 
-        Holds only tensors and plain Python values, so it loads with ``torch.load(weights_only=True)``.
-        """
-        return {
-            "format": STATE_FORMAT,
-            "backend": self.name,
-            "config": self.config.model_dump(mode="json"),
-            "seed": self.seed,
-            "time_s": self._time_s,
-            "stats": dict(self._stats),
-            "generator": self.generator.get_state(),
-            "target": self.target.cpu().clone(),
-            "programmed": self.programmed.cpu().clone(),
-            "output_gain": self._output_gain.cpu().clone(),
-            "tensors": {n: getattr(self, n).cpu().clone() for n in self.state_tensors},
-        }
-
+    @abc.abstractmethod
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore a state saved by :meth:`state_dict` of a core with the same backend and shape."""
-        if not isinstance(state, Mapping) or state.get("format") != STATE_FORMAT:
-            raise StateError("not an nmhw core state (missing or unknown 'format')")
-        if state.get("backend") != self.name:
-            raise StateError(
-                f"state belongs to backend {state.get('backend')!r}, this core is {self.name!r}"
-            )
-        # Everything is read and checked before anything is assigned: a damaged state leaves the
-        # core as it was.
-        try:
-            config = self.Config.model_validate({**state["config"], "device": self.config.device})
-            tensors = {n: state["tensors"][n] for n in self.state_tensors}
-            target, programmed = state["target"], state["programmed"]
-            # (states saved before output gains existed have none: the backend's own range)
-            output_gain = state.get("output_gain", torch.ones(self.config.cols))
-            seed, time_s, stats = int(state["seed"]), float(state["time_s"]), dict(state["stats"])
-            generator = torch.Generator(self.generator.device)
-            generator.set_state(state["generator"])
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise StateError(
-                f"damaged {self.name} core state, or one from another nmhw version "
-                f"({type(exc).__name__}: {exc})"
-            ) from None
-        if not (np.isfinite(time_s) and time_s >= 0):
-            raise StateError(f"state entry 'time_s' must be finite and >= 0, got {time_s}")
-        shape = (config.rows, config.cols)
-        arrays = (target, programmed)
-        if not all(isinstance(t, torch.Tensor) and tuple(t.shape) == shape for t in arrays):
-            raise StateError(f"state arrays do not match the configured shape {shape}")
-        if config != self.config:
-            raise StateError(
-                f"state was saved with config {state['config']}, this core has "
-                f"{self.config.model_dump(mode='json')}; create the core with the saved config"
-            )
-        if not (
-            isinstance(output_gain, torch.Tensor)
-            and output_gain.dtype == torch.float32
-            and tuple(output_gain.shape) == (config.cols,)
-            and bool(((output_gain > 0) & output_gain.isfinite()).all())
-        ):
-            raise StateError(
-                f"state entry 'output_gain' must hold {config.cols} finite positive float32 values"
-            )
-        for n, t in tensors.items():
-            current = getattr(self, n)
-            if (
-                not isinstance(t, torch.Tensor)
-                or t.shape != current.shape
-                or t.dtype != current.dtype
-            ):
-                raise StateError(f"state tensor {n!r} has the wrong shape or dtype")
-        self.seed, self._time_s, self._stats = seed, time_s, stats
-        self.generator.set_state(generator.get_state())
-        self.target = target.to(self.device).clone()
-        self.programmed = programmed.to(self.device).clone()
-        for n, t in tensors.items():
-            setattr(self, n, t.to(self.device).clone())
-        self._output_gain = torch.empty_like(self._output_gain)
-        self._set_output_gain(output_gain.to(self.device), slice(0, config.cols))
+        """Restore a state saved by :meth:`state_dict` of a core with the same backend and
+        config; a state that does not fit raises ``StateError`` and changes nothing."""
 
-    # ------------------------------------------------------------------ helpers
-    def _count(self, **increments: float) -> None:
-        for key, value in increments.items():
-            self._stats[key] = self._stats.get(key, 0) + value
+    def close(self) -> None:  # noqa: B027 (a no-op unless a core holds something: not abstract)
+        """Release what the core holds outside this process (nothing, unless it is a proxy)."""
 
-    @staticmethod
-    def _region(region: Region, size: int, what: str) -> slice:
-        if region is None:
-            return slice(0, size)
-        if isinstance(region, slice):
-            if region.step not in (None, 1):
-                raise CoreInputError(f"{what} must be contiguous (step 1), got {region}")
-            start, stop = region.start or 0, size if region.stop is None else region.stop
-        elif isinstance(region, tuple) and len(region) == 2:
-            start, stop = region
-        else:
-            raise CoreInputError(
-                f"{what} must be None, a slice or a (start, stop) pair, got {region!r}"
-            )
-        if not all(isinstance(v, (int, np.integer)) for v in (start, stop)):
-            raise CoreInputError(f"{what} bounds must be integers, got {region!r}")
-        if not 0 <= start < stop <= size:
-            raise CoreInputError(
-                f"{what} {start}:{stop} is outside the core's {size} {what} (need 0 <= start < stop <= {size})"
-            )
-        return slice(int(start), int(stop))
+    def __enter__(self) -> Self:
+        return self
 
-    @staticmethod
-    def _as_tensor(value: Any, what: str) -> torch.Tensor:
-        if isinstance(value, np.ndarray):
-            value = torch.from_numpy(value)
-        if not isinstance(value, torch.Tensor):
-            raise CoreInputError(
-                f"{what} must be a torch.Tensor or numpy array, got {type(value).__name__}"
-            )
-        if (
-            value.dtype == torch.bool
-            or value.is_complex()
-            or not (
-                value.is_floating_point()
-                or value.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
-            )
-        ):
-            raise CoreInputError(f"{what} must hold real numbers, got dtype {value.dtype}")
-        value = value.detach().to(torch.float32)
-        finite = (
-            bool(np.isfinite(value.numpy()).all())  # several times cheaper than torch on CPU
-            if value.device.type == "cpu"
-            else bool(torch.isfinite(value).all())
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------- input checks
+def check_region(region: Region, size: int, what: str) -> slice:
+    """``region`` of an axis of ``size`` as a slice, or a ``CoreInputError`` that says why not."""
+    if region is None:
+        return slice(0, size)
+    if isinstance(region, slice):
+        if region.step not in (None, 1):
+            raise CoreInputError(f"{what} must be contiguous (step 1), got {region}")
+        start, stop = region.start or 0, size if region.stop is None else region.stop
+    elif isinstance(region, tuple) and len(region) == 2:
+        start, stop = region
+    else:
+        raise CoreInputError(
+            f"{what} must be None, a slice or a (start, stop) pair, got {region!r}"
         )
-        if not finite:
-            raise CoreInputError(
-                f"{what} contains NaN or infinite values; clean the data before sending it to a core"
-            )
-        return value
+    if not all(isinstance(v, (int, np.integer)) for v in (start, stop)):
+        raise CoreInputError(f"{what} bounds must be integers, got {region!r}")
+    if not 0 <= start < stop <= size:
+        raise CoreInputError(
+            f"{what} {start}:{stop} is outside the core's {size} {what} "
+            f"(need 0 <= start < stop <= {size})"
+        )
+    return slice(int(start), int(stop))
 
-    def _as_batch(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
-        """``x`` checked and as a (batch, |rows|) float32 tensor, and whether it was one vector."""
-        xt = self._as_tensor(x, "x")
-        squeeze = xt.dim() == 1
-        if squeeze:
-            xt = xt.unsqueeze(0)
-        n_rows = rows.stop - rows.start
-        if xt.dim() != 2 or xt.shape[1] != n_rows:
-            raise CoreInputError(
-                f"x must have shape (batch, {n_rows}) for rows {rows.start}:{rows.stop}, "
-                f"got {tuple(xt.shape)}"
-            )
-        return xt, squeeze
 
-    def _as_matrix(self, value: Any, what: str) -> torch.Tensor:
-        t = self._as_tensor(value, what)
-        if t.dim() != 2 or 0 in t.shape:
-            raise CoreInputError(
-                f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}"
-            )
-        return t.to(self.device)
+def check_tensor(value: Any, what: str) -> torch.Tensor:
+    """``value`` (a tensor or numpy array of finite real numbers) as float32, on its device."""
+    if isinstance(value, np.ndarray):
+        value = torch.from_numpy(value)
+    if not isinstance(value, torch.Tensor):
+        raise CoreInputError(
+            f"{what} must be a torch.Tensor or numpy array, got {type(value).__name__}"
+        )
+    if (
+        value.dtype == torch.bool
+        or value.is_complex()
+        or not (
+            value.is_floating_point()
+            or value.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+        )
+    ):
+        raise CoreInputError(f"{what} must hold real numbers, got dtype {value.dtype}")
+    value = value.detach().to(torch.float32)
+    finite = (
+        bool(np.isfinite(value.numpy()).all())  # several times cheaper than torch on CPU
+        if value.device.type == "cpu"
+        else bool(torch.isfinite(value).all())
+    )
+    if not finite:
+        raise CoreInputError(
+            f"{what} contains NaN or infinite values; clean the data before sending it to a core"
+        )
+    return value
 
-    def __repr__(self) -> str:
-        return f"<{type(self).__name__} {self.name!r} {self.config.rows}x{self.config.cols} t={self._time_s:g}s>"
+
+def check_batch(x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
+    """``x`` checked and as a (batch, |rows|) float32 tensor, and whether it was one vector."""
+    xt = check_tensor(x, "x")
+    squeeze = xt.dim() == 1
+    if squeeze:
+        xt = xt.unsqueeze(0)
+    n_rows = rows.stop - rows.start
+    if xt.dim() != 2 or xt.shape[1] != n_rows:
+        raise CoreInputError(
+            f"x must have shape (batch, {n_rows}) for rows {rows.start}:{rows.stop}, "
+            f"got {tuple(xt.shape)}"
+        )
+    return xt, squeeze
+
+
+def check_matrix(value: Any, what: str) -> torch.Tensor:
+    """``value`` checked as a non-empty 2-D float32 matrix, on its device."""
+    t = check_tensor(value, what)
+    if t.dim() != 2 or 0 in t.shape:
+        raise CoreInputError(
+            f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}"
+        )
+    return t
+
+
+def check_gain(gain: Any, cols: slice) -> torch.Tensor:
+    """Output gains for ``cols`` (one positive number, or one per column) as a float32 vector."""
+    if isinstance(gain, (int, float)) and not isinstance(gain, bool):
+        gain = torch.tensor(float(gain))
+    g = check_tensor(gain, "gain")
+    n = cols.stop - cols.start
+    if g.dim() == 0:
+        g = g.expand(n)
+    if tuple(g.shape) != (n,):
+        raise CoreInputError(
+            f"gain must be one number or {n} of them (one per column {cols.start}:{cols.stop}), "
+            f"got shape {tuple(g.shape)}"
+        )
+    if not bool((g > 0).all()):
+        raise CoreInputError(
+            "gain must be positive (1 is the backend's own range); got values <= 0"
+        )
+    return g

@@ -8,12 +8,15 @@ A third-party author runs them from their own pytest suite with one class::
         backend = "mybackend"          # the name your plugin registers
 
 Override ``core_config`` (keyword arguments for ``create_core``) or the tolerance
-``matvec_rtol`` where needed. Exact cores (no finite weight/input/output bits in their
-description) are held to float precision; others to a relative error bound.
+``matvec_rtol`` where needed. Exact cores (``describe().exact``: no finite weight/input/output
+bits) are held to float precision; others to a relative error bound. Every check goes through
+the ``MVMCore`` interface, except those named ``test_simulated_…``: they check what
+``SimulatedCore`` promises its subclasses, and skip a core that is not one (a proxy).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import pytest
@@ -24,14 +27,33 @@ from nmhw.errors import CoreInputError
 from nmhw.io import load_state, save_state
 from nmhw.metrics import relative_error
 from nmhw.registry import create_core
+from nmhw.simulated import STATE_FORMAT, SimulatedCore
 
 EXACT_RTOL = 1e-5
 APPROX_RTOL = 0.3
 
 
-def is_exact(core: MVMCore) -> bool:
-    d = core.describe()
-    return d.weight_bits is None and d.input_bits is None and d.output_bits is None
+def same_state(a: Any, b: Any) -> bool:
+    """Whether two core states (nested dicts, lists, tensors, plain values) are equal exactly."""
+    if isinstance(a, torch.Tensor):
+        return (
+            isinstance(b, torch.Tensor)
+            and (a.dtype, a.shape) == (b.dtype, b.shape)
+            and torch.equal(a, b)
+        )
+    if isinstance(a, Mapping):
+        return (
+            isinstance(b, Mapping)
+            and a.keys() == b.keys()
+            and all(same_state(a[k], b[k]) for k in a)
+        )
+    if isinstance(a, (list, tuple)):
+        return (
+            isinstance(b, (list, tuple))
+            and len(a) == len(b)
+            and all(same_state(x, y) for x, y in zip(a, b, strict=True))
+        )
+    return a == b
 
 
 class CoreConformance:
@@ -63,7 +85,7 @@ class CoreConformance:
     def rtol(self, core: MVMCore) -> float:
         if self.matvec_rtol is not None:
             return self.matvec_rtol
-        return EXACT_RTOL if is_exact(core) else APPROX_RTOL
+        return EXACT_RTOL if core.describe().exact else APPROX_RTOL
 
     @staticmethod
     def weights(shape: tuple[int, int], seed: int = 1) -> torch.Tensor:
@@ -132,20 +154,21 @@ class CoreConformance:
         w = self.weights(core.shape)
         core.program(w)
         cols = core.shape[1]
-        before = core.state_dict()["output_gain"]
+        before = core.state_dict()
         for bad in (0.0, -1.0, float("nan"), torch.ones(cols + 1), torch.ones(2, 2), "2", True):
             with pytest.raises(CoreInputError):
                 core.set_output_gain(bad)
-        assert torch.equal(core.state_dict()["output_gain"], before)
+        assert same_state(core.state_dict(), before)
+        assert torch.equal(core.output_gain, torch.ones(cols))
         core.set_output_gain(2.0, cols=(0, 4))
         core.set_output_gain(torch.full((cols - 4,), 1.5), cols=slice(4, None))
         want = torch.cat([torch.full((4,), 2.0), torch.full((cols - 4,), 1.5)])
-        assert torch.equal(core.state_dict()["output_gain"], want)
         assert torch.equal(core.output_gain, want)
         core.program(self.weights(core.shape, seed=6))  # re-programming keeps it
+        assert torch.equal(core.output_gain, want)
         restored = make_core(seed=4)
         restored.load_state_dict(load_state(save_state(core.state_dict(), tmp_path / "core.pt")))
-        assert torch.equal(restored.state_dict()["output_gain"], want)
+        assert torch.equal(restored.output_gain, want)
         if core.describe().output_bits is None:  # exact outputs: the gain changes nothing
             x = self.weights((8, core.shape[0]), seed=5)
             assert relative_error(
@@ -190,10 +213,7 @@ class CoreConformance:
         before = core.state_dict()
         with pytest.raises(CoreInputError):
             core.program(bad)
-        after = core.state_dict()
-        assert torch.equal(before["target"], after["target"])
-        for name, t in before["tensors"].items():
-            assert torch.equal(t, after["tensors"][name]), name
+        assert same_state(core.state_dict(), before)
 
     def test_rejects_bad_regions_and_inputs(self, make_core):
         core = make_core()
@@ -242,10 +262,11 @@ class CoreConformance:
     # -------------------------------------------------------------- accounting
     def test_stats_accounting(self, make_core):
         core = make_core()
+        per_cell = core.describe().devices_per_cell
         r, c = self.block_shape
         w = self.weights((r, c))
         report = core.program(w)
-        assert (report.cells_programmed, report.devices_programmed) == (r * c, 4 * r * c)
+        assert (report.cells_programmed, report.devices_programmed) == (r * c, per_cell * r * c)
         again = core.program(w)
         assert again.cells_programmed == 0 and again.devices_programmed == 0
         changed = w.clone()
@@ -255,7 +276,7 @@ class CoreConformance:
         deterministic = torch.equal(core.read(), core.read())
         before = core.read()
         report = core.program(changed)
-        assert report.cells_programmed == 3 and report.devices_programmed == 12
+        assert report.cells_programmed == 3 and report.devices_programmed == 3 * per_cell
         if deterministic:
             after = core.read()
             diff = (after != before).nonzero().tolist()
@@ -264,7 +285,7 @@ class CoreConformance:
         assert full.cells_programmed == r * c
         stats = core.stats
         assert stats["cells_programmed"] == 2 * r * c + 3
-        assert stats["devices_programmed"] == 4 * stats["cells_programmed"]
+        assert stats["devices_programmed"] == per_cell * stats["cells_programmed"]
         core.matvec(torch.zeros(7, core.shape[0]))
         core.matvec(torch.zeros(core.shape[0]))
         assert core.stats["mvms"] == stats["mvms"] + 8
@@ -294,5 +315,46 @@ class CoreConformance:
         assert core.stats["drift_corrections"] == 1
         x = self.weights((32, core.shape[0]), seed=8)
         assert relative_error(core.matvec(x), x @ w) <= self.rtol(core)
-        if not core.describe().drifts and is_exact(core):
+        if not core.describe().drifts and core.describe().exact:
             assert torch.equal(core.read(), w)
+
+    # -------------------------------------------------------------- SimulatedCore's promises
+    @pytest.fixture
+    def make_simulated(self, make_core):
+        def make(seed: int | None = 0) -> SimulatedCore:
+            core = make_core(seed=seed)
+            if not isinstance(core, SimulatedCore):
+                pytest.skip(f"{type(core).__name__} is not a SimulatedCore")
+            return core
+
+        return make
+
+    def test_simulated_core_keeps_the_targets_asked_for(self, make_simulated):
+        """``target`` holds the weights last asked for (what a drift correction aims at), also
+        where a later block overlaps, and ``programmed`` the cells ever written."""
+        core = make_simulated()
+        r, c = self.block_shape
+        w, other = self.weights((r, c)), self.weights((r, c), seed=2)
+        core.program(w, row=1, col=2)
+        core.program(other, row=0, col=0)
+        want = torch.zeros(core.shape)
+        want[1 : 1 + r, 2 : 2 + c] = w
+        want[:r, :c] = other
+        assert torch.equal(core.target.cpu(), want)
+        written = torch.zeros(core.shape, dtype=torch.bool)
+        written[1 : 1 + r, 2 : 2 + c] = written[:r, :c] = True
+        assert torch.equal(core.programmed.cpu(), written)
+
+    def test_simulated_state_holds_what_the_base_keeps(self, make_simulated):
+        core = make_simulated(seed=7)
+        self._exercise(core)
+        core.set_output_gain(2.0, cols=(0, 3))
+        state = core.state_dict()
+        assert (state["format"], state["backend"], state["seed"]) == (STATE_FORMAT, core.name, 7)
+        assert state["config"] == core.config.model_dump(mode="json")
+        assert (state["time_s"], state["stats"]) == (core.time_s, core.stats)
+        assert torch.equal(state["generator"], core.generator.get_state())
+        assert torch.equal(state["target"], core.target.cpu())
+        assert torch.equal(state["programmed"], core.programmed.cpu())
+        assert torch.equal(state["output_gain"], core.output_gain.cpu())
+        assert sorted(state["tensors"]) == sorted(core.state_tensors)

@@ -7,12 +7,12 @@ import types
 import pytest
 
 import nmhw
-from nmhw import MVMCore, hookimpl
+from nmhw import MVMCore, SimulatedCore, hookimpl
 from nmhw.registry import Registry
 
 
 def make_core_class(name: str) -> type[MVMCore]:
-    class Core(MVMCore):
+    class Core(SimulatedCore):
         """A test core."""
 
         def _program(self, weights, rows, cols, mask):

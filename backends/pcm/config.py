@@ -24,6 +24,12 @@ from nmhw import CoreConfig
 
 _ZERO_CLIP = 1e-7  # aihwkit's floor on x before taking logarithms
 
+DAC_BITS = 8
+"""Signed pulse-width-modulated input resolution."""
+
+ADC_BITS = 8
+"""Output resolution after the local digital unit."""
+
 
 class DevicePreset(BaseModel):
     """Constants of one published fit; the state-dependent laws are the methods."""
@@ -121,7 +127,8 @@ class PCMConfig(CoreConfig):
         0.0,
         ge=0.0,
         lt=1.0,
-        description="relative conductance loss of devices read with reversed polarity (1-phase only)",
+        description="relative conductance loss of devices read with reversed polarity "
+        "(1-phase only)",
     )
     input_scaling: Literal["fixed", "dynamic"] = Field(
         "fixed", description="fixed: DAC full scale is ±1, clip outside; dynamic: per-vector max|x|"
@@ -135,7 +142,8 @@ class PCMConfig(CoreConfig):
         "auto",
         description="table: each MVM takes its normal draws from a window at a random "
         "offset of a per-core table (see backends/pcm/core.py); fresh: new torch.randn draws; "
-        "auto: table on CPU, where torch's serial normal generator would dominate an MVM, else fresh",
+        "auto: table on CPU, where torch's serial normal generator would dominate an MVM, "
+        "else fresh",
     )
     adc_headroom: float = Field(
         4.0, gt=0.0, description="ADC full scale of a column = this × the column's target 2-norm"

@@ -15,8 +15,8 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    mode devices read with reversed polarity lose ``one_phase_asymmetry`` of their current.
    Read noise is independent per device and per vector; summed over a column it is Gaussian with
    variance ``Σ_i q_i² Σ_dev σ_dev,ij²``, so it is added at the output with exactly that variance
-   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per vector;
-   both products run as one batched matmul).
+   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per
+   vector; both products run as one batched matmul).
    The standard normal draws that scale it (``read_noise_draws``): torch's CPU generator is serial
    (≈ 2.7 ns a draw here, as long as the whole ideal matvec at batch 100), so on CPU each MVM
    takes its batch × columns draws as one contiguous window, at an offset drawn uniformly from
@@ -58,9 +58,9 @@ from dataclasses import dataclass, field
 import torch
 
 from backends.pcm import cost, device, kernels
-from backends.pcm.config import PCMConfig
-from nmhw import MVMCore
-from nmhw.constants import ADC_BITS, DAC_BITS
+from backends.pcm.config import ADC_BITS, DAC_BITS, PCMConfig
+from nmhw import SimulatedCore
+from nmhw.core import check_batch, check_region
 from nmhw.errors import CoreInputError
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
@@ -70,9 +70,11 @@ log = get_logger(__name__)
 DAC_MAX = 2 ** (DAC_BITS - 1) - 1
 ADC_MAX = 2 ** (ADC_BITS - 1) - 1
 MVM_CHUNK = 1024
-"""Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in cache."""
+"""Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in
+cache."""
 NOISE_TABLE_SIZE = 1 << 22
-"""Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk takes."""
+"""Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk
+takes."""
 _NOISE_TABLE_SALT = 0x5EED_7AB1E
 BF16_MIN_BATCH = 32
 """Below this many vectors per call the float32 product is as fast or faster on CPU (oneDNN's
@@ -110,14 +112,15 @@ class _Effective:
     blocks: dict = field(default_factory=dict)  # (rows, cols, dtype, parts) → contiguous codes
 
     def block(self, rows: slice, cols: slice, dtype: torch.dtype, parts: int) -> torch.Tensor:
-        """``codes[:parts]`` over a region, contiguous and in ``dtype`` (cached: deployments reuse regions)."""
+        """``codes[:parts]`` over a region, contiguous and in ``dtype`` (cached: deployments reuse
+        regions)."""
         key = (rows.start, rows.stop, cols.start, cols.stop, dtype, parts)
         if key not in self.blocks:
             self.blocks[key] = self.codes[:parts, rows, cols].to(dtype).contiguous()
         return self.blocks[key]
 
 
-class PCMCore(MVMCore):
+class PCMCore(SimulatedCore):
     """Phase-change-memory crossbar: 4R8T cells, program-and-verify, drift, 1/f noise, 8-bit I/O."""
 
     name = "pcm"
@@ -126,12 +129,6 @@ class PCMCore(MVMCore):
 
     def __init__(self, config: PCMConfig | None = None, *, seed: int | None = None) -> None:
         super().__init__(config, seed=seed)
-        self.weight_bits, self.input_bits, self.output_bits, self.drifts = (
-            4,
-            DAC_BITS,
-            ADC_BITS,
-            True,
-        )
         self.preset = self.config.device_preset
         devices = (4, *self.shape)  # [P_a, P_b, N_a, N_b]
         kw = {"device": self.device}
@@ -151,6 +148,12 @@ class PCMCore(MVMCore):
         self._table_noise = draws == "table" or (draws == "auto" and on_cpu)
         asymmetric = self.config.mvm_phases == 1 and self.config.one_phase_asymmetry > 0
         self._fused = on_cpu and not asymmetric  # DAC and ADC in one pass each (kernels.py)
+
+    def describe(self):
+        """The study's 4 effective weight bits, the 8-bit DAC and ADC, and drift."""
+        return self._description(
+            weight_bits=4, input_bits=DAC_BITS, output_bits=ADC_BITS, drifts=True
+        )
 
     # ------------------------------------------------------------------ programming
     def _program(self, weights, rows, cols, mask):
@@ -342,9 +345,9 @@ class PCMCore(MVMCore):
         Counted as one MVM per gain, as the chip would run them."""
         if not self._fused:
             return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
-        xt, squeeze = self._as_batch(x, rs)
+        rs = check_region(rows, self.config.rows, "rows")
+        cs = check_region(cols, self.config.cols, "cols")
+        xt, squeeze = check_batch(x, rs)
         gains = [float(g) for g in gains]
         if not all(g > 0 and g < float("inf") for g in gains):
             raise CoreInputError(f"gains must be finite and positive, got {gains}")

@@ -20,7 +20,7 @@ import torch
 from numba import types
 from numba.extending import overload
 
-from nmhw.constants import ADC_BITS, DAC_BITS
+from backends.pcm.config import ADC_BITS, DAC_BITS
 
 DAC_MAX = np.float32(2 ** (DAC_BITS - 1) - 1)
 ADC_MAX = np.float32(2 ** (ADC_BITS - 1) - 1)

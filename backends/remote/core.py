@@ -13,7 +13,6 @@ travel as it is, so a float32 batch is not scanned twice.
 from __future__ import annotations
 
 import re
-import secrets
 import threading
 import weakref
 from collections import Counter
@@ -26,7 +25,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from backends.remote.connection import Connection
 from nmhw import CoreConfig, CoreDescription, MVMCore, ProgramReport
-from nmhw.core import Region
+from nmhw.core import Region, check_batch, check_gain, check_matrix, check_region
 from nmhw.errors import ConfigError
 from nmhw.remote.keys import load_curve_keys, read_token_file
 from nmhw.remote.protocol import Hello
@@ -98,11 +97,11 @@ class RemoteCore(MVMCore):
 
     name = "remote"
     Config = RemoteConfig
+    config: RemoteConfig
 
     def __init__(self, config: RemoteConfig | None = None, *, seed: int | None = None) -> None:
-        config = self.Config() if config is None else config
-        if not isinstance(config, RemoteConfig):
-            raise TypeError(f"RemoteCore needs a RemoteConfig, got {type(config).__name__}")
+        super().__init__(config, seed=seed)
+        config = self.config
         key_file = config.server_public_key_file
         connection = Connection(
             config.url,
@@ -113,14 +112,13 @@ class RemoteCore(MVMCore):
             if key_file is None
             else load_curve_keys(key_file, secret=False)[0],
         )
-        seed = secrets.randbits(63) if seed is None else int(seed)
         try:
             self.server = Hello.model_validate(connection.call("hello"))
             index = _claim(config.url, config.core, self.server.cores)
             try:
                 self._description, config = self._fit(config, index, self.server)
                 if config.fresh_session:
-                    connection.call("hello", core=index, args={"seed": seed})
+                    connection.call("hello", core=index, args={"seed": self.seed})
             except BaseException:
                 _release(config.url, index)
                 raise
@@ -128,9 +126,8 @@ class RemoteCore(MVMCore):
             connection.close()
             raise
         connection.max_message_bytes = self.server.max_message_bytes
-        self.connection = connection
+        self.config, self.connection = config, connection
         self._release = weakref.finalize(self, _release, config.url, index)
-        super().__init__(config, seed=seed)
 
     @staticmethod
     def _fit(
@@ -143,7 +140,8 @@ class RemoteCore(MVMCore):
             if field in config.model_fields_set and getattr(config, field) != getattr(d, field):
                 raise ConfigError(
                     f"{field}={getattr(config, field)} was asked for, but core {index} at "
-                    f"{config.url} has {getattr(d, field)}; leave rows/cols out to take the server's"
+                    f"{config.url} has {getattr(d, field)}; leave rows/cols out to take the "
+                    "server's"
                 )
         return d, config.model_copy(update={"core": index, "rows": d.rows, "cols": d.cols})
 
@@ -172,23 +170,23 @@ class RemoteCore(MVMCore):
     def program(
         self, weights: Any, *, row: int = 0, col: int = 0, only_changed: bool = True
     ) -> ProgramReport:
-        """Program a block on the server's core; it decides which cells change (``only_changed``)."""
-        w = self._as_matrix(weights, "weights")
-        rows = self._region((row, row + w.shape[0]), self.config.rows, "rows")
-        cols = self._region((col, col + w.shape[1]), self.config.cols, "cols")
+        """Program a block on the server's core, which decides what changes (``only_changed``)."""
+        w = check_matrix(weights, "weights")
+        rows = check_region((row, row + w.shape[0]), self.config.rows, "rows")
+        cols = check_region((col, col + w.shape[1]), self.config.cols, "cols")
         args = {"row": rows.start, "col": cols.start, "only_changed": bool(only_changed)}
         return ProgramReport.model_validate(self._call("program", args, (w,)))
 
-    def _program(self, weights, rows, cols, mask):
-        raise NotImplementedError(
-            "RemoteCore.program sends whole blocks; the server's core applies the mask"
-        )
+    def read(self, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
+        rs = check_region(rows, self.config.rows, "rows")
+        cs = check_region(cols, self.config.cols, "cols")
+        return self._call("read", _span_args(rs, cs, self.shape))
 
     def matvec(self, x: Any, *, rows: Region = None, cols: Region = None) -> torch.Tensor:
         """``x @ W[rows, cols]`` on the server's core (see ``matvec_many``): one request, unless
         the batch must be split or converted first."""
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
+        rs = check_region(rows, self.config.rows, "rows")
+        cs = check_region(cols, self.config.cols, "cols")
         if _travels_as_is(x) and x.shape[0] <= self._chunk(x, cs):
             return self._call("matvec", _span_args(rs, cs, self.shape), (x,))
         return self.matvec_many((x,), rows=rs, cols=cs)[0]
@@ -202,8 +200,8 @@ class RemoteCore(MVMCore):
         scanned twice; anything else is converted and checked here first. A batch larger than
         the server's message limit goes in chunks, which are joined. (On a core other clients use
         at the same time, the server may run them in another order; each gets its own result.)"""
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
+        rs = check_region(rows, self.config.rows, "rows")
+        cs = check_region(cols, self.config.cols, "cols")
         args = _span_args(rs, cs, self.shape)
         requests: list[tuple[dict[str, Any], tuple[torch.Tensor]]] = []
         batches = []  # per batch: its number of requests, whether it was one vector, its device
@@ -236,29 +234,25 @@ class RemoteCore(MVMCore):
         where it arrives, the CPU)."""
         if _travels_as_is(x):
             return x, False, None
-        xt, squeeze = self._as_batch(x, rows)
+        xt, squeeze = check_batch(x, rows)
         return xt.cpu(), squeeze, None if xt.device.type == "cpu" else xt.device
 
-    def _read(self, rows: slice, cols: slice) -> torch.Tensor:
-        return self._call("read", _span_args(rows, cols, self.shape))
+    def set_output_gain(self, gain: Any, *, cols: Region = None) -> None:
+        """Set output gains on the server's core, checked here first (they are small)."""
+        cs = check_region(cols, self.config.cols, "cols")
+        g = check_gain(gain, cs)
+        span = None if cs == slice(0, self.config.cols) else [cs.start, cs.stop]
+        self._call("set_output_gain", {"cols": span}, (g.cpu().contiguous(),))
 
-    def _matvec(self, x, rows, cols):
-        raise NotImplementedError(
-            "RemoteCore.matvec_many sends whole batches; the server's core runs them"
-        )
-
-    def _set_output_gain(self, gain: torch.Tensor, cols: slice) -> None:
-        span = None if cols == slice(0, self.config.cols) else [cols.start, cols.stop]
-        self._call("set_output_gain", {"cols": span}, (gain.cpu().contiguous(),))
-
-    def _drift_correct(self) -> None:
+    def drift_correct(self) -> None:
         self._call("drift_correct")
 
     def advance_time(self, seconds: float) -> None:
         self._call("advance_time", {"seconds": float(seconds)})
 
     def state_dict(self) -> dict[str, Any]:
-        """The hosted core's full state, fetched from the server (restorable into it or a local core)."""
+        """The hosted core's full state, fetched from the server (restorable into it or a local
+        core)."""
         return self._call("state")
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -272,7 +266,10 @@ class RemoteCore(MVMCore):
 
     def __repr__(self) -> str:
         d = self._description
-        return f"<RemoteCore core {self.config.core} at {self.config.url}: {d.backend} {d.rows}x{d.cols}>"
+        return (
+            f"<RemoteCore core {self.config.core} at {self.config.url}: "
+            f"{d.backend} {d.rows}x{d.cols}>"
+        )
 
 
 def _travels_as_is(x: Any) -> bool:
@@ -311,7 +308,8 @@ def _claim(url: str, core: int | None, n_cores: int) -> int:
                 )
         elif core >= n_cores:
             raise ConfigError(
-                f"{url} hosts {n_cores} core(s), indices 0..{n_cores - 1}; core={core} does not exist"
+                f"{url} hosts {n_cores} core(s), indices 0..{n_cores - 1}; "
+                f"core={core} does not exist"
             )
         used[core] += 1
         return core

@@ -9,24 +9,27 @@ from __future__ import annotations
 import torch
 from pydantic import Field
 
-from nmhw import CoreConfig, MVMCore, hookimpl
+from nmhw import CoreConfig, SimulatedCore, hookimpl
 
 
 class NoisyConfig(CoreConfig):
     output_noise_std: float = Field(0.01, ge=0, description="output noise, in weight units")
 
 
-class NoisyCore(MVMCore):
+class NoisyCore(SimulatedCore):
     """Exact weights with additive Gaussian output noise (a third-party example)."""
 
     name = "noisy"
     Config = NoisyConfig
     state_tensors = ("weights",)
-    output_bits = 32  # not exact: tells planners and the conformance kit to expect noise
 
     def __init__(self, config=None, *, seed=None):
         super().__init__(config, seed=seed)
         self.weights = torch.zeros(self.shape, device=self.device)
+
+    def describe(self):
+        # Not exact: tells planners and the conformance kit to expect noise.
+        return self._description(output_bits=32)
 
     def _program(self, weights, rows, cols, mask):
         self.weights[rows, cols] = torch.where(mask, weights, self.weights[rows, cols])
