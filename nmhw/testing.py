@@ -318,6 +318,16 @@ class CoreConformance:
         if not core.describe().drifts and core.describe().exact:
             assert torch.equal(core.read(), w)
 
+    def test_with_a_core_closes_it(self, make_core):
+        """``with`` a core closes it on the way out; a second close is harmless."""
+        core = make_core()
+        closed, close = [], core.close
+        core.close = lambda: (closed.append(True), close())
+        with core as entered:
+            assert entered is core
+        assert closed == [True]
+        core.close()
+
     # -------------------------------------------------------------- SimulatedCore's promises
     @pytest.fixture
     def make_simulated(self, make_core):

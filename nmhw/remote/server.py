@@ -3,19 +3,20 @@
 Clients talk to a ROUTER socket owned by one thread, which checks each request in order: size
 and frame limits, the JSON header and protocol version, the bearer token, the header's schema,
 each array's bytes against its declared dtype and shape (a well-formed header is parsed and
-validated in one pass, then its token checked; errors come in the order above). A request that leaves its core unchanged
-(``matvec``, ``read``, ...) it then runs itself when the core's lock is free, so the common round
-trip crosses no thread inside the server. A request that changes a core (and writes its state to
-disk) or finds its core busy goes to a pool of worker threads; a worker's reply comes back to the
-socket's thread over an in-process socket. Every operation runs through
-:class:`~nmhw.remote.hosting.HostedCores`, under its core's lock. Whatever goes wrong becomes an
-error reply; no request can stop the server.
+validated in one pass, then its token checked; errors come in the order above). A request that
+leaves its core unchanged (``matvec``, ``read``, ...) it then runs itself when the core's lock is
+free, so the common round trip crosses no thread inside the server. A request that changes a
+core (and writes its state to disk) or finds its core busy goes to a pool of worker threads; a
+worker's reply comes back to the socket's thread over an in-process socket. Every operation runs
+through :class:`~nmhw.remote.hosting.HostedCores`, under its core's lock. Whatever goes wrong
+becomes an error reply; no request can stop the server.
 Oversized frames never reach Python: libzmq's ``MAXMSGSIZE`` drops the sending connection.
 
 What a peer can make the server hold is bounded (``docs/remote.md``, "Threat model and limits"):
 a peer without the token is refused at the handshake (:mod:`nmhw.remote.zap`) and dropped if it
 does not finish one within ``HANDSHAKE_TIMEOUT_MS``; a peer that stops answering heartbeats is
-dropped; and replies a peer does not read are capped per connection (:class:`_UnreadReplies`).
+dropped; and replies a peer does not read are capped per connection
+(:class:`~nmhw.remote.unread.UnreadReplies`).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ from nmhw.remote.protocol import (
     read_header,
     validate,
 )
+from nmhw.remote.unread import UnreadReplies
 from nmhw.remote.zap import ZAP_DOMAIN, ZAP_ENDPOINT, TokenAuthenticator
 
 log = get_logger(__name__)
@@ -105,31 +107,6 @@ TRIM_AFTER_BYTES = 1 << 20
 """A message at least this large (a request or a reply) makes the next idle moment trim."""
 
 
-class _UnreadReplies:
-    """Per peer, the bytes of large replies that libzmq still holds (sent, not yet written to
-    the peer's TCP connection), known from pyzmq's message trackers. A reply that would take a
-    peer over ``limit`` is dropped, unless nothing of that peer's is pending: one reply of any
-    allowed size always goes out, and a peer that does not read holds at most ``limit`` bytes."""
-
-    def __init__(self, limit: int) -> None:
-        self.limit = limit
-        self._pending: dict[bytes, list[tuple[zmq.MessageTracker, int]]] = {}
-
-    def admit(self, peer: bytes, size: int) -> bool:
-        """Whether a reply of ``size`` bytes to ``peer`` may be queued now. Forgets every reply
-        libzmq has let go of, so peers that left (their replies are dropped) are forgotten too."""
-        for who, replies in list(self._pending.items()):
-            if still := [r for r in replies if not r[0].done]:
-                self._pending[who] = still
-            else:
-                del self._pending[who]
-        pending = self._pending.get(peer, ())
-        return not pending or sum(n for _, n in pending) + size <= self.limit
-
-    def sent(self, peer: bytes, tracker: zmq.MessageTracker, size: int) -> None:
-        self._pending.setdefault(peer, []).append((tracker, size))
-
-
 class CoreServer:
     """Serve ``hosted`` cores at ``tcp://host:port`` (``port=0``: an ephemeral port)."""
 
@@ -163,7 +140,7 @@ class CoreServer:
         )
         self._token = token
         self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
-        self._unread = _UnreadReplies(self.max_message_bytes)
+        self._unread = UnreadReplies(self.max_message_bytes)
         self._large_since_trim = False
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
@@ -236,7 +213,8 @@ class CoreServer:
         return self.url
 
     def stop(self) -> None:
-        """Stop serving (idempotent); operations in progress finish first, queued ones are dropped."""
+        """Stop serving (idempotent): operations in progress finish first, queued ones are
+        dropped."""
         if self._context is None or self._stopping.is_set():
             return
         self._stopping.set()

@@ -22,6 +22,7 @@ from nmhw.remote.hostile import (
     rss_bytes,
     unread_replies,
 )
+from nmhw.remote.unread import UnreadReplies
 
 from .conftest import TOKEN, ServeProcess, assert_still_serving, remote, thread_server
 
@@ -146,7 +147,7 @@ def test_idle_connections_do_not_lock_out_a_client(serve):
 
 def test_the_unread_reply_count_forgets_replies_written_and_peers_gone():
     tracker = zmq.MessageTracker()  # no frames to wait for: done
-    unread = server_module._UnreadReplies(limit=100)
+    unread = UnreadReplies(limit=100)
     unread.sent(b"gone", tracker, 90)
     assert unread.admit(b"other", 100) and not unread._pending
 

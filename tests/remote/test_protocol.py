@@ -9,11 +9,15 @@ import pytest
 import torch
 from pydantic_core import to_json
 
+import nmhw
+from nmhw.core import CoreDescription
+from nmhw.remote import HostedCores
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.protocol import (
     DTYPES,
     PROTOCOL_VERSION,
     ArraySpec,
+    Hello,
     Request,
     check_frames,
     decode_arrays,
@@ -62,6 +66,28 @@ def test_a_core_state_like_tree_round_trips():
     assert {k: out[k] for k in ("format", "seed", "time_s", "stats", "list")} == {
         k: state[k] for k in ("format", "seed", "time_s", "stats", "list")
     }
+
+
+def test_descriptions_in_hello_hold_the_fields_of_core_description_and_read_back_equal():
+    """A description travels as its fields alone (``exact`` is derived from the bits), so a
+    peer of this protocol version reads what it always did, and the client gets it back equal."""
+    cores = [nmhw.create_core("pcm", seed=0, rows=8, cols=4), nmhw.create_core("ideal", seed=0)]
+    hello = Hello(
+        protocol=PROTOCOL_VERSION,
+        cores=2,
+        descriptions=HostedCores(cores).describe(),
+        max_message_bytes=LIMIT,
+        persistent=False,
+    )
+    sent = round_trip(hello.model_dump(mode="json"))
+    fields = {"backend", "rows", "cols", "weight_bits", "input_bits", "output_bits", "drifts"}
+    assert [set(d) for d in sent["descriptions"]] == [fields | {"devices_per_cell"}] * 2
+    got = [CoreDescription.model_validate(d) for d in Hello.model_validate(sent).descriptions]
+    assert got == [c.describe() for c in cores]
+    assert [(d.exact, d.drifts, d.devices_per_cell) for d in got] == [
+        (False, True, 4),
+        (True, False, 4),
+    ]
 
 
 @pytest.mark.parametrize(
