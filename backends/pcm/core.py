@@ -17,14 +17,8 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    variance ``Σ_i q_i² Σ_dev σ_dev,ij²``, so it is added at the output with exactly that variance
    (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per
    vector; both products run as one batched matmul).
-   The standard normal draws that scale it (``read_noise_draws``): torch's CPU generator is serial
-   (≈ 2.7 ns a draw here, as long as the whole ideal matvec at batch 100), so on CPU each MVM
-   takes its batch × columns draws as one contiguous window, at an offset drawn uniformly from
-   the core's generator, of a table of ``NOISE_TABLE_SIZE`` standard normals drawn once per core
-   (from its seed, so a restored core draws the same). Within an MVM the draws are independent;
-   two MVMs share a value at the same output only if their offsets coincide (about 1 in 4
-   million); overlapping windows reuse values at shifted positions, which a test of noise
-   per output cannot see. ``"fresh"`` draws new ones instead (exact independence, slower on CPU).
+   The standard normal draws that scale it come from ``noise.py`` (fresh, or windows of a
+   per-core table on CPU, where torch's serial generator would dominate an MVM).
    Precision of that arithmetic (``array_dtype``): DAC codes are integers ≤ 127, exact in
    bfloat16, and bfloat16 holds each effective weight to 0.4 % (8 significant bits), far below
    the 3–10 % programming noise of the devices, so ``"auto"`` multiplies in bfloat16 (float32
@@ -59,6 +53,7 @@ import torch
 
 from backends.pcm import cost, device, kernels
 from backends.pcm.config import ADC_BITS, DAC_BITS, PCMConfig
+from backends.pcm.noise import ReadNoiseDraws
 from nmhw import SimulatedCore
 from nmhw.core import check_batch, check_region
 from nmhw.errors import CoreInputError
@@ -72,10 +67,6 @@ ADC_MAX = 2 ** (ADC_BITS - 1) - 1
 MVM_CHUNK = 1024
 """Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in
 cache."""
-NOISE_TABLE_SIZE = 1 << 22
-"""Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk
-takes."""
-_NOISE_TABLE_SALT = 0x5EED_7AB1E
 BF16_MIN_BATCH = 32
 """Below this many vectors per call the float32 product is as fast or faster on CPU (oneDNN's
 bfloat16 setup outweighs what it saves)."""
@@ -142,10 +133,8 @@ class PCMCore(SimulatedCore):
         self._gain_version = 0  # bumped by output gains
         self._array: _Array | None = None
         self._cache: _Effective | None = None
-        self._noise_table: torch.Tensor | None = None
-        draws = self.config.read_noise_draws
         on_cpu = torch.device(self.device).type == "cpu"
-        self._table_noise = draws == "table" or (draws == "auto" and on_cpu)
+        self._standard_normal = self._noise_draws()
         asymmetric = self.config.mvm_phases == 1 and self.config.one_phase_asymmetry > 0
         self._fused = on_cpu and not asymmetric  # DAC and ADC in one pass each (kernels.py)
 
@@ -260,24 +249,8 @@ class PCMCore(SimulatedCore):
         noise = self._standard_normal((rows.stop - rows.start, cols.stop - cols.start))
         return eff.weights[rows, cols] + eff.variance[rows, cols].sqrt() * noise
 
-    def _standard_normal(self, shape: tuple[int, int]) -> torch.Tensor:
-        """Read-noise draws: fresh, or a window of the noise table (see the module docstring)."""
-        n = shape[0] * shape[1]
-        if not self._table_noise or n > NOISE_TABLE_SIZE:  # (a read() of more cells than it holds)
-            return torch.randn(shape, generator=self.generator, device=self.device)
-        if self._noise_table is None:
-            table_gen = torch.Generator(device=self.device).manual_seed(
-                self.seed ^ _NOISE_TABLE_SALT
-            )
-            self._noise_table = torch.randn(
-                NOISE_TABLE_SIZE, generator=table_gen, device=self.device
-            )
-        offset = int(
-            torch.randint(
-                NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device
-            )
-        )
-        return self._noise_table[offset : offset + n].view(shape)
+    def _noise_draws(self) -> ReadNoiseDraws:
+        return ReadNoiseDraws(self.config.read_noise_draws, self.seed, self.generator, self.device)
 
     # ------------------------------------------------------------------ MVM
     def _dac(self, x: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -419,4 +392,4 @@ class PCMCore(SimulatedCore):
     def load_state_dict(self, state):
         super().load_state_dict(state)
         self._version += 1
-        self._noise_table = None  # the seed may have changed
+        self._standard_normal = self._noise_draws()  # the seed may have changed
