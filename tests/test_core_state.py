@@ -1,4 +1,4 @@
-"""``SimulatedCore.load_state_dict`` on a damaged state: a clear StateError, the core left as it was."""
+"""``SimulatedCore.load_state_dict`` on a damaged state: a clear StateError, the core unchanged."""
 
 from __future__ import annotations
 
