@@ -212,7 +212,8 @@ _STATE_TENSOR_DTYPES = {"generator": torch.uint8, "target": torch.float32, "prog
 
 
 def _check_state_types(state: dict[str, Any]) -> None:
-    """The types ``MVMCore.load_state_dict`` takes on trust; a state from the network is checked."""
+    """The types ``SimulatedCore.load_state_dict`` takes on trust; a state from the network is
+    checked."""
     for key, dtype in _STATE_TENSOR_DTYPES.items():
         t = state.get(key)
         if not isinstance(t, torch.Tensor) or t.dtype != dtype:

@@ -47,6 +47,11 @@ class TestRemoteServingIdeal(CoreConformance):
         assert core.describe().backend == self.hosted
         assert core.shape == (core.describe().rows, core.describe().cols)
 
+    def test_a_remote_core_simulates_nothing(self, make_core):
+        """The hosted core holds the state: the client has no targets or generator of its own."""
+        core = make_core()
+        assert not any(hasattr(core, a) for a in ("target", "programmed", "generator"))
+
 
 class TestRemoteServingQuantized(TestRemoteServingIdeal):
     hosted = "quantized"
