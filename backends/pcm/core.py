@@ -15,16 +15,10 @@ MVM (``x`` in weight units → ``y ≈ x @ W``):
    mode devices read with reversed polarity lose ``one_phase_asymmetry`` of their current.
    Read noise is independent per device and per vector; summed over a column it is Gaussian with
    variance ``Σ_i q_i² Σ_dev σ_dev,ij²``, so it is added at the output with exactly that variance
-   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per vector;
-   both products run as one batched matmul).
-   The standard normal draws that scale it (``read_noise_draws``): torch's CPU generator is serial
-   (≈ 2.7 ns a draw here, as long as the whole ideal matvec at batch 100), so on CPU each MVM
-   takes its batch × columns draws as one contiguous window, at an offset drawn uniformly from
-   the core's generator, of a table of ``NOISE_TABLE_SIZE`` standard normals drawn once per core
-   (from its seed, so a restored core draws the same). Within an MVM the draws are independent;
-   two MVMs share a value at the same output only if their offsets coincide (about 1 in 4
-   million); overlapping windows reuse values at shifted positions, which a test of noise
-   per output cannot see. ``"fresh"`` draws new ones instead (exact independence, slower on CPU).
+   (one extra matmul of ``q²`` with the cached variance matrix instead of a 256 × 256 draw per
+   vector; both products run as one batched matmul).
+   The standard normal draws that scale it come from ``noise.py`` (fresh, or windows of a
+   per-core table on CPU, where torch's serial generator would dominate an MVM).
    Precision of that arithmetic (``array_dtype``): DAC codes are integers ≤ 127, exact in
    bfloat16, and bfloat16 holds each effective weight to 0.4 % (8 significant bits), far below
    the 3–10 % programming noise of the devices, so ``"auto"`` multiplies in bfloat16 (float32
@@ -58,9 +52,10 @@ from dataclasses import dataclass, field
 import torch
 
 from backends.pcm import cost, device, kernels
-from backends.pcm.config import PCMConfig
-from nmhw import MVMCore
-from nmhw.constants import ADC_BITS, DAC_BITS
+from backends.pcm.config import ADC_BITS, DAC_BITS, PCMConfig
+from backends.pcm.noise import ReadNoiseDraws
+from nmhw import SimulatedCore
+from nmhw.core import check_batch, check_region
 from nmhw.errors import CoreInputError
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
@@ -70,10 +65,8 @@ log = get_logger(__name__)
 DAC_MAX = 2 ** (DAC_BITS - 1) - 1
 ADC_MAX = 2 ** (ADC_BITS - 1) - 1
 MVM_CHUNK = 1024
-"""Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in cache."""
-NOISE_TABLE_SIZE = 1 << 22
-"""Standard normals in a core's read-noise table (16 MiB): 16 × the largest window one MVM chunk takes."""
-_NOISE_TABLE_SALT = 0x5EED_7AB1E
+"""Vectors per pass through the DAC → array → ADC chain: large batches go in chunks that stay in
+cache."""
 BF16_MIN_BATCH = 32
 """Below this many vectors per call the float32 product is as fast or faster on CPU (oneDNN's
 bfloat16 setup outweighs what it saves)."""
@@ -110,14 +103,15 @@ class _Effective:
     blocks: dict = field(default_factory=dict)  # (rows, cols, dtype, parts) → contiguous codes
 
     def block(self, rows: slice, cols: slice, dtype: torch.dtype, parts: int) -> torch.Tensor:
-        """``codes[:parts]`` over a region, contiguous and in ``dtype`` (cached: deployments reuse regions)."""
+        """``codes[:parts]`` over a region, contiguous and in ``dtype`` (cached: deployments reuse
+        regions)."""
         key = (rows.start, rows.stop, cols.start, cols.stop, dtype, parts)
         if key not in self.blocks:
             self.blocks[key] = self.codes[:parts, rows, cols].to(dtype).contiguous()
         return self.blocks[key]
 
 
-class PCMCore(MVMCore):
+class PCMCore(SimulatedCore):
     """Phase-change-memory crossbar: 4R8T cells, program-and-verify, drift, 1/f noise, 8-bit I/O."""
 
     name = "pcm"
@@ -126,12 +120,6 @@ class PCMCore(MVMCore):
 
     def __init__(self, config: PCMConfig | None = None, *, seed: int | None = None) -> None:
         super().__init__(config, seed=seed)
-        self.weight_bits, self.input_bits, self.output_bits, self.drifts = (
-            4,
-            DAC_BITS,
-            ADC_BITS,
-            True,
-        )
         self.preset = self.config.device_preset
         devices = (4, *self.shape)  # [P_a, P_b, N_a, N_b]
         kw = {"device": self.device}
@@ -145,12 +133,16 @@ class PCMCore(MVMCore):
         self._gain_version = 0  # bumped by output gains
         self._array: _Array | None = None
         self._cache: _Effective | None = None
-        self._noise_table: torch.Tensor | None = None
-        draws = self.config.read_noise_draws
         on_cpu = torch.device(self.device).type == "cpu"
-        self._table_noise = draws == "table" or (draws == "auto" and on_cpu)
+        self._standard_normal = self._noise_draws()
         asymmetric = self.config.mvm_phases == 1 and self.config.one_phase_asymmetry > 0
         self._fused = on_cpu and not asymmetric  # DAC and ADC in one pass each (kernels.py)
+
+    def describe(self):
+        """The study's 4 effective weight bits, the 8-bit DAC and ADC, and drift."""
+        return self._description(
+            weight_bits=4, input_bits=DAC_BITS, output_bits=ADC_BITS, drifts=True
+        )
 
     # ------------------------------------------------------------------ programming
     def _program(self, weights, rows, cols, mask):
@@ -257,24 +249,8 @@ class PCMCore(MVMCore):
         noise = self._standard_normal((rows.stop - rows.start, cols.stop - cols.start))
         return eff.weights[rows, cols] + eff.variance[rows, cols].sqrt() * noise
 
-    def _standard_normal(self, shape: tuple[int, int]) -> torch.Tensor:
-        """Read-noise draws: fresh, or a window of the noise table (see the module docstring)."""
-        n = shape[0] * shape[1]
-        if not self._table_noise or n > NOISE_TABLE_SIZE:  # (a read() of more cells than it holds)
-            return torch.randn(shape, generator=self.generator, device=self.device)
-        if self._noise_table is None:
-            table_gen = torch.Generator(device=self.device).manual_seed(
-                self.seed ^ _NOISE_TABLE_SALT
-            )
-            self._noise_table = torch.randn(
-                NOISE_TABLE_SIZE, generator=table_gen, device=self.device
-            )
-        offset = int(
-            torch.randint(
-                NOISE_TABLE_SIZE - n + 1, (1,), generator=self.generator, device=self.device
-            )
-        )
-        return self._noise_table[offset : offset + n].view(shape)
+    def _noise_draws(self) -> ReadNoiseDraws:
+        return ReadNoiseDraws(self.config.read_noise_draws, self.seed, self.generator, self.device)
 
     # ------------------------------------------------------------------ MVM
     def _dac(self, x: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -342,9 +318,9 @@ class PCMCore(MVMCore):
         Counted as one MVM per gain, as the chip would run them."""
         if not self._fused:
             return super().matvec_at_gains(x, gains, rows=rows, cols=cols)
-        rs = self._region(rows, self.config.rows, "rows")
-        cs = self._region(cols, self.config.cols, "cols")
-        xt, squeeze = self._as_batch(x, rs)
+        rs = check_region(rows, self.config.rows, "rows")
+        cs = check_region(cols, self.config.cols, "cols")
+        xt, squeeze = check_batch(x, rs)
         gains = [float(g) for g in gains]
         if not all(g > 0 and g < float("inf") for g in gains):
             raise CoreInputError(f"gains must be finite and positive, got {gains}")
@@ -416,4 +392,4 @@ class PCMCore(MVMCore):
     def load_state_dict(self, state):
         super().load_state_dict(state)
         self._version += 1
-        self._noise_table = None  # the seed may have changed
+        self._standard_normal = self._noise_draws()  # the seed may have changed
