@@ -1,4 +1,5 @@
-"""``remote``: the client of ``nmhw serve`` — a hosted core behind the network, as an ``MVMCore``."""
+"""``remote``: the client of ``nmhw serve`` — a hosted core behind the network, as an
+``MVMCore``."""
 
 from backends.remote.core import RemoteConfig, RemoteCore
 from nmhw import hookimpl

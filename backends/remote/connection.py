@@ -130,7 +130,8 @@ class Connection:
         args: dict[str, Any] | None = None,
         arrays: tuple[Any, ...] = (),
     ) -> Any:
-        """Send one request and return its decoded result; raises the server's error if it refused."""
+        """Send one request and return its decoded result; raises the server's error if it
+        refused."""
         return self.call_many(op, [(args, arrays)], core=core)[0]
 
     def call_many(
@@ -145,7 +146,8 @@ class Connection:
         their replies at once, so the round trips overlap; the decoded results, in order.
 
         After a timeout only the requests still unanswered are resent (idempotent ops only). The
-        first error reply raises its error; replies still on their way are dropped as stale later."""
+        first error reply raises its error; replies still on their way are dropped as stale
+        later."""
         if window > 1 and op not in IDEMPOTENT_OPS:
             raise ValueError(
                 f"only idempotent operations may overlap; {op!r} changes the core: window=1"
@@ -189,7 +191,8 @@ class Connection:
         if size > self.max_message_bytes:
             raise ProtocolError(
                 f"a {op!r} message of {size} bytes exceeds the server's limit of "
-                f"{self.max_message_bytes}; send smaller blocks (or raise `nmhw serve --max-message-mib`)"
+                f"{self.max_message_bytes}; send smaller blocks "
+                "(or raise `nmhw serve --max-message-mib`)"
             )
         return rid, frames
 
@@ -257,8 +260,14 @@ class Connection:
         if self._server_public_key is not None:
             hint += ", and that server_public_key_file is the server's CURVE key"
         if op not in IDEMPOTENT_OPS:
-            hint += f"; {op!r} changes the core and was not resent: read the core to see whether it was applied"
-        return f"no reply from {self.url} to {op!r} within {self.timeout_s:g} s ({attempts} attempt(s)); {hint}"
+            hint += (
+                f"; {op!r} changes the core and was not resent: "
+                "read the core to see whether it was applied"
+            )
+        return (
+            f"no reply from {self.url} to {op!r} within {self.timeout_s:g} s "
+            f"({attempts} attempt(s)); {hint}"
+        )
 
     def close(self) -> None:
         with self._lock:

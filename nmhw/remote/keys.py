@@ -62,7 +62,8 @@ def token_curve_keypair(token: str) -> tuple[bytes, bytes]:
 
 
 def load_curve_keys(path: str | os.PathLike[str], *, secret: bool) -> tuple[bytes, bytes | None]:
-    """``(public, secret)`` keys from a ZeroMQ certificate file; ``secret`` demands the secret half."""
+    """``(public, secret)`` keys from a ZeroMQ certificate file; ``secret`` demands the secret
+    half."""
     if not zmq.has("curve"):
         raise ConfigError("this libzmq was built without CURVE support; install pyzmq's wheels")
     try:

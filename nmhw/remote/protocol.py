@@ -7,7 +7,8 @@ their byte counts are checked against the declared shape, and inside JSON an arr
 as ``{"$array": i}``. A request header::
 
     {"v": 1, "id": 7, "op": "matvec", "token": "…", "core": 0,
-     "args": {"rows": [0, 256], "cols": null}, "arrays": [{"dtype": "float32", "shape": [100, 256]}]}
+     "args": {"rows": [0, 256], "cols": null},
+     "arrays": [{"dtype": "float32", "shape": [100, 256]}]}
 
 and its reply ``{"v": 1, "id": 7, "ok": true, "result": {"$array": 0}, "arrays": [...]}`` or
 ``{"v": 1, "id": 7, "ok": false, "error": {"code": "input", "message": "…"}}``.
@@ -124,7 +125,8 @@ class Reply(_Header):
 
 
 class Hello(_Strict):
-    """The server's answer to ``hello``: what it hosts, so clients plan without knowing it is remote."""
+    """The server's answer to ``hello``: what it hosts, so clients plan without knowing it is
+    remote."""
 
     protocol: int
     cores: Annotated[int, Field(ge=1)]
@@ -216,7 +218,8 @@ def error_code(exc: BaseException) -> str:
 
 
 def error_from_wire(info: ErrorInfo) -> NmhwError:
-    """The exception a client raises for an error reply (the same class the server's core raised)."""
+    """The exception a client raises for an error reply (the same class the server's core
+    raised)."""
     return dict(_ERROR_CODES).get(info.code, ServerError)(info.message)
 
 
@@ -226,7 +229,8 @@ _JSON_SCALARS = frozenset({bool, int, float, str})
 
 
 def encode_tree(obj: Any, arrays: list[np.ndarray], depth: int = 0) -> Any:
-    """``obj`` as JSON values, each tensor/array replaced by ``{"$array": i}`` and appended to ``arrays``."""
+    """``obj`` as JSON values, each tensor/array replaced by ``{"$array": i}`` and appended to
+    ``arrays``."""
     if depth > MAX_TREE_DEPTH:
         raise TypeError(f"value nested deeper than {MAX_TREE_DEPTH} levels")
     if obj is None or type(obj) in _JSON_SCALARS:
@@ -315,7 +319,8 @@ def check_frames(frames: Sequence[Any], max_message_bytes: int) -> list[memoryvi
         total += v.nbytes
     if total > max_message_bytes:
         raise ProtocolError(
-            f"message of {total} bytes exceeds the limit of {max_message_bytes}; send smaller blocks"
+            f"message of {total} bytes exceeds the limit of {max_message_bytes}; "
+            "send smaller blocks"
         )
     if views[0].nbytes > MAX_HEADER_BYTES:
         raise ProtocolError(f"header of {views[0].nbytes} bytes exceeds {MAX_HEADER_BYTES}")
@@ -353,7 +358,8 @@ def parse_header(model: type[HeaderT], view: memoryview) -> HeaderT | None:
 
 
 def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> list[torch.Tensor]:
-    """Tensors from raw frames, each frame's byte count checked against its declared dtype and shape.
+    """Tensors from raw frames, each frame's byte count checked against its declared dtype and
+    shape.
 
     The tensors share the frames' memory where it is writable (a received ZeroMQ frame is, and
     belongs to its receiver alone), so nothing is copied; read-only buffers are copied."""
@@ -367,7 +373,8 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
         expected = math.prod(spec.shape) * dtype.itemsize
         if frame.nbytes != expected:
             raise ProtocolError(
-                f"array {i} ({spec.dtype}, shape {spec.shape}) needs {expected} bytes, its frame has "
+                f"array {i} ({spec.dtype}, shape {spec.shape}) needs {expected} bytes, "
+                "its frame has "
                 f"{frame.nbytes} (truncated or padded)"
             )
         if (

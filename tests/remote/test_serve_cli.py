@@ -1,4 +1,5 @@
-"""`nmhw serve` as a process: SIGKILL after programming loses nothing; bad options are clear errors."""
+"""`nmhw serve` as a process: SIGKILL after programming loses nothing; bad options are clear
+errors."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Security and robustness of the server: refusals are clear errors, and the server keeps serving."""
+"""Security and robustness of the server: refusals are clear errors, and the server keeps
+serving."""
 
 from __future__ import annotations
 
