@@ -25,7 +25,7 @@ from l2l.eprop.networks import Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
-from nmhw.deploy import AgeReport
+from nmhw.deploy import AgeReport, OnProgress
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
 
@@ -66,7 +66,8 @@ class EvaluationResult:
         )
 
     def omega_rms(self, before: bool = False) -> torch.Tensor:
-        """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to move."""
+        """Per-trajectory RMS of the commanded velocities (N, 2): how much the arm is told to
+        move."""
         return ((self.omega_before if before else self.omega_after) ** 2).mean(1).sqrt()
 
     def target_omega_rms(self) -> torch.Tensor:
@@ -111,7 +112,7 @@ def _hardware_episode(
     backend: str,
     seed: int,
     backend_config: dict[str, Any] | None,
-    progress: bool,
+    on_progress: OnProgress | None,
     drift_s: float,
     drift_correct: bool,
     first_run: str,
@@ -133,7 +134,7 @@ def _hardware_episode(
         calibration=u_range,
         calibrate_outputs=False,
         backend_config=backend_config or {},
-        progress=progress,
+        on_progress=on_progress,
     )
     layer = getattr(chip.model, LAYER)
 
@@ -182,7 +183,7 @@ def evaluate(
     device: str = "cpu",
     backend_config: dict[str, Any] | None = None,
     arms: Mapping[str, Robot] | None = None,
-    progress: bool = False,
+    on_progress: OnProgress | None = None,
     drift_s: float = 0.0,
     drift_correct: bool = True,
     first_run: str = "chip",
@@ -228,7 +229,7 @@ def evaluate(
                 name,
                 seed,
                 config,
-                progress,
+                on_progress,
                 drift_s,
                 drift_correct,
                 first_run,
@@ -266,7 +267,8 @@ def format_result(result: EvaluationResult) -> str:
     lines = [
         (
             f"backend {s['backend']}: {s['trajectories']} held-out trajectories "
-            f"(checkpoint at {s['checkpoint_iterations']} iterations, {s['encoding']} position code)"
+            f"(checkpoint at {s['checkpoint_iterations']} iterations, "
+            f"{s['encoding']} position code)"
         )
     ]
     for label, vel, pos in (

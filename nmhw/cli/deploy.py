@@ -3,8 +3,9 @@
     nmhw deploy model.pt2 --backend pcm [--cores N] [--verify] [--save chip.pt] [--json]
     nmhw deploy weights.pt --model package.module:factory --input-shape 1,28,28 --backend ideal
 
-Prints the mapping report (per layer its matrix, fragments, core and region; per core its
-utilisation; totals); ``--json`` prints the same as one JSON object on stdout.
+Shows a progress bar per phase on stderr and prints the mapping report (per layer its matrix,
+fragments, core and region; per core its utilisation; totals); ``--json`` prints the same as
+one JSON object on stdout.
 """
 
 from __future__ import annotations
@@ -15,12 +16,13 @@ import json
 import torch
 from rich.console import Console
 
+from nmhw.cli.display import ProgressBars, print_report
 from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel, exported_batch
-from nmhw.deploy.report import mapping_report, print_report
+from nmhw.deploy.report import mapping_report
 from nmhw.errors import ConfigError
 from nmhw.io import check_writable, load_state
 from nmhw.registry import BackendSpec
@@ -37,7 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "model_file",
         nargs="?",
         metavar="MODEL",
-        help="torch.export archive, state_dict file (with --model) or pickled module (with --trust-pickle)",
+        help="torch.export archive, state_dict file (with --model) or pickled module "
+        "(with --trust-pickle)",
     )
     p.add_argument(
         "--backend",
@@ -107,7 +110,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
         data = load_state(args.calibration)
         if not isinstance(data, torch.Tensor) or data.dim() < 1 or not data.is_floating_point():
             raise ConfigError(
-                f"--calibration {args.calibration}: expected a floating-point tensor of model inputs"
+                f"--calibration {args.calibration}: "
+                "expected a floating-point tensor of model inputs"
             )
         if not bool(torch.isfinite(data).all()):
             raise ConfigError(
@@ -120,7 +124,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
             shape = tuple(int(v) for v in args.input_shape.split(","))
         except ValueError:
             raise ConfigError(
-                f"--input-shape {args.input_shape!r}: write integers separated by commas, e.g. 1,28,28"
+                f"--input-shape {args.input_shape!r}: "
+                "write integers separated by commas, e.g. 1,28,28"
             ) from None
     elif example is not None:  # an archive exported at a static batch size runs whole pieces
         shape, static = tuple(example.shape[1:]), exported_batch(loaded.model)
@@ -138,7 +143,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
         )
         if not isinstance(first, torch.nn.Linear):
             raise ConfigError(
-                "cannot tell the model's input shape: pass --input-shape (e.g. 1,28,28) or --calibration FILE"
+                "cannot tell the model's input shape: "
+                "pass --input-shape (e.g. 1,28,28) or --calibration FILE"
             )
         shape = (first.in_features,)
     if batch < 1 or any(v < 1 for v in shape):
@@ -153,17 +159,18 @@ def run(args: argparse.Namespace) -> int:
     loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
     calibration, check = _batches(args, loaded)
     backend, options = BackendSpec.parse(args.backend)
-    chip = deploy(
-        loaded.model,
-        backend=backend,
-        cores=args.cores,
-        seed=args.seed,
-        calibration=calibration,
-        calibrate_outputs=not args.no_output_calibration,
-        backend_config=backend_config(args, options),
-        progress=True,
-        source=loaded.source,
-    )
+    with ProgressBars() as progress:
+        chip = deploy(
+            loaded.model,
+            backend=backend,
+            cores=args.cores,
+            seed=args.seed,
+            calibration=calibration,
+            calibrate_outputs=not args.no_output_calibration,
+            backend_config=backend_config(args, options),
+            on_progress=progress,
+            source=loaded.source,
+        )
     try:
         reference = (
             loaded.model.module()

@@ -1,7 +1,8 @@
 """The deployment stack: load → parse → map → calibrate → program → run (see ``docs/deploy.md``).
 
 L2L code uses :func:`deploy` and the :class:`DeployedChip` it returns; nothing here knows a
-concrete backend — planning looks only at each core's ``describe()``.
+concrete backend — planning looks only at each core's ``describe()`` — and nothing here draws:
+progress goes to a callback (:class:`ProgressEvent`), the report is data.
 """
 
 from nmhw.deploy.chip import AgeReport, DeployedChip, deploy, load_chip
@@ -9,6 +10,7 @@ from nmhw.deploy.errors import MappingError, ModelLoadError, UnsupportedLayerErr
 from nmhw.deploy.loading import LoadedModel, load_model
 from nmhw.deploy.mapping import Fragment, LayerPlan, Mapping, plan_mapping
 from nmhw.deploy.parsing import MVMLayer
+from nmhw.deploy.progress import OnProgress, ProgressEvent
 from nmhw.deploy.runtime import HardwareMVM, LayerProgramReport
 from nmhw.deploy.verification import ErrorStats, VerifyReport
 
@@ -25,6 +27,8 @@ __all__ = [
     "Mapping",
     "MappingError",
     "ModelLoadError",
+    "OnProgress",
+    "ProgressEvent",
     "UnsupportedLayerError",
     "VerifyReport",
     "deploy",

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import torch
@@ -31,6 +31,7 @@ from torch import nn
 from nmhw.core import MVMCore
 from nmhw.deploy.loading import batch_slices
 from nmhw.deploy.mapping import Fragment
+from nmhw.deploy.progress import OnProgress, ProgressEvent
 from nmhw.deploy.runtime import HardwareMVM, Mode
 from nmhw.errors import ConfigError
 
@@ -77,18 +78,25 @@ def calibrate_output_gains(
     batch: torch.Tensor,
     *,
     recorded: bool = False,
-    progress: Callable[[int, int], None] | None = None,
+    on_progress: OnProgress | None = None,
     static_batch: int | None = None,
 ) -> dict[str, list[float]]:
     """Set every fragment's output gain from ``batch`` (see the module doc); the gains chosen,
     per layer in fragment order (fragments on exact-output cores are left out). ``recorded``:
-    :func:`calibrate` kept the batch's inputs already. ``progress(done, total)`` is called as
-    the column groups (the fragments sharing columns) are measured, from ``(0, total)`` on.
+    :func:`calibrate` kept the batch's inputs already. ``on_progress`` hears of the column groups
+    (the fragments sharing columns) as they are measured.
 
     Fragments that share columns of a core share their gain: it is chosen for the sum of their
     relative errors. If a measurement fails, the gains tried on those columns are undone."""
+
+    def report(done: int, total: int | None, finished: bool = False) -> None:
+        if on_progress is not None:
+            on_progress(ProgressEvent("output_gains", done, total, "column groups", None, finished))
+
+    report(0, None)
     measured = _measured(layers)
     if not measured:
+        report(0, None, finished=True)
         return {}
     if not recorded:
         _run(model, dict.fromkeys(layers, "software"), batch, measured, static_batch)
@@ -107,8 +115,7 @@ def calibrate_output_gains(
                 block = matrix[f.rows[0] : f.rows[1], f.cols[0] : f.cols[1]]
                 probes.append(_Probe.of(hw, f, x, x @ block))
     groups = _column_groups(probes)
-    if progress is not None:
-        progress(0, len(groups))
+    report(0, len(groups))
     # each core measures its groups on its own worker thread, as it runs its fragments
     futures = measured[0].executor.submit(
         [
@@ -117,11 +124,11 @@ def calibrate_output_gains(
         ]
     )
     for done, _ in enumerate(concurrent.futures.as_completed(futures), 1):
-        if progress is not None:
-            progress(done, len(groups))
+        report(done, len(groups))
     chosen: dict[tuple[str, tuple[int, int]], float] = {}
     for (_, _, group), future in zip(groups, futures, strict=True):
         chosen.update(((p.hw.plan.name, p.fragment.index), future.result()) for p in group)
+    report(len(groups), len(groups), finished=True)
     return {
         hw.plan.name: [
             chosen[(hw.plan.name, f.index)]
@@ -242,8 +249,8 @@ def _run(
             layer.recorded = None
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(
-            f"the model cannot run on the calibration batch of shape {tuple(batch.shape)} ({first}); "
-            "give inputs of the shape the model expects"
+            f"the model cannot run on the calibration batch of shape {tuple(batch.shape)} "
+            f"({first}); give inputs of the shape the model expects"
         ) from None
     finally:
         for layer in modes:

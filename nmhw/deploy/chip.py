@@ -20,8 +20,6 @@ from typing import Any
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch import nn
 
 from nmhw.constants import DEFAULT_CORES
@@ -35,6 +33,7 @@ from nmhw.deploy.loading import (
 )
 from nmhw.deploy.mapping import Mapping, plan_mapping
 from nmhw.deploy.parsing import convert
+from nmhw.deploy.progress import OnProgress, ProgressEvent
 from nmhw.deploy.runtime import Executor, HardwareMVM, LayerProgramReport
 from nmhw.deploy.verification import VerifyReport, verify
 from nmhw.errors import ConfigError, CoreInputError, StateError
@@ -126,12 +125,14 @@ class DeployedChip:
         return None if hw.layer.bias is None else hw.read_matrix()[-1]
 
     def program_weights(self, name: str, weight: Any, bias: Any = None) -> LayerProgramReport:
-        """Re-program one layer (software layout; ``bias`` None keeps it); only changed cells are written."""
+        """Re-program one layer (software layout; ``bias`` None keeps it); only changed cells are
+        written."""
         hw = self.layer(name)
         w = torch.as_tensor(weight).detach().to(torch.float32).cpu()
         if tuple(w.shape) != tuple(hw.layer.weight.shape):
             raise CoreInputError(
-                f"layer {name} needs weights of shape {tuple(hw.layer.weight.shape)}, got {tuple(w.shape)}"
+                f"layer {name} needs weights of shape {tuple(hw.layer.weight.shape)}, "
+                f"got {tuple(w.shape)}"
             )
         if bias is not None:
             if hw.layer.bias is None:
@@ -152,52 +153,53 @@ class DeployedChip:
         return report
 
     def program(
-        self, *, only_changed: bool = True, progress: bool = False
+        self, *, only_changed: bool = True, on_progress: OnProgress | None = None
     ) -> list[LayerProgramReport]:
-        """Program every layer's fragments, with a progress display if asked."""
-        layers = list(self._layers.values())
-        if not progress:
-            return [hw.program(only_changed=only_changed) for hw in layers]
-        with _progress_bar("cells") as bar:
-            task = bar.add_task("programming", total=self.mapping.cells_total)
-            reports = []
-            for hw in layers:
-                bar.update(task, description=f"programming {hw.layer.name}")
-                reports.append(
-                    hw.program(
-                        only_changed=only_changed, on_fragment=lambda n: bar.advance(task, n)
-                    )
+        """Program every layer's fragments; ``on_progress`` hears of the cells as they are."""
+        total, done = self.mapping.cells_total, 0
+
+        def report(layer: str | None = None, finished: bool = False) -> None:
+            if on_progress is not None:
+                on_progress(ProgressEvent("program", done, total, "cells", layer, finished))
+
+        def fragment(cells: int, layer: str) -> None:
+            nonlocal done
+            done += cells
+            report(layer)
+
+        report()
+        reports = []
+        for name, hw in self._layers.items():
+            report(name)
+            reports.append(
+                hw.program(
+                    only_changed=only_changed, on_fragment=lambda n, name=name: fragment(n, name)
                 )
-            bar.update(task, description="programmed")
+            )
+        report(finished=True)
         return reports
 
     def calibrate_output_gains(
-        self, batch: torch.Tensor, *, progress: bool = False
+        self, batch: torch.Tensor, *, on_progress: OnProgress | None = None
     ) -> dict[str, list[float]]:
         """Measure every fragment's output gain on ``batch`` (model inputs) and set it on its
         core (``calibration.calibrate_output_gains``); the gains, per layer. ``deploy`` does this
         when given a calibration batch; call it again after the weights changed a lot."""
-        return self._calibrate_output_gains(torch.as_tensor(batch, dtype=torch.float32), progress)
+        return self._calibrate_output_gains(
+            torch.as_tensor(batch, dtype=torch.float32), on_progress
+        )
 
     def _calibrate_output_gains(
-        self, batch: torch.Tensor, progress: bool, *, recorded: bool = False
+        self, batch: torch.Tensor, on_progress: OnProgress | None, *, recorded: bool = False
     ) -> dict[str, list[float]]:
-        layers = list(self._layers.values())
-        if not progress:
-            gains = calibrate_output_gains(
-                self.model, layers, batch, recorded=recorded, static_batch=self.static_batch
-            )
-        else:
-            with _progress_bar("column groups") as bar:
-                task = bar.add_task("calibrating output gains", total=None)
-                gains = calibrate_output_gains(
-                    self.model,
-                    layers,
-                    batch,
-                    recorded=recorded,
-                    static_batch=self.static_batch,
-                    progress=lambda done, total: bar.update(task, completed=done, total=total),
-                )
+        gains = calibrate_output_gains(
+            self.model,
+            list(self._layers.values()),
+            batch,
+            recorded=recorded,
+            static_batch=self.static_batch,
+            on_progress=on_progress,
+        )
         log.info("output_gains_calibrated", gains=gains)
         return gains
 
@@ -298,18 +300,6 @@ class DeployedChip:
         return f"<DeployedChip {self.backend!r} {len(self.cores)} cores, layers {self.layer_names}>"
 
 
-def _progress_bar(unit: str) -> Progress:
-    """The progress display of a deployment's phases, on stderr."""
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn(unit),
-        TimeElapsedColumn(),
-    )
-    return Progress(*columns, console=Console(stderr=True))
-
-
 class AgeReport(BaseModel):
     """What :meth:`DeployedChip.age` did."""
 
@@ -382,7 +372,7 @@ def deploy(
     seed: int | None = 0,
     calibration: torch.Tensor | None = None,
     backend_config: dict[str, Any] | None = None,
-    progress: bool = False,
+    on_progress: OnProgress | None = None,
     *,
     calibrate_outputs: bool = True,
     parallel: bool = True,
@@ -392,7 +382,8 @@ def deploy(
 
     ``calibration`` is a batch of model inputs for the input ranges (None: dynamic ranges) and,
     with ``calibrate_outputs``, the output gains measured once programmed (``calibration.py``);
-    ``backend_config`` goes to ``nmhw.create_core``; core *i* is seeded from ``seed``.
+    ``backend_config`` goes to ``nmhw.create_core``; core *i* is seeded from ``seed``;
+    ``on_progress`` hears of the programming and the output gains' measurement (``progress.py``).
     """
     backend_config = dict(backend_config or {})
     hw_model, layers, core_list, mapping, executor = _assemble(
@@ -417,9 +408,9 @@ def deploy(
             calibrate(
                 hw_model, layers, batch, record=calibrate_outputs, static_batch=chip.static_batch
             )
-        reports = chip.program(progress=progress)
+        reports = chip.program(on_progress=on_progress)
         if batch is not None and calibrate_outputs:
-            chip._calibrate_output_gains(batch, progress, recorded=True)
+            chip._calibrate_output_gains(batch, on_progress, recorded=True)
     except BaseException:
         chip.close()
         raise
@@ -449,8 +440,8 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
             if state["export_archive"] is None:
                 origin = state["source"].get("factory") or "a Python model"
                 raise StateError(
-                    f"{path}: the chip was deployed from {origin}; pass the model (load_chip(path, model=...), "
-                    "or --model package.module:factory)"
+                    f"{path}: the chip was deployed from {origin}; "
+                    "pass the model (load_chip(path, model=...), or --model package.module:factory)"
                 )
             model = exported_from_bytes(
                 state["export_archive"].numpy().tobytes(), f"{path} (export archive)"
@@ -464,7 +455,8 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
         )
         if mapping != saved:
             raise StateError(
-                f"{path}: the model's layers do not match the saved mapping; pass the model it was deployed from"
+                f"{path}: the model's layers do not match the saved mapping; "
+                "pass the model it was deployed from"
             )
         for core, core_state in zip(cores, state["cores"], strict=True):
             core.load_state_dict(core_state)

@@ -1,15 +1,12 @@
 """The mapping report: per layer its matrix, fragments, their regions and output gains; per core
 its use; totals.
 
-One JSON-friendly dict (what ``nmhw deploy --json`` prints) and a rich rendering of it.
+One JSON-friendly dict: what ``nmhw deploy --json`` prints, and what it draws as tables.
 """
 
 from __future__ import annotations
 
 from typing import Any
-
-from rich.console import Console
-from rich.table import Table
 
 from nmhw.deploy.chip import DeployedChip
 from nmhw.deploy.verification import VerifyReport
@@ -74,59 +71,3 @@ def mapping_report(chip: DeployedChip, verify: VerifyReport | None = None) -> di
     if verify is not None:
         report["verify"] = verify.model_dump()
     return report
-
-
-def print_report(report: dict[str, Any], console: Console | None = None) -> None:
-    """Render :func:`mapping_report` as tables."""
-    console = console or Console()
-    layers = Table(title=f"mapping onto {report['cores_available']} {report['backend']} core(s)")
-    layers.add_column("layer", no_wrap=True)
-    layers.add_column("matrix")
-    layers.add_column("fragment: rows × cols", justify="right")
-    layers.add_column("core", justify="right")
-    layers.add_column("region: rows × cols", justify="right")
-    layers.add_column("output gain", justify="right")
-    for layer in report["layers"]:
-        bias = " +bias" if layer["bias_row"] else ""
-        for k, f in enumerate(layer["fragments"]):
-            layers.add_row(
-                layer["name"] if k == 0 else "",
-                f"{layer['kind']} {layer['rows']}×{layer['cols']}{bias}" if k == 0 else "",
-                "{}:{} × {}:{}".format(*f["rows"], *f["cols"]),
-                str(f["core"]),
-                "{}:{} × {}:{}".format(*f["region"]["rows"], *f["region"]["cols"]),
-                f"{f['output_gain']:g}",
-                end_section=k == len(layer["fragments"]) - 1,
-            )
-    console.print(layers)
-    cores = Table(title="cores")
-    for col in ("core", "backend", "shape", "cells used", "devices used", "utilisation"):
-        cores.add_column(col, justify="left" if col in ("backend",) else "right")
-    for c in report["cores"]:
-        cores.add_row(
-            str(c["index"]),
-            c["backend"],
-            f"{c['rows']}×{c['cols']}",
-            f"{c['cells_used']:,}",
-            f"{c['devices_used']:,}",
-            f"{100 * c['utilisation']:.1f} %",
-        )
-    console.print(cores)
-    console.print(
-        f"total: {len(report['layers'])} layers, {report['cells_total']:,} weights on "
-        f"{report['cores_used']} of {report['cores_available']} cores = {report['devices_total']:,} devices"
-    )
-    console.print(
-        f"programmed: {report['programmed']['cells']:,} cells, {report['programmed']['devices']:,} devices"
-    )
-    if "verify" in report:
-        v = report["verify"]
-        table = Table(title=f"verify: hardware vs software on {v['batch']} inputs")
-        for col in ("where", "max abs error", "relative error"):
-            table.add_column(col, justify="left" if col == "where" else "right")
-        for name, e in v["layers"].items():
-            table.add_row(name, f"{e['max_abs_error']:.3g}", f"{e['relative_error']:.3g}")
-        table.add_row(
-            "output", f"{v['max_abs_error']:.3g}", f"{v['relative_error']:.3g}", style="bold"
-        )
-        console.print(table)

@@ -307,8 +307,8 @@ def test_a_failed_load_closes_the_cores(closing, tmp_path):
 
 
 @pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")
-def test_deploy_runs_the_calibration_batch_through_software_once_and_shows_the_gain_phase(
-    omniglot, images, capfd, monkeypatch
+def test_deploy_runs_the_calibration_batch_through_software_once_and_reports_its_phases(
+    omniglot, images, monkeypatch
 ):
     from nmhw.deploy.runtime import HardwareMVM
 
@@ -321,11 +321,20 @@ def test_deploy_runs_the_calibration_batch_through_software_once_and_shows_the_g
         return on_host(self, inputs)
 
     monkeypatch.setattr(HardwareMVM, "_on_host", counting)
-    chip = deploy(omniglot, backend="pcm", calibration=images, progress=True)
+    events = []
+    chip = deploy(omniglot, backend="pcm", calibration=images, on_progress=events.append)
     chip.close()
     # the input ranges and the inputs the output gains are measured on come from one pass
     assert passes == ["calibrate"]
-    assert "calibrating output gains" in capfd.readouterr().err
+    program = [e for e in events if e.phase == "program"]
+    gains = [e for e in events if e.phase == "output_gains"]
+    assert events == program + gains  # programming first, then the output gains
+    assert program[0] == ("program", 0, 85_680, "cells", None, False)
+    assert [e.layer for e in program[1:-1] if e.done == 0][0] == "features.0"
+    assert program[-1] == ("program", 85_680, 85_680, "cells", None, True)
+    assert [e.done for e in program] == sorted(e.done for e in program)
+    assert gains[0] == ("output_gains", 0, None, "column groups", None, False)
+    assert gains[-1].finished and gains[-1].done == gains[-1].total == 8
 
 
 @pytest.mark.skipif("pcm" not in available_backends(), reason="pcm backend not installed")

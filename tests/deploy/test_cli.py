@@ -1,3 +1,4 @@
+import io
 import json
 import sys
 
@@ -63,8 +64,30 @@ def test_state_dict_with_factory_table(capsys, omniglot, tmp_path):
         "--verify",
     ]
     assert main(argv) == 0
-    out = capsys.readouterr().out
+    printed = capsys.readouterr()
+    out = printed.out
     assert "342,720 devices" in out and "features.3" in out and "verify" in out
+    # the bars the CLI draws from the library's progress events, on stderr
+    assert "programmed" in printed.err and "85680/85680 cells" in printed.err
+    assert "calibrating output gains" in printed.err
+
+
+def test_progress_bars_draw_each_phase_and_stop_when_the_deployment_fails():
+    from rich.console import Console
+
+    from nmhw.cli.display import ProgressBars
+    from nmhw.deploy import ProgressEvent
+
+    file = io.StringIO()
+    with pytest.raises(RuntimeError), ProgressBars(Console(file=file, width=100)) as bars:
+        bars(ProgressEvent("program", 0, 10, "cells"))
+        bars(ProgressEvent("program", 4, 10, "cells", "head"))
+        bars(ProgressEvent("program", 10, 10, "cells", finished=True))
+        bars(ProgressEvent("output_gains", 0, None, "column groups"))
+        raise RuntimeError("the link went down")
+    lines = file.getvalue().splitlines()
+    assert lines[0].startswith("programmed ") and "10/10 cells" in lines[0]
+    assert lines[1].startswith("calibrating output gains ") and "0/? column groups" in lines[1]
 
 
 def test_calibration_file_and_more_cores(capsys, tmp_path):
@@ -259,3 +282,25 @@ def test_a_factory_that_is_nowhere_says_where_it_was_looked_for(capsys, tmp_path
     monkeypatch.chdir(tmp_path)
     assert main(["deploy", "--model", "nonesuch_mod:build", "--backend", "ideal"]) == 1
     assert str(tmp_path) in capsys.readouterr().err
+
+
+def test_only_the_command_line_draws():
+    """The library reports progress to callbacks and returns the report as data; drawing them
+    with rich is the CLI's (nmhw/cli/)."""
+    import ast
+    from pathlib import Path
+
+    import nmhw
+
+    root = Path(nmhw.__file__).parent
+    drawing = []
+    for path in sorted(root.rglob("*.py")):
+        if path.relative_to(root).parts[0] == "cli":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            if any(name.split(".")[0] == "rich" for name in names):
+                drawing.append(str(path.relative_to(root)))
+    assert not drawing
