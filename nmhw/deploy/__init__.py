@@ -6,7 +6,7 @@ progress goes to a callback (:class:`ProgressEvent`), the report is data.
 """
 
 from nmhw.deploy.chip import AgeReport, DeployedChip, deploy, load_chip
-from nmhw.deploy.errors import MappingError, ModelLoadError, UnsupportedLayerError
+from nmhw.deploy.errors import DeployError, MappingError, ModelLoadError, UnsupportedLayerError
 from nmhw.deploy.loading import LoadedModel, load_model
 from nmhw.deploy.mapping import Fragment, LayerPlan, Mapping, plan_mapping
 from nmhw.deploy.parsing import MVMLayer
@@ -16,6 +16,7 @@ from nmhw.deploy.verification import ErrorStats, VerifyReport
 
 __all__ = [
     "AgeReport",
+    "DeployError",
     "DeployedChip",
     "ErrorStats",
     "Fragment",

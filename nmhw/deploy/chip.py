@@ -441,7 +441,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
                 origin = state["source"].get("factory") or "a Python model"
                 raise StateError(
                     f"{path}: the chip was deployed from {origin}; "
-                    "pass the model (load_chip(path, model=...), or --model package.module:factory)"
+                    "pass the model (load_chip(path, model=...))"
                 )
             model = exported_from_bytes(
                 state["export_archive"].numpy().tobytes(), f"{path} (export archive)"

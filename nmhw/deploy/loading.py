@@ -6,9 +6,9 @@ Three kinds of file are understood:
   itself falls back to unpickling for some payloads, so the archive is inspected first and
   refused if any payload is pickled (custom objects, pickled tensors, compiled code);
 * a ``state_dict`` saved with ``torch.save``: tensors only, read with ``weights_only=True``; the
-  architecture comes from a factory named as ``package.module:factory`` (``--model``);
+  architecture comes from a factory named as ``package.module:factory`` (``factory``);
 * a pickled full module (``torch.save(model)``): unpickling runs arbitrary code, so it is
-  loaded only with ``trust_pickle=True`` (``--trust-pickle``), and the error says so.
+  loaded only with ``trust_pickle=True``, and the error says so.
 
 Anything else — empty, truncated, or of an unknown kind — is a one-line :class:`ModelLoadError`.
 """
@@ -35,10 +35,17 @@ from nmhw.deploy.errors import ModelLoadError
 from nmhw.errors import ConfigError
 
 PICKLE_HINT = (
-    "pickles run arbitrary code when loaded: pass --trust-pickle (trust_pickle=True) only for a file "
-    "you trust, or re-save the model with torch.export.save or as a state_dict"
+    "pickles run arbitrary code when loaded: pass trust_pickle=True only for a file you trust, "
+    "or re-save the model with torch.export.save or as a state_dict"
 )
-KINDS = "a torch.export archive (torch.export.save), a state_dict saved with torch.save, or a pickled module"
+TRUST_PICKLE = ("trust_pickle", True)
+"""The argument that loads a pickle anyway (``DeployError.fix``)."""
+FACTORY = ("factory", "package.module:factory")
+"""The argument that names a model's architecture (``DeployError.fix``)."""
+KINDS = (
+    "a torch.export archive (torch.export.save), a state_dict saved with torch.save, "
+    "or a pickled module"
+)
 
 
 @dataclass(frozen=True)
@@ -51,7 +58,8 @@ class LoadedModel:
 
     @property
     def example_input(self) -> torch.Tensor | None:
-        """The first example input of an exported program (its shape is the one it was exported at)."""
+        """The first example input of an exported program (its shape is the one it was exported
+        at)."""
         if isinstance(self.model, torch.export.ExportedProgram) and self.model.example_inputs:
             args = self.model.example_inputs[0]
             if args and isinstance(args[0], torch.Tensor):
@@ -106,7 +114,7 @@ def import_factory(spec: str) -> Callable[[], nn.Module]:
     directory)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
-        raise ModelLoadError(f"--model {spec!r}: write the factory as package.module:function")
+        raise ModelLoadError(f"factory {spec!r}: write it as package.module:function")
     try:
         with _importable_from_cwd():
             obj: Any = importlib.import_module(module_name)
@@ -114,25 +122,26 @@ def import_factory(spec: str) -> Callable[[], nn.Module]:
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as exc:
         raise ModelLoadError(
-            f"--model {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})"
+            f"factory {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})"
         ) from None
     if not callable(obj):
-        raise ModelLoadError(f"--model {spec!r} is not callable")
+        raise ModelLoadError(f"factory {spec!r} is not callable")
     return obj
 
 
 def build_from_factory(spec: str) -> nn.Module:
-    """Call the factory ``package.module:factory`` with no arguments; it must return an nn.Module."""
+    """Call the factory ``package.module:factory`` with no arguments; it must return an
+    nn.Module."""
     factory = import_factory(spec)
     try:
         model = factory()
     except Exception as exc:  # noqa: BLE001 - user code: report whatever it raised in one line
         raise ModelLoadError(
-            f"--model {spec!r} failed when called with no arguments ({type(exc).__name__}: {exc})"
+            f"factory {spec!r} failed when called with no arguments ({type(exc).__name__}: {exc})"
         ) from None
     if not isinstance(model, nn.Module):
         raise ModelLoadError(
-            f"--model {spec!r} returned a {type(model).__name__}, not a torch.nn.Module"
+            f"factory {spec!r} returned a {type(model).__name__}, not a torch.nn.Module"
         )
     return model
 
@@ -144,7 +153,7 @@ def load_model(
     if path is None:
         if factory is None:
             raise ModelLoadError(
-                "give a model file, or a factory with --model package.module:factory"
+                "give a model file, or a factory with factory='package.module:factory'", FACTORY
             )
         return LoadedModel(build_from_factory(factory), "factory", {"factory": factory})
     path = Path(path)
@@ -174,7 +183,7 @@ def load_model(
             ) from None
         if not trust_pickle:
             raise ModelLoadError(
-                f"{path} holds pickled Python objects (a full module?); {PICKLE_HINT}"
+                f"{path} holds pickled Python objects (a full module?); {PICKLE_HINT}", TRUST_PICKLE
             ) from None
         obj = _unpickle(path, data)
     if isinstance(obj, nn.Module):
@@ -191,7 +200,8 @@ def load_model(
     if factory is None:
         raise ModelLoadError(
             f"{path} is a state_dict, which holds no architecture; name the model's factory with "
-            "--model package.module:factory"
+            "factory='package.module:factory'",
+            FACTORY,
         )
     model = build_from_factory(factory)
     try:
@@ -261,7 +271,9 @@ def _check_export_archive(path: Path, zf: zipfile.ZipFile) -> None:
     """Refuse an archive whose loading would unpickle anything or load compiled code."""
 
     def refuse(why: str) -> ModelLoadError:
-        return ModelLoadError(f"{path}: this torch.export archive {why}; {PICKLE_HINT}")
+        return ModelLoadError(
+            f"{path}: this torch.export archive {why}; {PICKLE_HINT}", TRUST_PICKLE
+        )
 
     for name in zf.namelist():
         if any(d in name for d in ("data/aotinductor/", "data/executorch/", "data/mtia")):

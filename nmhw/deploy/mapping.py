@@ -220,7 +220,9 @@ def plan_mapping(
         cells = sum(r * c for _, r, c in shapes)
         raise MappingError(
             f"the model's {len(shapes)} MVM layers ({cells:,} cells) do not fit onto {len(cores)} "
-            f"{cores[0].rows}×{cores[0].cols} core(s); it needs {need} cores: deploy with --cores {need} (cores={need})"
+            f"{cores[0].rows}×{cores[0].cols} core(s); it needs {need} cores: "
+            f"deploy with cores={need}",
+            ("cores", need),
         )
     return Mapping(cores=tuple(cores), layers=layers)
 

@@ -156,7 +156,7 @@ def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypat
 def test_model_too_large_and_single_layer_models():
     from nmhw.deploy import MappingError
 
-    with pytest.raises(MappingError, match="needs 3 cores"):
+    with pytest.raises(MappingError, match="needs 3 cores: deploy with cores=3"):
         deploy(nn.Linear(600, 200), backend="ideal", cores=2)
     chip = deploy(nn.Linear(600, 200), backend="ideal", cores=3)
     x = torch.randn(4, 600)

@@ -145,7 +145,7 @@ def test_bad_files(capsys, tmp_path, content, match):
 def test_pickle_needs_the_flag(capsys, tmp_path, omniglot):
     path = tmp_path / "full.pt"
     torch.save(omniglot, path)
-    assert "--trust-pickle" in run_error(
+    assert "(on the command line: --trust-pickle)" in run_error(
         capsys, str(path), "--backend", "ideal", "--input-shape", "1,28,28"
     )
     assert (
@@ -174,7 +174,7 @@ def test_unsupported_layer_too_large_and_nan(capsys, tmp_path):
     big = tmp_path / "big.pt"
     torch.save(nn.Sequential(nn.Linear(1000, 600)), big)
     save = tmp_path / "chip.pt"
-    assert "needs 12 cores" in run_error(
+    assert "needs 12 cores: deploy with cores=12 (on the command line: --cores 12)" in run_error(
         capsys, str(big), "--trust-pickle", "--backend", "ideal", "--save", str(save)
     )
     assert not save.exists()
@@ -186,7 +186,15 @@ def test_unsupported_layer_too_large_and_nan(capsys, tmp_path):
     assert "NaN" in run_error(capsys, str(nan), "--trust-pickle", "--backend", "ideal")
 
 
-def test_bad_options(capsys):
+def test_bad_options(capsys, tmp_path):
+    assert "(on the command line: --model package.module:factory)" in run_error(
+        capsys, "--backend", "ideal"
+    )
+    weights = tmp_path / "weights.pt"
+    torch.save({"w": torch.zeros(2)}, weights)
+    assert "(on the command line: --model package.module:factory)" in run_error(
+        capsys, str(weights), "--backend", "ideal"
+    )
     assert "--input-shape" in run_error(capsys, "--model", FACTORY, "--backend", "ideal")
     assert "no backend named 'nope'" in run_error(
         capsys, "--model", FACTORY, "--input-shape", "1,28,28", "--backend", "nope"

@@ -32,7 +32,7 @@ def test_state_dict_with_factory(omniglot, images, tmp_path):
     loaded = load_model(path, factory=FACTORY)
     assert loaded.kind == "state_dict" and loaded.source == {"file": str(path), "factory": FACTORY}
     torch.testing.assert_close(loaded.model(images), omniglot(images))
-    with pytest.raises(ModelLoadError, match="state_dict, which holds no architecture.*--model"):
+    with pytest.raises(ModelLoadError, match="state_dict, which holds no architecture.*factory="):
         load_model(path)
     with pytest.raises(ModelLoadError, match="does not fit the model built by"):
         torch.save({"head.weight": torch.zeros(5, 56)}, path)
@@ -56,7 +56,8 @@ def test_pickled_module_needs_trust(omniglot, tmp_path):
     path = tmp_path / "full.pt"
     torch.save(omniglot, path)
     with pytest.raises(
-        ModelLoadError, match="pickled Python objects.*pickles run arbitrary code.*--trust-pickle"
+        ModelLoadError,
+        match="pickled Python objects.*pickles run arbitrary code.*trust_pickle=True",
     ):
         load_model(path)
     assert load_model(path, trust_pickle=True).kind == "pickle"
@@ -102,7 +103,7 @@ def test_export_archive_with_a_pickled_payload_is_refused(exported, tmp_path):
                 next(iter(config["config"].values()))["use_pickle"] = True
                 data = json.dumps(config).encode()
             dst.writestr(item, data)
-    with pytest.raises(ModelLoadError, match="as a pickled object.*--trust-pickle"):
+    with pytest.raises(ModelLoadError, match="as a pickled object.*trust_pickle=True"):
         load_model(tampered)
 
 

@@ -90,8 +90,9 @@ def test_placements_are_complete_and_disjoint(shapes):
 
 
 def test_too_large_says_how_many_cores():
-    with pytest.raises(MappingError, match=r"needs 2 cores: deploy with --cores 2"):
+    with pytest.raises(MappingError, match=r"needs 2 cores: deploy with cores=2") as raised:
         plan_mapping(OMNIGLOT, [CORE])
+    assert raised.value.fix == ("cores", 2)  # for a front end to name its own spelling
     big = [("a", 1024, 1024)]
     with pytest.raises(MappingError, match=r"needs 16 cores"):
         plan_mapping(big, [CORE] * 4)
