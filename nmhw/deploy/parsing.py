@@ -1,19 +1,15 @@
-"""Parsing: find every matrix–vector multiplication of a model and turn it into a crossbar matrix.
+"""Parsing: find every matrix–vector multiplication of a model and describe it as a layer.
 
-A crossbar computes ``y = x @ M`` with ``M`` of shape (rows = inputs, cols = outputs). Converters,
-looked up in a table keyed by module type (``nn.Module`` models) or by ATen op (``torch.export``
-programs, read from their graph), describe each layer as an :class:`MVMLayer`:
+Converters, looked up in a table keyed by module type (``nn.Module`` models) or by ATen op
+(``torch.export`` programs, read from their graph), describe each layer as an
+:class:`~nmhw.deploy.layers.MVMLayer` (Linear, Conv1d, Conv2d; see ``layers.py``). Layers with an
+MVM the stack cannot map (3-D or transposed or grouped convolutions, recurrent cells, attention,
+matmuls with stored weights) are refused by name; matmuls between two activations have no
+weights to program and stay on the host.
 
-* ``Linear``: ``M = Wᵀ`` (in_features × out_features);
-* ``Conv1d``/``Conv2d``: **im2col** — filters flattened to (in_channels·kh·kw) × out_channels,
-  input patches unfolded to match, so one output pixel is one MVM;
-* a bias is one more row driven by a constant input.
-
-The model is then rewritten: each such layer is swapped for a module built by the caller (the
-hardware module), everything else stays on the host. Layers with an MVM the stack cannot map
-(3-D or transposed or grouped convolutions, recurrent cells, attention, matmuls with stored
-weights) are refused by name; matmuls between two activations have no weights to program and
-stay on the host.
+:func:`parse` changes nothing: it returns a private copy of the model, its layers in order and
+where each sits in the copy, for the layers to be planned onto the cores and their hardware
+modules built; ``rewriting.py`` then swaps them in.
 """
 
 from __future__ import annotations
@@ -26,10 +22,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import fx, nn
 
 from nmhw.deploy.errors import UnsupportedLayerError
+from nmhw.deploy.layers import MVMLayer
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -37,85 +33,6 @@ log = get_logger(__name__)
 aten = torch.ops.aten
 
 SUPPORTED = "Linear, Conv1d and Conv2d (groups=1)"
-
-
-@dataclass(frozen=True, eq=False)
-class MVMLayer:
-    """One MVM-containing layer: its weights in the software layout and its input geometry."""
-
-    name: str
-    op: str  # "linear" | "conv1d" | "conv2d"
-    weight: torch.Tensor  # (out, in) or (out, in_channels, *kernel)
-    bias: torch.Tensor | None
-    stride: tuple[int, ...] = ()
-    dilation: tuple[int, ...] = ()
-    pad: tuple[int, ...] = ()  # F.pad amounts, last spatial dimension first
-    padding_mode: str = "constant"
-
-    @property
-    def in_rows(self) -> int:
-        """Crossbar rows fed by the layer's inputs (in_features, or in_channels·kh·kw)."""
-        return self.weight[0].numel()
-
-    @property
-    def rows(self) -> int:
-        """Crossbar rows including the bias row."""
-        return self.in_rows + (self.bias is not None)
-
-    @property
-    def cols(self) -> int:
-        return self.weight.shape[0]
-
-    @property
-    def kernel_size(self) -> tuple[int, ...]:
-        return tuple(self.weight.shape[2:])
-
-    def matrix(
-        self, weight: torch.Tensor | None = None, bias: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """The crossbar matrix (rows × cols), bias as the last row, in weight units."""
-        weight = self.weight if weight is None else weight
-        bias = self.bias if bias is None else bias
-        m = weight.detach().reshape(weight.shape[0], -1).t().to(torch.float32)
-        if bias is not None:
-            m = torch.cat([m, bias.detach().reshape(1, -1).to(torch.float32)])
-        return m.contiguous()
-
-    def weight_from_matrix(self, matrix: torch.Tensor) -> torch.Tensor:
-        """The software-layout weight held in the first ``in_rows`` rows of a crossbar matrix."""
-        return matrix[: self.in_rows].t().reshape(self.weight.shape).contiguous()
-
-    def inputs(
-        self, x: torch.Tensor
-    ) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
-        """Crossbar inputs (n_mvms, in_rows) for a layer input ``x``, and how to shape the outputs."""
-        if self.op == "linear":
-            lead = x.shape[:-1]
-            return x.reshape(-1, x.shape[-1]), lambda y: y.reshape(*lead, self.cols)
-        spatial = x.dim() - 2
-        if spatial != len(self.stride):
-            raise UnsupportedLayerError(
-                f"layer {self.name}: expected a {len(self.stride)}-D feature map, got shape {tuple(x.shape)}"
-            )
-        if any(self.pad):
-            x = F.pad(x, self.pad, mode=self.padding_mode)
-        one_d = spatial == 1
-        if one_d:
-            x = x.unsqueeze(2)
-        kernel = (1, *self.kernel_size) if one_d else self.kernel_size
-        dilation = (1, *self.dilation) if one_d else self.dilation
-        stride = (1, *self.stride) if one_d else self.stride
-        out_hw = [
-            (x.shape[2 + i] - dilation[i] * (kernel[i] - 1) - 1) // stride[i] + 1 for i in range(2)
-        ]
-        cols = F.unfold(x, kernel, dilation=dilation, stride=stride)  # (N, K, L)
-        n = x.shape[0]
-
-        def fold(y: torch.Tensor) -> torch.Tensor:
-            y = y.reshape(n, -1, self.cols).transpose(1, 2)
-            return y.reshape(n, self.cols, *(out_hw[1:] if one_d else out_hw))
-
-        return cols.transpose(1, 2).reshape(-1, cols.shape[1]), fold
 
 
 # ---------------------------------------------------------------------- converters
@@ -140,7 +57,8 @@ def _conv_layer(
         )
     if groups != 1:
         raise UnsupportedLayerError(
-            f"layer {name}: grouped convolution (groups={groups}) is not supported; supported: {SUPPORTED}"
+            f"layer {name}: grouped convolution (groups={groups}) is not supported; "
+            f"supported: {SUPPORTED}"
         )
     kernel = tuple(weight.shape[2:])
     stride_t, dilation_t = _tuple(stride, spatial), _tuple(dilation, spatial)
@@ -262,16 +180,36 @@ HOST_MATMUL_OPS = {aten.mm, aten.bmm, aten.matmul, aten.addmm, aten.baddbmm, ate
 """Matmuls: refused when an operand is a stored weight, left on the host between activations."""
 
 
-# ---------------------------------------------------------------------- rewriting
-def convert(
-    model: nn.Module | torch.export.ExportedProgram,
-    build: Callable[[MVMLayer], nn.Module],
-) -> tuple[nn.Module, list[MVMLayer]]:
-    """A copy of ``model`` with every MVM layer swapped for ``build(layer)``, and the layers in order.
+# ---------------------------------------------------------------------- parsing
+@dataclass(frozen=True, eq=False)
+class Site:
+    """Where a layer sits in the parsed copy: the submodule named like the layer, or (``node``
+    set) a call in the graph of the module ``owner``."""
+
+    layer: MVMLayer
+    owner: nn.Module | None = None
+    node: fx.Node | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class ParsedModel:
+    """A model's private copy (eval mode; an exported program unflattened into its module
+    hierarchy) and its MVM layers in order, each with its site in the copy."""
+
+    root: nn.Module
+    sites: tuple[Site, ...]
+
+    @property
+    def layers(self) -> list[MVMLayer]:
+        return [site.layer for site in self.sites]
+
+
+def parse(model: nn.Module | torch.export.ExportedProgram) -> ParsedModel:
+    """The MVM layers of ``model`` (the model itself is left alone).
 
     ``nn.Module`` models keep their structure and submodule names (``features.0``, ``head``);
     a ``torch.export`` program is unflattened back into its module hierarchy first, and each MVM
-    op in its graph becomes a call of the built module.
+    op in its graph is a layer.
     """
     if isinstance(model, torch.export.ExportedProgram):
         _refuse_training_mode(model)
@@ -282,9 +220,10 @@ def convert(
         root = copy.deepcopy(model).eval()  # a chip runs inference: Dropout off, BatchNorm frozen
     else:
         raise UnsupportedLayerError(
-            f"cannot deploy a {type(model).__name__}; pass a torch.nn.Module or a torch.export.ExportedProgram"
+            f"cannot deploy a {type(model).__name__}; "
+            "pass a torch.nn.Module or a torch.export.ExportedProgram"
         )
-    layers: list[MVMLayer] = []
+    sites: list[Site] = []
     replaced: list[str] = []
     for name, module in list(root.named_modules()):
         if any(name.startswith(prefix + ".") for prefix in replaced):
@@ -296,19 +235,18 @@ def convert(
             )
         converter = next((c for t, c in MODULE_CONVERTERS.items() if isinstance(module, t)), None)
         if converter is not None:
-            layer = _checked(converter(name, module))
+            site = Site(_checked(converter(name, module)))
             if not name:  # the model is a single layer
-                return build(layer), [layer]
-            _set_submodule(root, name, build(layer))
-            layers.append(layer)
+                return ParsedModel(root, (site,))
+            sites.append(site)
             replaced.append(name)
         elif isinstance(getattr(module, "graph", None), fx.Graph):
-            layers += _rewrite_graph(name, module, build)
-    if not layers:
+            sites += _graph_sites(name, module)
+    if not sites:
         raise UnsupportedLayerError(
             f"the model has no MVM layer to deploy (supported: {SUPPORTED})"
         )
-    return root, layers
+    return ParsedModel(root, tuple(sites))
 
 
 TRAINING_ARGUMENTS = ("train", "training")
@@ -332,12 +270,10 @@ def _refuse_training_mode(program: torch.export.ExportedProgram) -> None:
             )
 
 
-def _rewrite_graph(
-    prefix: str, module: nn.Module, build: Callable[[MVMLayer], nn.Module]
-) -> list[MVMLayer]:
-    graph: fx.Graph = module.graph
+def _graph_sites(prefix: str, module: nn.Module) -> list[Site]:
+    """The MVM calls in ``module``'s graph; a graph with one is named like its module."""
     mvm_nodes = []
-    for node in graph.nodes:
+    for node in module.graph.nodes:
         if node.op != "call_function":
             continue
         packet = getattr(node.target, "overloadpacket", node.target)
@@ -355,7 +291,7 @@ def _rewrite_graph(
             log.info("host_matmul", node=where)
         elif packet in OP_CONVERTERS:
             mvm_nodes.append((node, packet))
-    layers = []
+    sites = []
     for node, packet in mvm_nodes:
         name = (
             prefix
@@ -368,41 +304,20 @@ def _rewrite_graph(
                 return None
             if not (isinstance(arg, fx.Node) and arg.op == "get_attr"):
                 raise UnsupportedLayerError(
-                    f"layer {name}: its weights are computed at run time, so they cannot be programmed onto a crossbar"
+                    f"layer {name}: its weights are computed at run time, "
+                    "so they cannot be programmed onto a crossbar"
                 )
             return functools.reduce(getattr, arg.target.split("."), module)
 
-        layer = _checked(OP_CONVERTERS[packet](node, fetch, name))
-        attr = f"mvm_{node.name}"
-        hw = build(layer)
-        module.add_module(attr, hw)
-        owner = getattr(module, "graph_module", None)  # an InterpreterModule's codegen twin
-        if isinstance(owner, nn.Module) and owner is not module:
-            owner.add_module(attr, hw)
-        with graph.inserting_before(node):
-            call = graph.create_node("call_module", attr, (node.args[0],), name=attr)
-        node.replace_all_uses_with(call)
-        graph.erase_node(node)
-        layers.append(layer)
-    if layers:
-        graph.eliminate_dead_code()
-        graph.lint()
-        if hasattr(module, "finalize"):  # torch.export's InterpreterModule
-            module.finalize()
-        elif isinstance(module, fx.GraphModule):
-            module.recompile()
-    return layers
+        sites.append(Site(_checked(OP_CONVERTERS[packet](node, fetch, name)), module, node))
+    return sites
 
 
 def _checked(layer: MVMLayer) -> MVMLayer:
     for what, t in (("weights", layer.weight), ("bias", layer.bias)):
         if t is not None and not bool(torch.isfinite(t.detach()).all()):
             raise UnsupportedLayerError(
-                f"layer {layer.name}: its {what} contain NaN or infinite values; fix or retrain the model before deploying"
+                f"layer {layer.name}: its {what} contain NaN or infinite values; "
+                "fix or retrain the model before deploying"
             )
     return layer
-
-
-def _set_submodule(root: nn.Module, name: str, module: nn.Module) -> None:
-    parent, _, child = name.rpartition(".")
-    setattr(root.get_submodule(parent) if parent else root, child, module)

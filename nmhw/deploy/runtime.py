@@ -29,8 +29,8 @@ from pydantic import BaseModel, ConfigDict
 from torch import nn
 
 from nmhw.core import MVMCore
+from nmhw.deploy.layers import MVMLayer
 from nmhw.deploy.mapping import Fragment, LayerPlan
-from nmhw.deploy.parsing import MVMLayer
 
 T = TypeVar("T")
 
@@ -53,7 +53,8 @@ class Executor:
         self._pools: list[ThreadPoolExecutor | None] = [None] * n_cores
 
     def submit(self, jobs: Sequence[tuple[int, Callable[[], T]]]) -> list[Future[T]]:
-        """Start the jobs (each on its core's thread, in order per core); inline when not parallel."""
+        """Start the jobs (each on its core's thread, in order per core); inline when not
+        parallel."""
         if self.parallel and len({core for core, _ in jobs}) > 1:
             return [self._pool(core).submit(job) for core, job in jobs]
         done = []
@@ -90,10 +91,12 @@ class LayerProgramReport(BaseModel):
 class HardwareMVM(nn.Module):
     """A Linear/Conv1d/Conv2d layer whose matrix lives on crossbar cores (see module doc)."""
 
-    def __init__(self, layer: MVMLayer, cores: Sequence[MVMCore], executor: Executor) -> None:
+    def __init__(
+        self, layer: MVMLayer, plan: LayerPlan, cores: Sequence[MVMCore], executor: Executor
+    ) -> None:
         super().__init__()
         self.layer = layer
-        self.plan: LayerPlan | None = None  # set once the whole model is mapped
+        self.plan = plan
         self.cores = list(cores)
         self.executor = executor
         self.matrix = layer.matrix()  # programming targets, weight units, bias row unscaled
@@ -238,4 +241,7 @@ class HardwareMVM(nn.Module):
 
     def extra_repr(self) -> str:
         cores = ",".join(str(c) for c in self.plan.cores)
-        return f"{self.layer.op}, {self.plan.rows}×{self.plan.cols}, {len(self.plan.fragments)} fragment(s) on core(s) {cores}"
+        return (
+            f"{self.layer.op}, {self.plan.rows}×{self.plan.cols}, "
+            f"{len(self.plan.fragments)} fragment(s) on core(s) {cores}"
+        )

@@ -19,7 +19,8 @@ from nmhw.metrics import relative_error
 
 
 class ErrorStats(BaseModel):
-    """``max |a − e|`` and ``‖a − e‖ / ‖e‖`` (Frobenius) of hardware ``a`` against software ``e``."""
+    """``max |a − e|`` and ``‖a − e‖ / ‖e‖`` (Frobenius) of hardware ``a`` against software
+    ``e``."""
 
     model_config = ConfigDict(frozen=True)
 
@@ -47,7 +48,7 @@ class VerifyReport(BaseModel):
 
 
 def _to_eval(reference: Callable[[torch.Tensor], torch.Tensor]) -> bool:
-    """Put a module in training mode into eval mode, as it is deployed (``parsing.convert``);
+    """Put a module in training mode into eval mode, as it is deployed (``parsing.parse``);
     whether it was switched (and is to be switched back)."""
     if not (isinstance(reference, torch.nn.Module) and reference.training):
         return False

@@ -255,7 +255,7 @@ def test_cores_with_exact_outputs_skip_the_output_calibration(omniglot, images):
 @pytest.fixture
 def closing(monkeypatch):
     """Deployments whose cores and executors record ``close()`` (as remote cores must be closed)."""
-    from nmhw.deploy import chip as chip_module
+    from nmhw.deploy import pipeline
     from nmhw.deploy.runtime import Executor
 
     closed: list[object] = []
@@ -270,8 +270,8 @@ def closing(monkeypatch):
             closed.append(self)
             super().close()
 
-    monkeypatch.setattr(chip_module, "create_core", lambda _name, seed=None: ClosingCore(seed=seed))
-    monkeypatch.setattr(chip_module, "Executor", ClosingExecutor)
+    monkeypatch.setattr(pipeline, "create_core", lambda _name, seed=None: ClosingCore(seed=seed))
+    monkeypatch.setattr(pipeline, "Executor", ClosingExecutor)
     return closed
 
 

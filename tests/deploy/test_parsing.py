@@ -3,12 +3,18 @@ import torch
 from torch import nn
 
 from nmhw.deploy import UnsupportedLayerError, deploy
-from nmhw.deploy.parsing import convert
+from nmhw.deploy.parsing import parse
+from nmhw.deploy.rewriting import rewrite
 
 
 def layers_of(model):
-    _, layers = convert(model, lambda layer: nn.Identity())
-    return layers
+    return parse(model).layers
+
+
+def convert(model, build):
+    """Parse ``model``, then rewrite it with ``build(layer)`` for each layer (no plan needed)."""
+    parsed = parse(model)
+    return rewrite(parsed, [build(layer) for layer in parsed.layers]), parsed.layers
 
 
 def run_on_matrix(layer, x):
@@ -66,6 +72,23 @@ def test_swapped_model_keeps_structure_and_leaves_the_original_alone(omniglot):
     assert new.features[0] is marker and new.head is marker
     assert isinstance(omniglot.head, nn.Linear)
     assert isinstance(new.features[2], nn.BatchNorm2d) and hasattr(new, "embed")
+
+
+def test_parsing_changes_nothing_until_the_rewrite(omniglot, images):
+    ep = torch.export.export(omniglot, (images,))
+    parsed = parse(ep)
+    assert not any(isinstance(m, _Exact) for m in parsed.root.modules())
+    with torch.no_grad():  # the copy still computes the model itself
+        torch.testing.assert_close(parsed.root(images), omniglot(images))
+    new = rewrite(parsed, [_Exact(layer) for layer in parsed.layers])
+    assert sum(isinstance(m, _Exact) for m in new.modules()) == 5
+    assert new is parsed.root
+
+
+def test_a_single_layer_model_becomes_its_module():
+    marker = nn.Identity()
+    new, layers = convert(nn.Linear(3, 2), lambda layer: marker)
+    assert new is marker and [layer.name for layer in layers] == [""]
 
 
 def test_exported_program_is_parsed_from_its_graph(omniglot, images):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from nmhw.deploy import deploy, load_chip
-from nmhw.deploy.chip import core_seeds
+from nmhw.deploy.pipeline import core_seeds
 
 from .conftest import TOKEN, ServeProcess, thread_server
 
