@@ -3,24 +3,28 @@
     nmhw deploy model.pt2 --backend pcm [--cores N] [--verify] [--save chip.pt] [--json]
     nmhw deploy weights.pt --model package.module:factory --input-shape 1,28,28 --backend ideal
 
-Prints the mapping report (per layer its matrix, fragments, core and region; per core its
-utilisation; totals); ``--json`` prints the same as one JSON object on stdout.
+Shows a progress bar per phase on stderr and prints the mapping report (per layer its matrix,
+fragments, core and region; per core its utilisation; totals); ``--json`` prints the same as
+one JSON object on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 
 import torch
 from rich.console import Console
 
+from nmhw.cli.display import ProgressBars, print_report
 from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES
-from nmhw.deploy import deploy, load_model
+from nmhw.deploy import DeployError, deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel, exported_batch
-from nmhw.deploy.report import mapping_report, print_report
+from nmhw.deploy.report import mapping_report
 from nmhw.errors import ConfigError
 from nmhw.io import check_writable, load_state
 from nmhw.registry import BackendSpec
@@ -37,7 +41,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "model_file",
         nargs="?",
         metavar="MODEL",
-        help="torch.export archive, state_dict file (with --model) or pickled module (with --trust-pickle)",
+        help="torch.export archive, state_dict file (with --model) or pickled module "
+        "(with --trust-pickle)",
     )
     p.add_argument(
         "--backend",
@@ -107,7 +112,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
         data = load_state(args.calibration)
         if not isinstance(data, torch.Tensor) or data.dim() < 1 or not data.is_floating_point():
             raise ConfigError(
-                f"--calibration {args.calibration}: expected a floating-point tensor of model inputs"
+                f"--calibration {args.calibration}: "
+                "expected a floating-point tensor of model inputs"
             )
         if not bool(torch.isfinite(data).all()):
             raise ConfigError(
@@ -120,7 +126,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
             shape = tuple(int(v) for v in args.input_shape.split(","))
         except ValueError:
             raise ConfigError(
-                f"--input-shape {args.input_shape!r}: write integers separated by commas, e.g. 1,28,28"
+                f"--input-shape {args.input_shape!r}: "
+                "write integers separated by commas, e.g. 1,28,28"
             ) from None
     elif example is not None:  # an archive exported at a static batch size runs whole pieces
         shape, static = tuple(example.shape[1:]), exported_batch(loaded.model)
@@ -138,7 +145,8 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
         )
         if not isinstance(first, torch.nn.Linear):
             raise ConfigError(
-                "cannot tell the model's input shape: pass --input-shape (e.g. 1,28,28) or --calibration FILE"
+                "cannot tell the model's input shape: "
+                "pass --input-shape (e.g. 1,28,28) or --calibration FILE"
             )
         shape = (first.in_features,)
     if batch < 1 or any(v < 1 for v in shape):
@@ -146,24 +154,43 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
     return default_batch(shape, batch, args.seed), default_batch(shape, batch, args.seed + 1)
 
 
+FLAGS = {"cores": "--cores {}", "trust_pickle": "--trust-pickle", "factory": "--model {}"}
+"""The flag of each deploy parameter that an error may name as its fix (``DeployError.fix``)."""
+
+
+@contextlib.contextmanager
+def _flag_hints() -> Iterator[None]:
+    """A deploy error whose fix is a parameter names the parameter's flag too."""
+    try:
+        yield
+    except DeployError as exc:
+        if exc.fix is None or exc.fix[0] not in FLAGS:
+            raise
+        name, value = exc.fix
+        flag = FLAGS[name].format(value)
+        raise type(exc)(f"{exc} (on the command line: {flag})", exc.fix) from None
+
+
 def run(args: argparse.Namespace) -> int:
     if args.save:
         check_writable(args.save, "--save")  # before any core is programmed
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
-    loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
-    calibration, check = _batches(args, loaded)
-    backend, options = BackendSpec.parse(args.backend)
-    chip = deploy(
-        loaded.model,
-        backend=backend,
-        cores=args.cores,
-        seed=args.seed,
-        calibration=calibration,
-        calibrate_outputs=not args.no_output_calibration,
-        backend_config=backend_config(args, options),
-        progress=True,
-        source=loaded.source,
-    )
+    with _flag_hints():
+        loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
+        calibration, check = _batches(args, loaded)
+        backend, options = BackendSpec.parse(args.backend)
+        with ProgressBars() as progress:
+            chip = deploy(
+                loaded.model,
+                backend=backend,
+                cores=args.cores,
+                seed=args.seed,
+                calibration=calibration,
+                calibrate_outputs=not args.no_output_calibration,
+                backend_config=backend_config(args, options),
+                on_progress=progress,
+                source=loaded.source,
+            )
     try:
         reference = (
             loaded.model.module()
