@@ -28,7 +28,8 @@ def build_parser(
     parser.add_argument(
         "--log-level",
         choices=["debug", "info", "warning", "error"],
-        help="default: warning; info for a command run with --no-progress (its logs are the progress)",
+        help="default: warning; info for a command run with --no-progress "
+        "(its logs are the progress)",
     )
     parser.add_argument("--log-json", action="store_true", help="logs as one JSON object per line")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
