@@ -106,7 +106,7 @@ def main() -> None:
             **fields,
         )
         run = Path(args.runs) / _slug(name)
-        state = train(config, run, progress=False, command=f"benchmarks/eprop_recipes.py ({name})")
+        state = train(config, run, command=f"benchmarks/eprop_recipes.py ({name})")
         if state["iteration"] < args.iterations:
             print(f"{name}: stopped at {state['iteration']}; rerun to continue")
             return

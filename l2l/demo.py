@@ -1,141 +1,63 @@
-"""``l2l demo``: the bundled meta-trained models adapting on a backend, next to software.
+"""The demo: the bundled meta-trained models adapting on a backend, next to software.
 
 Few-shot Omniglot (MAML: 4 on-chip delta-rule updates of the dense head) and one-shot robot-arm
 control (natural e-prop: one on-chip update of the trainee), each evaluated on the software
-reference (``ideal`` cores; plain software for e-prop) and on the chosen backend, with the
-study's figures alongside.
+reference (``ideal`` cores; plain software for e-prop) and on the chosen backend. ``l2l demo``
+(:mod:`l2l.cli.demo`) prints the results as tables.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import os
 import time
+from collections.abc import Callable
 from typing import Any
-
-from rich.console import Console
-from rich.table import Table
 
 from l2l.eprop import evaluate as eprop
 from l2l.maml import evaluate as maml
-from l2l.omniglot.data import DATA_DIR_HELP
 from nmhw.registry import BackendSpec
 
-STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
-STUDY_EPROP = {
-    "software": "0.038 / 0.036 rad/s, 2.21 cm",
-    "hardware": "0.127 / 0.067 rad/s, 6.69 cm",
-}
 
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "demo",
-        help="bundled models adapting on a backend (the README's main job)",
-        description=__doc__,
-    )
-    p.add_argument(
-        "--backend",
-        default="pcm",
-        help="backend to adapt on, NAME or NAME:KEY=VALUE,... (default: pcm)",
-    )
-    p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
-    p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--data-dir", help=DATA_DIR_HELP)
-    p.add_argument(
-        "--maml-checkpoint",
-        help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one",
-    )
-    p.add_argument(
-        "--eprop-checkpoint",
-        help="an e-prop checkpoint or bundle (`l2l eprop train` or `import`), not the bundled one",
-    )
-    p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    console = Console(stderr=args.json)
-    console.width = max(console.width, 110)  # the tables need 110 columns; pipes report 80
+def run_demo(
+    backend: str = "pcm",
+    *,
+    tasks: int = 100,
+    trajectories: int = 4,
+    seed: int = 0,
+    data_dir: str | os.PathLike[str] | None = None,
+    maml_checkpoint: str | os.PathLike[str] | None = None,
+    eprop_checkpoint: str | os.PathLike[str] | None = None,
+    on_run: Callable[[str, str], None] | None = None,
+) -> dict[str, Any]:
+    """Both learners on the reference and on ``backend`` (``NAME`` or ``NAME:KEY=VALUE,...``):
+    ``{"maml": {spec: result}, "eprop": {spec: summary}, "wall_s": seconds}``, each learner's
+    runs in that order. ``on_run(learner, spec)`` is told of each run as it starts."""
     started = time.perf_counter()
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
-    for spec in dict.fromkeys(["ideal", args.backend]):
+    for spec in dict.fromkeys(["ideal", backend]):
         name, config = BackendSpec.parse(spec)
-        console.print(f"[bold]MAML[/] few-shot Omniglot on [cyan]{spec}[/] ({args.tasks} tasks) …")
+        if on_run is not None:
+            on_run("maml", spec)
         r = maml.evaluate_checkpoint(
-            args.maml_checkpoint,
+            maml_checkpoint,
             backend=name,
             backend_config=config,
-            tasks=args.tasks,
-            seed=args.seed,
-            data_dir=args.data_dir,
+            tasks=tasks,
+            seed=seed,
+            data_dir=data_dir,
         )
         results["maml"][spec] = r.public()
-    for spec in dict.fromkeys([eprop.SOFTWARE, args.backend]):
+    for spec in dict.fromkeys([eprop.SOFTWARE, backend]):
         name, config = BackendSpec.parse(spec)
-        console.print(
-            f"[bold]e-prop[/] one-shot robot arm on [cyan]{spec}[/] ({args.trajectories} targets) …"
-        )
+        if on_run is not None:
+            on_run("eprop", spec)
         r = eprop.evaluate(
             name,
             backend_config=config,
-            checkpoint=args.eprop_checkpoint,
-            trajectories=args.trajectories,
-            seed=1234 + args.seed,
+            checkpoint=eprop_checkpoint,
+            trajectories=trajectories,
+            seed=1234 + seed,
         )
         results["eprop"][spec] = r.summary()
     results["wall_s"] = round(time.perf_counter() - started, 1)
-    if args.json:
-        print(json.dumps(results, indent=2))
-        return 0
-    console.print(maml_table(results["maml"]))
-    console.print(eprop_table(results["eprop"]))
-    console.print(f"wall time {results['wall_s']} s; seed {args.seed}")
-    return 0
-
-
-def maml_table(rows: dict[str, dict[str, Any]]) -> Table:
-    table = Table(
-        title="Few-shot Omniglot, 5-way 5-shot: query accuracy (%) after each on-chip update"
-    )
-    table.add_column("backend", no_wrap=True)
-    for step in range(5):
-        table.add_column(f"step {step}", justify="right")
-    table.add_column("devices", justify="right")
-    for r in rows.values():
-        cells = [
-            f"{100 * a:.1f}±{100 * c:.1f}" for a, c in zip(r["accuracy"], r["ci95"], strict=True)
-        ]
-        table.add_row(r["label"], *cells, f"{r['devices_per_update']:,}")
-    first = next(iter(rows.values()))
-    table.caption = (
-        f"{first['tasks']} unseen tasks, {first['model']} model; "
-        f"study: hardware after step 4 {STUDY_MAML_HW_STEP4}"
-    )
-    return table
-
-
-def eprop_table(rows: dict[str, dict[str, Any]]) -> Table:
-    table = Table(title="One-shot robot arm: RMSE after the single on-chip update (ω in rad/s)")
-    for column in ("run", "ω base", "ω shoulder", "arm (cm)", "robot (cm)", "ω before", "devices"):
-        table.add_column(column, justify="right", no_wrap=column == "run")
-    for s in rows.values():
-        by_arm = s["rmse_position_cm_by_arm"]
-        physical = next((v["mean"] for a, v in by_arm.items() if a != "kinematic"), float("nan"))
-        before = s["before_update"]["rmse_velocity"]
-        table.add_row(
-            s["label"],
-            f"{s['rmse_velocity'][0]:.3f}±{s['rmse_velocity_std'][0]:.3f}",
-            f"{s['rmse_velocity'][1]:.3f}±{s['rmse_velocity_std'][1]:.3f}",
-            f"{s['rmse_position_cm']:.2f}±{s['rmse_position_cm_std']:.2f}",
-            f"{physical:.2f}",
-            f"{before[0]:.2f} / {before[1]:.2f}",
-            f"{s['devices_reprogrammed']:,.0f}",
-        )
-    table.caption = (
-        f"{next(iter(rows.values()))['trajectories']} held-out targets; arm = kinematic, "
-        f"robot = simulated physical arm; study: software {STUDY_EPROP['software']}, "
-        f"hardware {STUDY_EPROP['hardware']}"
-    )
-    return table
+    return results

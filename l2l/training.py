@@ -5,7 +5,7 @@
   the same update one process would make on the whole meta-batch.
 * Resumable checkpoints written atomically (``nmhw.io``): a run killed at any moment restarts
   from the last complete checkpoint, RNG states included, so it continues exactly.
-* A progress bar that only rank 0 shows.
+* Progress told to a callback on rank 0 only (``l2l.cli.progress`` draws it as a bar).
 * A graceful stop: SIGTERM (a scheduler's pre-emption, ``kill``) or a first Ctrl-C ends the run
   after the current iteration with a checkpoint, so no work since the last one is lost.
 """
@@ -15,20 +15,23 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
 import torch.distributed as dist
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from nmhw.io import load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
 T = TypeVar("T")
+
+ProgressCallback = Callable[[int, int, str], None]
+"""Told a training loop's progress: iterations done, iterations in all, and the latest metrics
+as one line; called once before the first iteration (no metrics yet) and after each."""
 
 
 @dataclass(frozen=True)
@@ -182,15 +185,14 @@ class GracefulStop:
         return bool(t.item())
 
 
-def progress_bar(
-    ctx: DistributedContext = DistributedContext(), *, enabled: bool = True
-) -> Progress:
-    """A rich progress bar (iterations, metrics, time left), disabled off rank 0."""
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[metrics]}"),
-        TimeRemainingColumn(),
-        disable=not (enabled and ctx.is_main),
-    )
+def progress_reporter(
+    callback: ProgressCallback | None, ctx: DistributedContext = DistributedContext()
+) -> ProgressCallback:
+    """``callback`` on rank 0; elsewhere, or without one, a callback that does nothing."""
+    if callback is None or not ctx.is_main:
+        return _no_progress
+    return callback
+
+
+def _no_progress(done: int, total: int, metrics: str) -> None:
+    pass

@@ -25,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--lr",
         type=float,
-        help="Adam's learning rate from this run's first iteration on, decaying from there (1.5e-3)",
+        help=(
+            "Adam's learning rate from this run's first iteration on, decaying from there (1.5e-3)"
+        ),
     )
     train.add_argument("--lr-decay-every", type=int, help="iterations between ×0.99 decays (500)")
     train.add_argument("--seed", type=int, help="(0)")
@@ -75,7 +77,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pack = commands.add_parser(
         "bundle",
-        help="write a run's latest checkpoint as the shippable bundle (< 5 MB, without Adam moments)",
+        help=(
+            "write a run's latest checkpoint as the shippable bundle (< 5 MB, without Adam moments)"
+        ),
     )
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
@@ -153,6 +157,7 @@ def _threads(args: argparse.Namespace) -> None:
 def _train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from l2l.cli.progress import progress_bar
     from l2l.eprop.checkpoint import LEGACY_RECIPE, bundle, read_checkpoint
     from l2l.eprop.train import TrainConfig, train
 
@@ -168,14 +173,15 @@ def _train(args: argparse.Namespace) -> int:
     ):  # a new rate holds from where this run starts
         given["lr_from_iteration"] = None
     config = TrainConfig(**{**(LEGACY_RECIPE if base else {}), **base, **given})
-    state = train(
-        config,
-        args.run_dir,
-        device=args.device,
-        init_from=args.init_from,
-        progress=not args.no_progress,
-        command=args.command_line,
-    )
+    with progress_bar("e-prop meta-training", enabled=not args.no_progress) as on_progress:
+        state = train(
+            config,
+            args.run_dir,
+            device=args.device,
+            init_from=args.init_from,
+            on_progress=on_progress,
+            command=args.command_line,
+        )
     if args.bundle and state["iteration"] >= config.iterations:
         bundle(state, args.bundle)
     return 0
@@ -214,7 +220,8 @@ def _import(args: argparse.Namespace) -> int:
 
     path = import_authors(args.file, args.out, command=args.command_line)
     print(
-        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): the authors' weights, binary code, 249 steps"
+        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB): "
+        "the authors' weights, binary code, 249 steps"
     )
     return 0
 

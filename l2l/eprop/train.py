@@ -25,11 +25,12 @@ from l2l.provenance import ImportedWeights
 from l2l.training import (
     Checkpointer,
     GracefulStop,
+    ProgressCallback,
     all_reduce_mean,
     average_gradients,
     command_history,
     init_distributed,
-    progress_bar,
+    progress_reporter,
     shard,
 )
 from nmhw.logs import get_logger
@@ -128,12 +129,13 @@ def train(
     *,
     device: str = "cpu",
     init_from: str | os.PathLike[str] | None = None,
-    progress: bool = True,
+    on_progress: ProgressCallback | None = None,
     command: str = "",
 ) -> dict[str, Any]:
     """Meta-train until ``config.iterations``, resuming from ``run_dir/checkpoint.pt`` if present
     (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state.
-    ``command`` (the command line) goes into the checkpoint's command history.
+    ``command`` (the command line) goes into the checkpoint's command history; rank 0 tells
+    ``on_progress`` how far it is.
     SIGTERM or Ctrl-C stops after the current iteration and saves (see :class:`GracefulStop`)."""
     ctx = init_distributed(device)
     dev = ctx.device
@@ -214,10 +216,9 @@ def train(
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
     pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     last_save = time.monotonic()
-    with progress_bar(ctx, enabled=progress) as bar, GracefulStop(ctx) as stop:
-        task_id = bar.add_task(
-            "e-prop meta-training", total=config.iterations, completed=iteration, metrics=""
-        )
+    progress = progress_reporter(on_progress, ctx)
+    with GracefulStop(ctx) as stop:
+        progress(iteration, config.iterations, "")
         while iteration < config.iterations:
             start = time.perf_counter()
             for group in optimizer.param_groups:
@@ -246,15 +247,13 @@ def train(
                     **{k: round(history[k][-1], 5) for k in pending},
                 )
                 pending = {}
-            bar.update(
-                task_id,
-                completed=iteration,
-                metrics=(
-                    f"loss {metrics['loss']:.4f}  ω-RMSE "
-                    f"{metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}"
-                    f"  {metrics['rmse_cm']:.1f} cm  "
-                    f"{(wall - first_wall) / (iteration - first_iteration):.2f} s/it"
-                ),
+            seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
+            progress(
+                iteration,
+                config.iterations,
+                f"loss {metrics['loss']:.4f}  "
+                f"ω-RMSE {metrics['rmse_base']:.3f}/{metrics['rmse_shoulder']:.3f}  "
+                f"{metrics['rmse_cm']:.1f} cm  {seconds_per_iteration:.2f} s/it",
             )
             if time.monotonic() - last_save > config.checkpoint_every_s:
                 checkpointer.save(snapshot())

@@ -23,8 +23,8 @@ CPU_TASK_CHUNK = 4
 (one call for the whole meta-batch overflows the cache; results are the same either way)."""
 
 TRAIN_FIELDS = (
-    "bits", "weight_noise", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps", "inner_lr",
-    "meta_lr", "first_order", "adapt", "split", "seed", "val_every", "val_tasks",
+    "bits", "weight_noise", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps",
+    "inner_lr", "meta_lr", "first_order", "adapt", "split", "seed", "val_every", "val_tasks",
 )  # fmt: skip
 
 
@@ -166,6 +166,7 @@ def _threads(args: argparse.Namespace) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from l2l.cli.progress import progress_bar
     from l2l.maml.train import SEMANTIC_FIELDS, MetaTrainer, TrainConfig, require_maml_checkpoint
     from l2l.omniglot.data import load_omniglot, split_classes
     from l2l.training import Checkpointer, init_distributed
@@ -204,7 +205,9 @@ def run_train(args: argparse.Namespace) -> int:
     elif source is not None:
         trainer.initialize_from(source, str(args.init_from))
         log.info("initialized", path=str(args.init_from), model=trainer.initialized_from["model"])
-    trainer.run(checkpoint_every_s=args.checkpoint_every_s, progress=not args.no_progress)
+    description = f"maml {trainer.config.bits}-bit"
+    with progress_bar(description, enabled=not args.no_progress) as on_progress:
+        trainer.run(checkpoint_every_s=args.checkpoint_every_s, on_progress=on_progress)
     if ctx.is_main:
         print(f"{trainer.iteration} iterations, checkpoint {out / 'checkpoint.pt'}")
     return 0

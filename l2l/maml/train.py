@@ -28,10 +28,11 @@ from l2l.training import (
     Checkpointer,
     DistributedContext,
     GracefulStop,
+    ProgressCallback,
     all_reduce_mean,
     average_gradients,
     command_history,
-    progress_bar,
+    progress_reporter,
     shard,
 )
 from nmhw.errors import ConfigError, StateError
@@ -337,19 +338,18 @@ class MetaTrainer:
         self,
         *,
         checkpoint_every_s: float = 300.0,
-        progress: bool = True,
+        on_progress: ProgressCallback | None = None,
         on_iteration: Callable[[MetaTrainer], None] | None = None,
     ) -> None:
         """Train until ``config.iterations``, checkpointing every ``checkpoint_every_s`` seconds
         and at the end; SIGTERM or Ctrl-C stops after the current step and saves
-        (:class:`~l2l.training.GracefulStop`). ``on_iteration`` runs after each step (tests use it
-        to simulate a kill)."""
+        (:class:`~l2l.training.GracefulStop`). Rank 0 tells ``on_progress`` how far it is;
+        ``on_iteration`` runs after each step (tests use it to simulate a kill)."""
         cfg = self.config
         last_save = time.monotonic()
-        with progress_bar(self.ctx, enabled=progress) as bar, GracefulStop(self.ctx) as stop:
-            task = bar.add_task(
-                f"maml {cfg.bits}-bit", total=cfg.iterations, completed=self.iteration, metrics=""
-            )
+        progress = progress_reporter(on_progress, self.ctx)
+        with GracefulStop(self.ctx) as stop:
+            progress(self.iteration, cfg.iterations, "")
             while self.iteration < cfg.iterations:
                 t0 = time.perf_counter()
                 loss, acc = self.step()
@@ -362,7 +362,7 @@ class MetaTrainer:
                     v_loss, v_acc = self.validate()
                     metrics += f" | val {v_acc:.3f}"
                     log.info("validation", iteration=self.iteration, loss=v_loss, accuracy=v_acc)
-                bar.update(task, completed=self.iteration, metrics=metrics)
+                progress(self.iteration, cfg.iterations, metrics)
                 if self.iteration % 50 == 0:
                     log.info("meta_iteration", iteration=self.iteration, loss=loss, accuracy=acc)
                 if on_iteration is not None:

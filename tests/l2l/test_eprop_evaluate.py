@@ -14,12 +14,12 @@ from nmhw.errors import NmhwError
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    """A checkpoint after one iteration on 40 ms runs (fast; the behaviour, not the skill, is tested)."""
+    """A checkpoint after one iteration on 40 ms runs (fast; the behaviour, not the skill, is
+    tested)."""
     path = tmp_path_factory.mktemp("eprop")
     state = train(
         TrainConfig(iterations=1, batch=2, task=TaskConfig(steps=40, hann_length=20)),
         path / "run",
-        progress=False,
     )
     with torch.no_grad():  # learning signals large enough that the update changes the second run
         state["lsg"]["w_out"] *= 100.0

@@ -18,9 +18,9 @@ def _params(state):
 
 def test_resumed_run_continues_exactly(tmp_path):
     config = TrainConfig(iterations=3, batch=2, checkpoint_every_s=1e9, task=SHORT)
-    straight = train(config, tmp_path / "a", progress=False)
-    train(config.model_copy(update={"iterations": 2}), tmp_path / "b", progress=False)
-    resumed = train(config, tmp_path / "b", progress=False)
+    straight = train(config, tmp_path / "a")
+    train(config.model_copy(update={"iterations": 2}), tmp_path / "b")
+    resumed = train(config, tmp_path / "b")
     assert resumed["iteration"] == straight["iteration"] == 3
     assert torch.equal(_params(resumed), _params(straight))
     assert resumed["history"]["iteration"] == [2.0, 3.0]  # each run records its last iterations
@@ -31,7 +31,6 @@ def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path
     state = train(
         TrainConfig(iterations=1, batch=2, task=SHORT),
         tmp_path / "run",
-        progress=False,
         command="l2l eprop train --iterations 1 --batch 2",
     )
     trainee, lsg = networks_from(state)
@@ -47,7 +46,6 @@ def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path
         TrainConfig(iterations=2, batch=2, task=SHORT),
         tmp_path / "cont",
         init_from=path,
-        progress=False,
     )
     assert cont["iteration"] == 2
 
@@ -105,7 +103,7 @@ def _rank_train(rank: int, world: int, port: int, run_dir: str) -> None:
     os.environ.update(
         MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
     )
-    train(TrainConfig(iterations=1, batch=4, task=SHORT), run_dir, progress=False)
+    train(TrainConfig(iterations=1, batch=4, task=SHORT), run_dir)
     dist.barrier()  # no rank tears the group down while another still uses it (gloo aborts)
     dist.destroy_process_group()
 
@@ -116,7 +114,7 @@ def test_two_processes_train_like_one(tmp_path):
     averaged exactly except the firing-rate term, which each rank takes on its own share."""
     import torch.multiprocessing as mp
 
-    single = train(TrainConfig(iterations=1, batch=4, task=SHORT), tmp_path / "one", progress=False)
+    single = train(TrainConfig(iterations=1, batch=4, task=SHORT), tmp_path / "one")
     mp.start_processes(
         _rank_train,
         args=(2, _free_port(), str(tmp_path / "two")),
@@ -147,7 +145,7 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path):
     sender = threading.Thread(target=send_once_handled, daemon=True)
     sender.start()
     config = TrainConfig(iterations=10**6, batch=1, checkpoint_every_s=1e9, task=SHORT)
-    state = train(config, tmp_path, progress=False)
+    state = train(config, tmp_path)
     sender.join(5)
     assert 0 < state["iteration"] < config.iterations
     saved = read_checkpoint(tmp_path / "checkpoint.pt")
@@ -159,14 +157,11 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path):
 def test_a_resume_with_other_settings_is_recorded(tmp_path):
     config = TrainConfig(iterations=1, batch=1, task=SHORT)
     first, lower = "l2l eprop train --iterations 1", "l2l eprop train --iterations 3 --lr 1e-4"
-    train(config, tmp_path, progress=False, command=first)
-    train(
-        config.model_copy(update={"iterations": 2}), tmp_path, progress=False, command=first
-    )  # no entry
+    train(config, tmp_path, command=first)
+    train(config.model_copy(update={"iterations": 2}), tmp_path, command=first)  # no entry
     state = train(
         config.model_copy(update={"iterations": 3, "lr": 1e-4}),
         tmp_path,
-        progress=False,
         command=lower,
     )
     assert state["command"] == first
@@ -180,7 +175,7 @@ def test_a_resume_with_other_settings_is_recorded(tmp_path):
 
 def test_cli_resume_keeps_the_run_settings(tmp_path):
     args = ["eprop", "train", "--run-dir", str(tmp_path), "--no-progress", "--threads", "1"]
-    train(TrainConfig(iterations=1, batch=2, lr=1e-4, task=SHORT), tmp_path, progress=False)
+    train(TrainConfig(iterations=1, batch=2, lr=1e-4, task=SHORT), tmp_path)
     assert main([*args, "--iterations", "2"]) == 0  # batch, lr and task settings come from the run
     config = read_checkpoint(tmp_path / "checkpoint.pt")["config"]
     assert config["iterations"] == 2 and config["batch"] == 2 and config["lr"] == 1e-4

@@ -100,7 +100,7 @@ def test_checkpoint_round_trip(tmp_path):
         torch.zeros(6, 20, 28, 28, dtype=torch.uint8),
         checkpointer=Checkpointer(tmp_path / "c.pt"),
     )
-    trainer.run(progress=False)
+    trainer.run()
     meta = load_meta_trained(tmp_path / "c.pt")
     assert meta.iteration == 0 and meta.config["bits"] == 32
     for a, b in zip(

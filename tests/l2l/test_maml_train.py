@@ -42,17 +42,17 @@ def _kill_at(iteration: int):
 def test_killed_run_resumes_exactly(tmp_path, bits, noise):
     config = _tiny(bits=bits, weight_noise=noise, iterations=3)
     full = MetaTrainer(config, _images(), _images(6))
-    full.run(progress=False)
+    full.run()
 
     ckpt = Checkpointer(tmp_path / "checkpoint.pt")
     first = MetaTrainer(config, _images(), _images(6), checkpointer=ckpt)
     with pytest.raises(Killed):  # dies after iteration 2; the last checkpoint is from iteration 1
-        first.run(progress=False, checkpoint_every_s=0.0, on_iteration=_kill_at(2))
+        first.run(checkpoint_every_s=0.0, on_iteration=_kill_at(2))
     state = ckpt.load()
     assert state["iteration"] == 1
     resumed = MetaTrainer(config, _images(), _images(6), checkpointer=ckpt)
     resumed.load_state_dict(state)
-    resumed.run(progress=False)
+    resumed.run()
 
     for (name, a), b in zip(
         full.model.state_dict().items(), resumed.model.state_dict().values(), strict=True
@@ -73,14 +73,14 @@ def test_sigterm_stops_after_the_step_with_a_checkpoint(tmp_path):
     before = signal.getsignal(signal.SIGTERM)
     ckpt = Checkpointer(tmp_path / "checkpoint.pt")
     trainer = MetaTrainer(_tiny(iterations=10), _images(), checkpointer=ckpt)
-    trainer.run(progress=False, checkpoint_every_s=1e9, on_iteration=terminate_at_2)
+    trainer.run(checkpoint_every_s=1e9, on_iteration=terminate_at_2)
     assert trainer.iteration == 2 and ckpt.load()["iteration"] == 2
     assert signal.getsignal(signal.SIGTERM) is before
 
 
 def test_resume_refuses_other_settings(tmp_path):
     trainer = MetaTrainer(_tiny(iterations=1), _images())
-    trainer.run(progress=False)
+    trainer.run()
     other = MetaTrainer(_tiny(inner_lr=0.5), _images())
     with pytest.raises(ConfigError, match="inner_lr"):
         other.load_state_dict(trainer.state_dict())
@@ -91,14 +91,14 @@ def test_resume_refuses_other_settings(tmp_path):
 
 def test_resume_may_step_the_meta_learning_rate():
     trainer = MetaTrainer(_tiny(iterations=1), _images())
-    trainer.run(progress=False)
+    trainer.run()
     same, lower = (
         MetaTrainer(_tiny(iterations=2), _images()),
         MetaTrainer(_tiny(iterations=2, meta_lr=1e-4), _images()),
     )
     for t in (same, lower):
         t.load_state_dict(trainer.state_dict())
-        t.run(progress=False)
+        t.run()
     assert [g["lr"] for g in lower.optimizer.param_groups] == [1e-4]
     assert lower.state_dict()["config"]["meta_lr"] == 1e-4
     step = {
@@ -134,14 +134,14 @@ def test_weight_noise_scales_with_each_output_channel_and_spares_vectors():
 
 def test_resume_may_add_weight_noise_and_records_it():
     trainer = MetaTrainer(_tiny(iterations=1), _images(), command="l2l maml train")
-    trainer.run(progress=False)
+    trainer.run()
     noisy = MetaTrainer(
         _tiny(iterations=2, weight_noise=0.05),
         _images(),
         command="l2l maml train --weight-noise 0.05",
     )
     noisy.load_state_dict(trainer.state_dict())
-    noisy.run(progress=False)
+    noisy.run()
     state = noisy.state_dict()
     assert state["config"]["weight_noise"] == 0.05 and state["weight_rng"] is not None
     assert state["commands"][-1] == {
@@ -213,13 +213,13 @@ def test_rescaling_conv_channels_onto_the_grid_keeps_the_function():
 
 def test_a_fresh_4bit_run_starts_from_a_float_model_and_records_it(tmp_path):
     source = MetaTrainer(_tiny(iterations=2), _images(), command="l2l maml train")
-    source.run(progress=False)
+    source.run()
     tuned = MetaTrainer(_tiny(bits=4, iterations=1), _images(), command="l2l maml train --bits 4")
     tuned.initialize_from(source.state_dict(), "float.pt")
     x = torch.randn(6, 1, 28, 28)
     torch.testing.assert_close(tuned.model.eval()(x), source.model.eval()(x), rtol=0.02, atol=0.02)
     assert not torch.equal(tuned.model.features[0].weight, source.model.features[0].weight)
-    tuned.run(progress=False)
+    tuned.run()
     state = tuned.state_dict()
     assert state["iteration"] == 1
     assert state["initialized_from"] == {

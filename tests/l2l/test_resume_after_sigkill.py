@@ -44,7 +44,7 @@ if kind == "eprop":
     from l2l.eprop.train import TrainConfig, train
     config = TrainConfig(iterations=14, batch=1, checkpoint_every_s=1e-9,
                          task=TaskConfig(steps=30, hann_length=20))
-    train(config, run_dir, progress=False)
+    train(config, run_dir)
 else:
     from l2l.maml.train import MetaTrainer, TrainConfig
     config = TrainConfig(iterations=6, meta_batch=2, inner_steps=1, val_every=2, val_tasks=2)
@@ -54,7 +54,7 @@ else:
     trainer = MetaTrainer(config, images(8), images(6), checkpointer=checkpointer)
     if checkpointer.exists():
         trainer.load_state_dict(checkpointer.load())
-    trainer.run(progress=False, checkpoint_every_s=0.0)
+    trainer.run(checkpoint_every_s=0.0)
 print("done", flush=True)
 """
 

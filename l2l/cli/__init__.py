@@ -1,15 +1,17 @@
-"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …``, ``l2l drift …``, ``l2l demo``."""
+"""The ``l2l`` command line: ``l2l maml …``, ``l2l eprop …``, ``l2l drift …``, ``l2l demo``.
+
+What is drawn on the terminal (rich) is drawn here and in the learners' ``cli`` modules; the
+library tells progress through callbacks and returns data."""
 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 
 from nmhw.cli import app
 from nmhw.errors import NmhwError
 
-COMMANDS = ["maml.cli", "eprop.cli", "drift.cli", "demo"]
+COMMANDS = ["maml.cli", "eprop.cli", "drift.cli", "cli.demo"]
 """Modules of ``l2l`` whose ``register(subparsers)`` adds a subcommand."""
 
 
@@ -26,7 +28,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         expected=(NmhwError, ValueError, FileNotFoundError),
         interrupted="interrupted (the last checkpoint is kept; rerun to resume)",
     )
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,7 @@
+"""``python -m l2l.cli``: the ``l2l`` command (``torchrun … -m l2l.cli maml train``)."""
+
+import sys
+
+from l2l.cli import main
+
+sys.exit(main())
