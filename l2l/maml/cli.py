@@ -214,7 +214,8 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from l2l.maml.evaluate import evaluate_checkpoint, format_result
+    from l2l.maml.evaluate import evaluate_checkpoint
+    from l2l.maml.result import format_result
 
     _threads(args)
     backend, options = BackendSpec.parse(args.backend)

@@ -14,12 +14,8 @@ from pathlib import Path
 
 import torch
 
-from l2l.maml.evaluate import (
-    BUNDLED_MODELS,
-    EvaluationResult,
-    bundled_checkpoint,
-    evaluate_checkpoint,
-)
+from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_checkpoint
+from l2l.maml.result import EvaluationResult
 from l2l.maml.train import model_label
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
