@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import platform
@@ -15,6 +14,7 @@ from pathlib import Path
 import torch
 
 from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_checkpoint
+from l2l.maml.figures import plot_accuracy, plot_histograms, plot_training
 from l2l.maml.result import EvaluationResult
 from l2l.maml.train import model_label
 from l2l.reporting import quoted_benchmark
@@ -51,7 +51,8 @@ PROTOCOL = """## Protocol
   σ = 0.06; the "4-bit" model is trained with 4-bit rounding from the start, as in the study.
 - **On-chip evaluation** (`l2l maml evaluate`): deploy via `nmhw.deploy.deploy` on 2 cores
   (calibration on 100 training-split images: input ranges, then each fragment's output gain
-  measured on the programmed cores, `docs/deploy.md`); per task, program the meta-learned head, then 4
+  measured on the programmed cores, `docs/deploy.md`); per task, program the meta-learned head, \
+then 4
   delta-rule updates Δθ = α/B (Y − F)ᵀ H from the hardware's features and softmax outputs on the
   25 support images, re-programming only the head; accuracy on the 25 queries after each.
   A 4-bit model programs its 4-bit stochastic rounding, re-drawn at every programming as in
@@ -78,142 +79,14 @@ PROTOCOL = """## Protocol
 
 
 def _machine() -> str:
-    return f"{os.cpu_count()}-core CPU ({platform.machine()}), torch {torch.__version__}, {torch.get_num_threads()} threads"
-
-
-def _smooth(values: torch.Tensor, window: int) -> torch.Tensor:
-    if len(values) < window:
-        return values
-    kernel = torch.ones(1, 1, window) / window
-    return torch.nn.functional.conv1d(values.view(1, 1, -1), kernel).flatten()
+    return (
+        f"{os.cpu_count()}-core CPU ({platform.machine()}), torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads"
+    )
 
 
 def _commands_markdown(entries: list, separator: str) -> str:
     return separator.join(format_command(c) for c in command_history(entries, 0, ""))
-
-
-def _plot_training(states: dict[str, dict], path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(10, 3.6))
-    for label, state in states.items():
-        hist = state["history"].float()
-        if not len(hist):
-            continue
-        start = (state.get("initialized_from") or {}).get(
-            "iteration", 0
-        )  # fine-tuned: after its source
-        window = max(1, min(100, len(hist) // 10))
-        it = start + (hist[window - 1 :, 0] if len(hist) >= window else hist[:, 0])
-        (line,) = ax_loss.plot(
-            it, _smooth(hist[:, 1], window), label=f"{label} (train, {window}-it mean)"
-        )
-        ax_acc.plot(it, _smooth(hist[:, 2], window), color=line.get_color(), label=f"{label} train")
-        val = state["validation"].float()
-        if len(val):
-            ax_acc.plot(
-                start + val[:, 0],
-                val[:, 2],
-                "o--",
-                ms=3,
-                color=line.get_color(),
-                label=f"{label} held-out tasks",
-            )
-    xlabel = "meta-iteration (a fine-tuned model's count starts at its source's)"
-    ax_loss.set(xlabel=xlabel, ylabel="query loss after 4 steps", title="meta-training loss")
-    ax_acc.set(xlabel=xlabel, ylabel="query accuracy", title="meta-training accuracy")
-    for ax in (ax_loss, ax_acc):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _label(r: dict) -> str:
-    """A saved result's backend label (results saved before labels were saved have none)."""
-    return r.get("label") or BackendSpec(r["backend"], r.get("backend_config") or {}).label()
-
-
-def _plot_accuracy(results: dict[str, list[dict]], path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 3.6), squeeze=False)
-    for ax, (label, rows) in zip(axes[0], results.items(), strict=True):
-        for r in rows:
-            steps = range(len(r["accuracy"]))
-            ax.errorbar(
-                steps,
-                [100 * a for a in r["accuracy"]],
-                yerr=[100 * c for c in r["ci95"]],
-                marker="o",
-                capsize=3,
-                label=_label(r),
-            )
-        ax.set(
-            xlabel="on-chip updates",
-            ylabel="query accuracy (%)",
-            title=f"{label} model, {rows[0]['tasks']} test tasks",
-        )
-        ax.set_xticks(list(steps))
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _plot_histograms(results: dict[str, list[dict]], path: Path) -> None:
-    """One panel per model (rows) and backend (columns): the head's weights, normalised by
-    their largest magnitude, in five bins, one bar per number of on-chip updates."""
-    import matplotlib.pyplot as plt
-
-    models = list(results)
-    backends = list(dict.fromkeys(_label(r) for rows in results.values() for r in rows))
-    fig, axes = plt.subplots(
-        len(models),
-        len(backends),
-        figsize=(2.6 * len(backends) + 1.2, 1.9 * len(models) + 1.0),
-        squeeze=False,
-        sharex=True,
-        sharey=True,
-    )
-    steps = len(next(iter(results.values()))[0]["head_weight_histograms"]["fractions"])
-    colours = plt.get_cmap("viridis")([s / max(steps - 1, 1) for s in range(steps)])
-    for i, model in enumerate(models):
-        by_backend = {_label(r): r for r in results[model]}
-        for j, backend in enumerate(backends):
-            ax = axes[i][j]
-            r = by_backend.get(backend)
-            if r is None:
-                ax.set_axis_off()
-                continue
-            edges = r["head_weight_histograms"]["edges"]
-            centres = [(a + b) / 2 for a, b in itertools.pairwise(edges)]
-            width = 0.8 * (edges[1] - edges[0]) / steps  # a bin's bars fill 80 % of its width
-            for s, fractions in enumerate(r["head_weight_histograms"]["fractions"]):
-                ax.bar(
-                    [c + (s - (steps - 1) / 2) * width for c in centres],
-                    [100 * f for f in fractions],
-                    width=width,
-                    color=colours[s],
-                    label=f"after {s} update{'s' if s != 1 else ''}",
-                )
-            ax.set_xticks(centres, [f"{c:.1f}" for c in centres])
-            ax.grid(axis="y", alpha=0.3)
-            if i == 0:
-                ax.set_title(backend, fontsize=10)
-            if j == 0:
-                ax.set_ylabel(f"{model}\n% of weights", fontsize=8)
-            if i == len(models) - 1:
-                ax.set_xlabel("weight / max |weight|", fontsize=8)
-            ax.tick_params(labelsize=7)
-    fig.suptitle("Head weights as programmed, after 0 … 4 on-chip updates (mean over test tasks)")
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=steps, frameon=False, fontsize=8)
-    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def replot(out: str | os.PathLike[str] = "docs/results-maml.md") -> list[Path]:
@@ -225,8 +98,8 @@ def replot(out: str | os.PathLike[str] = "docs/results-maml.md") -> list[Path]:
     figures = out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     paths = [figures / "maml_accuracy.png", figures / "maml_head_histograms.png"]
-    _plot_accuracy(results, paths[0])
-    _plot_histograms(results, paths[1])
+    plot_accuracy(results, paths[0])
+    plot_histograms(results, paths[1])
     return paths
 
 
@@ -239,97 +112,47 @@ def _public(result: EvaluationResult) -> dict:
     return dict(result.public(), checkpoint=Path(result.checkpoint).name)
 
 
-def write_report(
-    out: str | os.PathLike[str] = "docs/results-maml.md",
-    *,
-    checkpoints: list[Path] | None = None,
-    backends: list[str] | None = None,
-    tasks: int = 100,
-    more_tasks: int = 0,
-    more_backends: tuple[str, ...] = ("ideal", "pcm"),
-    seed: int = 0,
-    data_dir: str | os.PathLike[str] | None = None,
-    benchmark: str | os.PathLike[str] | None = None,
-) -> Path:
-    """Evaluate every checkpoint on every backend on ``tasks`` test tasks (and, if
-    ``more_tasks``, the first checkpoint and the first 4-bit one at its nearest levels on
-    ``more_backends`` on that many tasks), then write the page;
-    the saved output of ``benchmarks/bench_maml.py`` in ``benchmark`` is quoted as the speed section."""
-    out = Path(out)
-    figures = out.parent / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
-    if checkpoints is None:
-        checkpoints = [p for p in map(bundled_checkpoint, BUNDLED_MODELS) if p.is_file()]
-    registered = available_backends()
-    backends = backends or [b for b in DEFAULT_BACKENDS if b in registered]
-    specs = {spec: BackendSpec.parse(spec) for spec in [*backends, *more_backends]}
-    states = {}
-    for path in checkpoints:
-        state = load_state(path)
-        states[model_label(state["config"])] = state | {"path": str(path)}
+Variant = tuple[str, str, str]
+"""A model as evaluated: its label, its checkpoint's path, the rounding it is programmed with."""
+
+
+def _variants(states: dict[str, dict]) -> list[Variant]:
+    """Every model as trained, and each 4-bit one also as deployed at its nearest levels."""
     variants = [(label, state["path"], "stochastic") for label, state in states.items()]
-    variants += [  # a 4-bit model also as deployed at its nearest levels
+    variants += [
         (f"{label}, nearest rounding", state["path"], "nearest")
         for label, state in states.items()
         if state["config"]["bits"] == 4
     ]
-    results: dict[str, list[EvaluationResult]] = {}
-    for label, path, rounding in variants:
-        results[label] = [
-            evaluate_checkpoint(
-                path,
-                backend=specs[spec][0],
-                backend_config=specs[spec][1],
-                tasks=tasks,
-                seed=seed,
-                data_dir=data_dir,
-                rounding=rounding,
-            )
-            for spec in backends
-        ]
+    return variants
 
-    larger = []
-    if more_tasks:
-        first_4bit = [v for v in variants if v[2] == "nearest"][:1]
-        for label, path, rounding in [variants[0], *first_4bit]:
-            for spec in [b for b in more_backends if specs[b][0] in registered]:
-                name, config = specs[spec]
-                r = evaluate_checkpoint(
-                    path,
-                    backend=name,
-                    backend_config=config,
-                    tasks=more_tasks,
-                    seed=seed,
-                    data_dir=data_dir,
-                    rounding=rounding,
-                )
-                larger.append((label, r))
 
-    raw = {label: [_public(r) for r in rows] for label, rows in results.items()}
-    _plot_training(states, figures / "maml_loss.png")
-    _plot_accuracy(raw, figures / "maml_accuracy.png")
-    _plot_histograms(raw, figures / "maml_head_histograms.png")
-    raw["more_tasks"] = [dict(_public(r), model=label) for label, r in larger]
-    atomic_write_bytes(out.with_suffix(".json"), json.dumps(raw, indent=1).encode())
-
-    command = (
-        shlex.join(["l2l", "maml", *sys.argv[sys.argv.index("report") :]])
-        if "report" in sys.argv
-        else "l2l maml report"
+def _evaluate(
+    variant: Variant,
+    spec: tuple[str, dict],
+    tasks: int,
+    seed: int,
+    data_dir: str | os.PathLike[str] | None,
+) -> EvaluationResult:
+    """One model on one backend (``spec``: its name and options)."""
+    _, path, rounding = variant
+    name, config = spec
+    return evaluate_checkpoint(
+        path,
+        backend=name,
+        backend_config=config,
+        tasks=tasks,
+        seed=seed,
+        data_dir=data_dir,
+        rounding=rounding,
     )
+
+
+def _training_table(states: dict[str, dict]) -> list[str]:
+    """One row per checkpoint: its schedule, final loss, held-out accuracy and commands."""
     lines = [
-        "# MAML few-shot Omniglot: results",
-        "",
-        (
-            f"Generated by `{command}` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, "
-            f"{_machine()}. Raw numbers: [`{out.with_suffix('.json').name}`]({out.with_suffix('.json').name}). "
-            f"Test tasks: {tasks} unrotated 5-way 5-shot tasks (5 queries per class) of the evaluation "
-            f"alphabets, seed {seed}; every backend sees the same tasks."
-        ),
-        "",
-        "## Meta-training",
-        "",
-        "| model | iterations | meta-batch | seed | wall time | final train loss (last 100 it.) | held-out acc. (last) | commands |",
+        "| model | iterations | meta-batch | seed | wall time | final train loss (last 100 it.) "
+        "| held-out acc. (last) | commands |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for label, state in states.items():
@@ -353,37 +176,74 @@ def write_report(
             f"| {label} | {state['iteration']:,} | {cfg['meta_batch']} | {cfg['seed']} | "
             f"{state['elapsed_s'] / 60:.0f} min | {final} | {last_val} | {cmds} |"
         )
-    lines += [
+    return lines
+
+
+def _accuracy_table(rows: list[tuple[str, EvaluationResult]]) -> list[str]:
+    """One row per model and backend: accuracy after each update, devices per update."""
+    lines = [
+        "| model | backend | tasks | "
+        + " | ".join(f"step {s}" for s in range(5))
+        + " | devices/update |",
+        "|---|---|---|" + "---|" * 6,
+    ]
+    for label, r in rows:
+        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
+        lines.append(
+            f"| {label} | {r.label} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
+        )
+    return lines
+
+
+def _command() -> str:
+    """The report's command line as run (as ``l2l maml report`` when called from Python)."""
+    if "report" not in sys.argv:
+        return "l2l maml report"
+    return shlex.join(["l2l", "maml", *sys.argv[sys.argv.index("report") :]])
+
+
+def _page(
+    out: Path,
+    states: dict[str, dict],
+    rows: list[tuple[str, EvaluationResult]],
+    tasks: int,
+    seed: int,
+    benchmark: str | os.PathLike[str] | None,
+) -> list[str]:
+    """The page's lines: the checkpoints, the accuracy tables, the figures, the protocol."""
+    raw_name = out.with_suffix(".json").name
+    return [
+        "# MAML few-shot Omniglot: results",
+        "",
+        (
+            f"Generated by `{_command()}` on {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC, "
+            f"{_machine()}. Raw numbers: [`{raw_name}`]({raw_name}). "
+            f"Test tasks: {tasks} unrotated 5-way 5-shot tasks (5 queries per class) of the "
+            f"evaluation alphabets, seed {seed}; every backend sees the same tasks."
+        ),
+        "",
+        "## Meta-training",
+        "",
+        *_training_table(states),
         "",
         "![meta-training loss](figures/maml_loss.png)",
         "",
         "## Accuracy after each on-chip update",
         "",
         (
-            "Query accuracy (%, mean ± 95 % interval over tasks) after 0–4 delta-rule updates of the "
-            "dense head on the hardware; devices = PCM devices re-programmed per update (mean)."
+            "Query accuracy (%, mean ± 95 % interval over tasks) after 0–4 delta-rule updates of "
+            "the dense head on the hardware; devices = PCM devices re-programmed per update (mean)."
         ),
         "",
-        "| model | backend | tasks | "
-        + " | ".join(f"step {s}" for s in range(5))
-        + " | devices/update |",
-        "|---|---|---|" + "---|" * 6,
-    ]
-    rows = [(label, r) for label, rs in results.items() for r in rs] + larger
-    for label, r in rows:
-        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
-        lines.append(
-            f"| {label} | {r.label} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
-        )
-    lines += [
+        *_accuracy_table(rows),
         "",
         "![accuracy per update](figures/maml_accuracy.png)",
         "",
         "## The head's weights before and after each update",
         "",
         (
-            "Fractions of the 280 head weights (as read back from the cores) in five equal bins of "
-            "w / max|w|, averaged over tasks."
+            "Fractions of the 280 head weights (as read back from the cores) in five equal bins "
+            "of w / max|w|, averaged over tasks."
         ),
         "",
         "![head weight histograms](figures/maml_head_histograms.png)",
@@ -391,11 +251,65 @@ def write_report(
         *quoted_benchmark(
             benchmark,
             "Speed of meta-training",
-            "Seconds per meta-iteration, the batched path against a plain per-task loop in the same "
-            "run, and the fraction of this machine's measured matmul FLOP rate each reaches, as "
-            "printed by `benchmarks/bench_maml.py` (its first lines give the machine, threads and load):",
+            "Seconds per meta-iteration, the batched path against a plain per-task loop in the "
+            "same run, and the fraction of this machine's measured matmul FLOP rate each reaches, "
+            "as printed by `benchmarks/bench_maml.py` (its first lines give the machine, threads "
+            "and load):",
         ),
         PROTOCOL,
     ]
-    atomic_write_bytes(out, ("\n".join(lines) + "\n").encode())
+
+
+def write_report(
+    out: str | os.PathLike[str] = "docs/results-maml.md",
+    *,
+    checkpoints: list[Path] | None = None,
+    backends: list[str] | None = None,
+    tasks: int = 100,
+    more_tasks: int = 0,
+    more_backends: tuple[str, ...] = ("ideal", "pcm"),
+    seed: int = 0,
+    data_dir: str | os.PathLike[str] | None = None,
+    benchmark: str | os.PathLike[str] | None = None,
+) -> Path:
+    """Evaluate every checkpoint on every backend on ``tasks`` test tasks (and, if
+    ``more_tasks``, the first checkpoint and the first 4-bit one at its nearest levels on
+    ``more_backends`` on that many tasks), then write the page; the saved output of
+    ``benchmarks/bench_maml.py`` in ``benchmark`` is quoted as the speed section."""
+    out = Path(out)
+    figures = out.parent / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    if checkpoints is None:
+        checkpoints = [p for p in map(bundled_checkpoint, BUNDLED_MODELS) if p.is_file()]
+    registered = available_backends()
+    backends = backends or [b for b in DEFAULT_BACKENDS if b in registered]
+    specs = {spec: BackendSpec.parse(spec) for spec in [*backends, *more_backends]}
+    states = {}
+    for path in checkpoints:
+        state = load_state(path)
+        states[model_label(state["config"])] = state | {"path": str(path)}
+    variants = _variants(states)
+    results = {
+        v[0]: [_evaluate(v, specs[spec], tasks, seed, data_dir) for spec in backends]
+        for v in variants
+    }
+    larger = []
+    if more_tasks:
+        first_4bit = [v for v in variants if v[2] == "nearest"][:1]
+        larger = [
+            (v[0], _evaluate(v, specs[spec], more_tasks, seed, data_dir))
+            for v in [variants[0], *first_4bit]
+            for spec in more_backends
+            if specs[spec][0] in registered
+        ]
+
+    raw = {label: [_public(r) for r in rows] for label, rows in results.items()}
+    plot_training(states, figures / "maml_loss.png")
+    plot_accuracy(raw, figures / "maml_accuracy.png")
+    plot_histograms(raw, figures / "maml_head_histograms.png")
+    raw["more_tasks"] = [dict(_public(r), model=label) for label, r in larger]
+    atomic_write_bytes(out.with_suffix(".json"), json.dumps(raw, indent=1).encode())
+    rows = [(label, r) for label, rs in results.items() for r in rs] + larger
+    page = _page(out, states, rows, tasks, seed, benchmark)
+    atomic_write_bytes(out, ("\n".join(page) + "\n").encode())
     return out
