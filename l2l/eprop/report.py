@@ -16,6 +16,7 @@ import torch
 
 from l2l.eprop.checkpoint import BUNDLED, commands_of, read_checkpoint
 from l2l.eprop.evaluate import SOFTWARE, EvaluationResult, evaluate
+from l2l.eprop.figures import write_figures
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
 from nmhw import available_backends
@@ -32,114 +33,6 @@ STUDY = {  # SPEC §4, 4 test trajectories
 }
 
 
-def _figures(
-    results: dict[str, EvaluationResult], history: dict[str, list[float]], out: Path
-) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    names = []
-    soft = results[SOFTWARE]
-    hw_name = "pcm" if "pcm" in results else next((b for b in results if b != SOFTWARE), SOFTWARE)
-    hw = results[hw_name]
-    steps = torch.arange(soft.tasks.omega.shape[1])
-
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
-    for j, joint in enumerate(("base", "shoulder")):
-        for col, (label, omega) in enumerate(
-            (("before the update", soft.omega_before), ("after the update", soft.omega_after))
-        ):
-            ax = axes[j, col]
-            ax.plot(steps, soft.tasks.omega[0, :, j], "k", lw=2, label="target")
-            ax.plot(steps, omega[0, :, j], label="software")
-            hw_omega = hw.omega_before if col == 0 else hw.omega_after
-            ax.plot(steps, hw_omega[0, :, j], "--", label=hw_name)
-            ax.set_title(f"{joint}, {label}")
-            ax.set_ylabel("ω [rad/s]")
-    for ax in axes[1]:
-        ax.set_xlabel("step [ms]")
-    axes[0, 0].legend()
-    fig.tight_layout()
-    fig.savefig(out / "eprop_velocities.png", dpi=110)
-    plt.close(fig)
-    names.append("eprop_velocities.png")
-
-    fig = plt.figure(figsize=(11, 5))
-    for k, (label, paths) in enumerate(
-        (("before the update", "paths_before_m"), ("after the update", "paths_m"))
-    ):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        target = soft.tasks.position_m[0] * 100
-        ax.plot(*target.T, "k", lw=2, label="target")
-        ax.plot(*(getattr(soft, paths)["kinematic"][0] * 100).T, label="software")
-        ax.plot(*(getattr(hw, paths)["kinematic"][0] * 100).T, "--", label=hw_name)
-        ax.plot(
-            *(getattr(hw, paths)["physical"][0] * 100).T, ":", label=f"simulated robot ({hw_name})"
-        )
-        ax.set_title(label)
-        ax.set_xlabel("x [cm]")
-        ax.set_ylabel("y [cm]")
-        ax.set_zlabel("z [cm]")
-    fig.axes[0].legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "eprop_trajectories.png", dpi=110)
-    plt.close(fig)
-    names.append("eprop_trajectories.png")
-
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    scale = hw.weights_before.abs().max()
-    bins = torch.linspace(-1, 1, 6)
-    for label, w in (("before", hw.weights_before), ("after", hw.weights_after)):
-        values = (w / scale).flatten().clamp(-1, 1)
-        hist = torch.histc(values, bins=5, min=-1, max=1) / values.numel()
-        centres = (bins[:-1] + bins[1:]) / 2
-        axes[0].bar(
-            (centres + (-0.08 if label == "before" else 0.08)).tolist(),
-            hist.tolist(),
-            width=0.16,
-            label=label,
-        )
-        sorted_v = values.sort().values
-        axes[1].plot(sorted_v.tolist(), torch.linspace(0, 1, len(sorted_v)).tolist(), label=label)
-    change = (hw.weights_after - hw.weights_before).flatten()
-    axes[2].hist((change[change != 0] / scale).numpy(), bins=60)
-    axes[2].set_yscale("log")
-    axes[2].set_xlabel("change of the re-programmed weights (normalised)")
-    axes[0].set_xlabel("normalised weight (5 bins)")
-    axes[0].set_ylabel("fraction")
-    axes[1].set_xlabel("normalised weight")
-    axes[1].set_ylabel("cumulative fraction")
-    for ax in axes[:2]:
-        ax.legend()
-    fig.suptitle(
-        f"trainee θ (input + recurrent) on {hw_name}, before and after the one-shot update"
-    )
-    fig.tight_layout()
-    fig.savefig(out / "eprop_weights.png", dpi=110)
-    plt.close(fig)
-    names.append("eprop_weights.png")
-
-    if history.get("iteration"):
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-        axes[0].plot(history["iteration"], history["loss"])
-        axes[0].set_yscale("log")
-        axes[0].set_ylabel("meta-loss")
-        axes[1].plot(history["iteration"], history["rmse_base"], label="base")
-        axes[1].plot(history["iteration"], history["rmse_shoulder"], label="shoulder")
-        axes[1].set_ylabel("ω RMSE after update [rad/s]")
-        axes[1].legend()
-        for ax in axes:
-            ax.set_xlabel("outer iteration")
-        fig.tight_layout()
-        fig.savefig(out / "eprop_training.png", dpi=110)
-        plt.close(fig)
-        names.append("eprop_training.png")
-    return names
-
-
 def _pm(t: torch.Tensor, digits: int) -> str:
     std = float(t.std(unbiased=len(t) > 1))
     return f"{float(t.mean()):.{digits}f} ± {std:.{digits}f}"
@@ -148,8 +41,9 @@ def _pm(t: torch.Tensor, digits: int) -> str:
 def _table(results: dict[str, EvaluationResult]) -> list[str]:
     rows = [
         (
-            "| run | ω RMSE base [rad/s] | ω RMSE shoulder [rad/s] | end effector, kinematic arm [cm] "
-            "| end effector, simulated robot [cm] | devices re-programmed per update |"
+            "| run | ω RMSE base [rad/s] | ω RMSE shoulder [rad/s] "
+            "| end effector, kinematic arm [cm] | end effector, simulated robot [cm] "
+            "| devices re-programmed per update |"
         ),
         "|---|---|---|---|---|---|",
     ]
@@ -180,7 +74,8 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
             f"{before[1]:.3f} rad/s (base / shoulder), against {target[0]:.3f} / {target[1]:.3f} "
             f"rad/s for an arm that does not move at all (the targets' RMS); it commands an ω RMS "
             f"of {moved[0]:.3f} / {moved[1]:.3f} rad/s, {moved[0] / target[0]:.0%} / "
-            f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target (the trainee sees only the clock)."
+            f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target "
+            "(the trainee sees only the clock)."
         ),
     ]
     return rows
@@ -231,9 +126,10 @@ def _authors_section(
         "## The authors' released weights, in our code",
         "",
         (
-            f"`{authors}`, written by `l2l eprop import ../shared/authors-checkpoints/robot-eprop.pickle "
-            f"--out {authors}` (their binary code, 249 steps), on the same {trajectories} held-out "
-            f"targets. Their own code gives {AUTHORS_IN_THEIR_CODE}."
+            f"`{authors}`, written by `l2l eprop import "
+            f"../shared/authors-checkpoints/robot-eprop.pickle --out {authors}` (their binary "
+            f"code, 249 steps), on the same {trajectories} held-out targets. Their own code gives "
+            f"{AUTHORS_IN_THEIR_CODE}."
         ),
         "",
         *_table(results),
@@ -249,6 +145,130 @@ def _recipes_section(recipes: str | os.PathLike[str] | None) -> list[str]:
         "as printed by `benchmarks/eprop_recipes.py` (its first line gives the run's size):",
     )
     return section + (["![eprop_recipes.png](figures/eprop_recipes.png)", ""] if section else [])
+
+
+def _command(source: Path, trajectories: int, seed: int) -> str:
+    """The report's command line as run (its essentials when called from Python)."""
+    if Path(sys.argv[0]).name == "l2l":
+        return shlex.join(["l2l", *sys.argv[1:]])
+    return f"l2l eprop report --checkpoint {source} --trajectories {trajectories} --seed {seed}"
+
+
+def _checkpoint_section(state: dict, source: Path, encoding: str) -> list[str]:
+    """Which checkpoint, how it was trained, and the study's full schedule."""
+    config = state["config"]
+    try:
+        shown = source.resolve().relative_to(Path.cwd())
+    except ValueError:
+        shown = source
+    commands = command_history(commands_of(state), 0, "")
+    return [
+        "## The checkpoint",
+        "",
+        f"- file: `{shown}`; meta-trained by "
+        + ", then ".join(format_command(c) for c in commands),
+        (
+            f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch "
+            f"{config['batch']} ({state['iteration'] * config['batch']:,} trajectories), "
+            f"{state['wall_time_s'] / 3600:.2f} h of training wall time (2-core CPU dev machine "
+            "shared with other jobs, 1 torch thread)"
+        ),
+        f"- position code of the LSG's input: **{encoding}**"
+        + (
+            " (16 one-hot regions per axis, the text's code)"
+            if encoding == "onehot"
+            else " (the authors' 16-bit code)"
+        ),
+        (
+            "- the study's schedule is 100,000 iterations × 90 trajectories: "
+            "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --threads 1 --bf16-moments "
+            "--run-dir runs/eprop-study` (its checkpoint is committed there, so a fresh machine "
+            "resumes it) (100,000 × the batch-90 seconds per iteration of the speed section "
+            "below; resumable; `torchrun --nproc-per-node N $(which l2l) eprop train …` splits "
+            "each batch over processes)"
+        ),
+        "",
+    ]
+
+
+def _results_section(
+    results: dict[str, EvaluationResult], state: dict, trajectories: int, seed: int
+) -> list[str]:
+    """The table of the held-out targets, and how far this checkpoint is from the study's."""
+    return [
+        f"## One-shot learning of {trajectories} held-out targets (seed {seed})",
+        "",
+        (
+            "Mean ± std over trajectories; per trajectory the RMSE over its 250 steps. Targets are "
+            "redrawn when they would leave the joint limits (SPEC §4a [interp]), so every target "
+            "is executable. On each backend the trainee's θ_in and θ_rec (5 + 250 rows × 250 "
+            "columns) sit on one core, both 250 ms runs use the core, and only changed cells are "
+            "re-programmed for the update."
+        ),
+        "",
+        *_table(results),
+        "",
+        (
+            "The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
+            f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's "
+            f"iterations (at a batch of {state['config']['batch']} instead of 90), so compare the "
+            "trend, not the endpoint."
+        ),
+        "",
+    ]
+
+
+def _figures_section(figures: list[str]) -> list[str]:
+    return [
+        "## Figures",
+        "",
+        *[f"![{n}](figures/{n})" for n in figures],
+        "",
+        (
+            "- `eprop_velocities.png`: target angular velocities of the first held-out trajectory "
+            "with the trainee's output before and after the one-shot update (software and "
+            "hardware; the study's Fig. 3e)."
+        ),
+        (
+            "- `eprop_trajectories.png`: the end effector's 3-D path — target, software, "
+            "hardware, and the simulated physical arm executing the hardware's commands (the "
+            "study's Fig. 3f)."
+        ),
+        (
+            "- `eprop_weights.png`: the trainee's weights as the core holds them before and after "
+            "the update (first trajectory), normalised to the largest |w|, in five bins, "
+            "cumulatively, and the changes of the re-programmed cells."
+        ),
+        "- `eprop_training.png`: meta-loss and ω RMSE after the update during meta-training.",
+        "",
+    ]
+
+
+INTERPRETATIONS = [
+    "## Interpretations made here",
+    "",
+    (
+        "- Kinematics, target generator (Wiener increments N(0, 0.065²), periodic Hann window of "
+        "120 steps normalised to sum 1, integration step 0.01, base ±130°, shoulder ±70°) as in "
+        "SPEC §4a. Hann padding: ⌊M/2⌋ = 60 zeros in front, the reversed last 59 values behind."
+    ),
+    (
+        "- Position code: a one-hot neuron (and the clock) fires every 10th step (100 Hz), in "
+        "phase with the clock; the workspace box that is split into 16 regions per axis is the "
+        "range the tip reaches within the joint limits."
+    ),
+    (
+        "- Each trial starts from rest (v = z = 0, readout 0) in both runs. The LSG always runs "
+        "in software on the host; the update uses the spikes and ψ of the hardware run."
+    ),
+    (
+        "- The simulated physical arm is a damped second-order joint model (ω_n = 8 rad/s, "
+        "ζ = 0.7, each command held 250 ms, 12-bit encoders) — a model of settling, not a fit to "
+        "the real arm."
+    ),
+    "",
+]
+"""The page's last section: where the study leaves room, what this code chose."""
 
 
 def write_report(
@@ -272,109 +292,24 @@ def write_report(
     registered = available_backends()
     chosen = backends or [b for b in DEFAULT_BACKENDS if b in registered]
     results = _evaluate_all(source, chosen, trajectories, seed, device)
-    figures = _figures(results, state.get("history", {}), output.parent / "figures")
-    encoding = results[SOFTWARE].encoding
-    config = state["config"]
-    command = (
-        shlex.join(["l2l", *sys.argv[1:]])
-        if Path(sys.argv[0]).name == "l2l"
-        else (f"l2l eprop report --checkpoint {source} --trajectories {trajectories} --seed {seed}")
-    )
-    try:
-        shown = source.resolve().relative_to(Path.cwd())
-    except ValueError:
-        shown = source
+    figures = write_figures(results, state.get("history", {}), output.parent / "figures")
     lines = [
         "# Natural e-prop: one-shot robot-arm learning — results",
         "",
         (
-            f"Generated by `{command}` on {platform.node() or 'this machine'} "
-            f"(torch {torch.__version__}, {torch.get_num_threads()} CPU thread(s)). "
+            f"Generated by `{_command(source, trajectories, seed)}` on "
+            f"{platform.node() or 'this machine'} (torch {torch.__version__}, "
+            f"{torch.get_num_threads()} CPU thread(s)). "
             "Machine: 2-core CPU dev machine, torch CPU build."
         ),
         "",
-        "## The checkpoint",
-        "",
-        f"- file: `{shown}`; meta-trained by "
-        + ", then ".join(format_command(c) for c in command_history(commands_of(state), 0, "")),
-        (
-            f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch {config['batch']} "
-            f"({state['iteration'] * config['batch']:,} trajectories), {state['wall_time_s'] / 3600:.2f} h of "
-            "training wall time (2-core CPU dev machine shared with other jobs, 1 torch thread)"
-        ),
-        f"- position code of the LSG's input: **{encoding}**"
-        + (
-            " (16 one-hot regions per axis, the text's code)"
-            if encoding == "onehot"
-            else " (the authors' 16-bit code)"
-        ),
-        (
-            "- the study's schedule is 100,000 iterations × 90 trajectories: "
-            "`l2l eprop train --iterations 100000 --batch 90 --seed 0 --threads 1 --bf16-moments --run-dir runs/eprop-study` (its checkpoint is committed there, so a fresh machine resumes it) "
-            "(100,000 × the batch-90 seconds per iteration of the speed section below; resumable; "
-            "`torchrun --nproc-per-node N $(which l2l) eprop train …` splits each batch over processes)"
-        ),
-        "",
-        f"## One-shot learning of {trajectories} held-out targets (seed {seed})",
-        "",
-        (
-            "Mean ± std over trajectories; per trajectory the RMSE over its 250 steps. Targets are redrawn "
-            "when they would leave the joint limits (SPEC §4a [interp]), so every target is executable. "
-            "On each backend the trainee's θ_in and θ_rec (5 + 250 rows × 250 columns) sit on one core, "
-            "both 250 ms runs use the core, and only changed cells are re-programmed for the update."
-        ),
-        "",
-        *_table(results),
-        "",
-        (
-            "The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
-            f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's iterations "
-            f"(at a batch of {config['batch']} instead of 90), so compare the trend, not the endpoint."
-        ),
-        "",
-        "## Figures",
-        "",
-        *[f"![{n}](figures/{n})" for n in figures],
-        "",
-        (
-            "- `eprop_velocities.png`: target angular velocities of the first held-out trajectory with the "
-            "trainee's output before and after the one-shot update (software and hardware; the study's Fig. 3e)."
-        ),
-        (
-            "- `eprop_trajectories.png`: the end effector's 3-D path — target, software, hardware, and the "
-            "simulated physical arm executing the hardware's commands (the study's Fig. 3f)."
-        ),
-        (
-            "- `eprop_weights.png`: the trainee's weights as the core holds them before and after the "
-            "update (first trajectory), normalised to the largest |w|, in five bins, cumulatively, and the "
-            "changes of the re-programmed cells."
-        ),
-        "- `eprop_training.png`: meta-loss and ω RMSE after the update during meta-training.",
-        "",
+        *_checkpoint_section(state, source, results[SOFTWARE].encoding),
+        *_results_section(results, state, trajectories, seed),
+        *_figures_section(figures),
         *_authors_section(authors, chosen, trajectories, seed, device),
         *_recipes_section(recipes),
         *_speed(benchmark),
-        "## Interpretations made here",
-        "",
-        (
-            "- Kinematics, target generator (Wiener increments N(0, 0.065²), periodic Hann window of 120 "
-            "steps normalised to sum 1, integration step 0.01, base ±130°, shoulder ±70°) as in SPEC §4a. "
-            "Hann padding: ⌊M/2⌋ = 60 zeros in front, the reversed last 59 values behind."
-        ),
-        (
-            "- Position code: a one-hot neuron (and the clock) fires every 10th step (100 Hz), in phase "
-            "with the clock; the workspace box that is split into 16 regions per axis is the range the tip "
-            "reaches within the joint limits."
-        ),
-        (
-            "- Each trial starts from rest (v = z = 0, readout 0) in both runs. The LSG always runs in "
-            "software on the host; the update uses the spikes and ψ of the hardware run."
-        ),
-        (
-            "- The simulated physical arm is a damped second-order joint model (ω_n = 8 rad/s, ζ = 0.7, "
-            "each command held 250 ms, 12-bit encoders) — a model of settling, not a fit to the real arm."
-        ),
-        "",
+        *INTERPRETATIONS,
     ]
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text("\n".join(lines))
