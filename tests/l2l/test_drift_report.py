@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from l2l.drift import report
+from l2l.drift import figure, report, runs
 from l2l.maml.evaluate import bundled_checkpoint
 
 
@@ -30,13 +30,13 @@ def test_page_tables_figure_and_runs(page):
     assert "| 32-bit + noise 0.06 | batch norm frozen | 1 day | no |" in text
     assert "| 32-bit + noise 0.06 | head as old as the body | 0 | — |" in text
     assert "| first run in software | 1 day | yes |" in text
-    assert (page.parent / "figures" / report.FIGURE).stat().st_size > 10_000
-    runs = json.loads(page.with_suffix(".json").read_text())["runs"]
+    assert (page.parent / "figures" / figure.FIGURE).stat().st_size > 10_000
+    saved = json.loads(page.with_suffix(".json").read_text())["runs"]
     # 3 runs (0; 1 day corrected and not) of MAML as deployed, frozen and aged head, of e-prop as
     # deployed and first run in software; the pcm-only ablations do not run on ideal
-    assert len(runs) == 15
+    assert len(saved) == 15
     assert all(
-        r["age"]["backend_drifts"] is False for r in runs.values()
+        r["age"]["backend_drifts"] is False for r in saved.values()
     )  # ideal: age changes nothing
 
 
@@ -46,7 +46,7 @@ def test_reuse_runs_nothing_again(page, omniglot_dir, monkeypatch):
         raise AssertionError("a finished run was evaluated again")
 
     before = page.read_text()
-    monkeypatch.setattr(report, "_evaluate", fail)
+    monkeypatch.setattr(runs, "evaluate_run", fail)
     again = report.write_report(
         page,
         maml_checkpoints=[bundled_checkpoint()],
