@@ -1,6 +1,6 @@
 """Figures of the ``pcm`` backend for ``docs/pcm.md``; prints the numbers behind them.
 
-    python -m backends.pcm.figures --out docs/figures [--seed 0]
+    python benchmarks/pcm_figures.py --out docs/figures [--seed 0]
 
 * ``pcm_programming_error.png`` — polarity conductance after program-and-verify minus its target,
   against the target, with the published σ_prog, for both presets;
@@ -67,9 +67,8 @@ def programming_error(out: Path, seed: int) -> list[str]:
             centers.append(float((lo + hi) / 2 * p.g_max_uS))
             measured.append(float(err[sel].std()))
             mid = (lo + hi) / 2
-            lines.append(
-                f"| {name} | {float(mid):.2f} | {measured[-1]:.3f} | {float(p.prog_sigma_uS(mid)):.3f} |"
-            )
+            fit = float(p.prog_sigma_uS(mid))
+            lines.append(f"| {name} | {float(mid):.2f} | {measured[-1]:.3f} | {fit:.3f} |")
         ax.plot(centers, measured, "o", color="tab:red", label="measured σ per bin")
         ax.plot(centers, [-m for m in measured], "o", color="tab:red")
         ax.set(
