@@ -51,7 +51,8 @@ def _grads(model: nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
 
 
 def test_batched_tasks_equal_tasks_run_alone():
-    """Per-task batch norm in the batched path: same meta-loss and meta-gradient as a per-task loop."""
+    """Per-task batch norm in the batched path: same meta-loss and meta-gradient as a per-task
+    loop."""
     torch.manual_seed(0)
     model = OmniglotCNN()
     batch = _batch(tasks=2)

@@ -46,8 +46,9 @@ def test_evaluate_json(run_dir, capsys):
 
 def test_a_4bit_model_from_a_float_one_at_nearest_levels(run_dir, tmp_path, capsys):
     out = tmp_path / "run4"
-    train = ["maml", "train", "--bits", "4", "--out", str(out), "--meta-batch", "2", "--val-every", "0",
-             "--init-from", str(run_dir / "checkpoint.pt"), "--no-progress", "--iterations"]  # fmt: skip
+    train = ["maml", "train", "--bits", "4", "--out", str(out), "--meta-batch", "2",
+             "--val-every", "0", "--init-from", str(run_dir / "checkpoint.pt"), "--no-progress",
+             "--iterations"]  # fmt: skip
     assert main([*train, "1"]) == 0
     assert main([*train, "2"]) == 0  # the same command again resumes the fine-tuned run
     capsys.readouterr()
