@@ -17,7 +17,7 @@ import torch
 from l2l.authors import read_authors_weights
 from l2l.eprop.checkpoint import FORMAT, bundle
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
-from l2l.eprop.train import TrainConfig
+from l2l.eprop.train import TrainConfig, untrained_state
 from l2l.provenance import ImportedWeights
 from l2l.training import command_history
 from nmhw.errors import StateError
@@ -57,13 +57,7 @@ def authors_state(path: str | os.PathLike[str]) -> dict[str, Any]:
         "config": config.model_dump(),
         "command": "",
         "commands": [],
-        "trainee": trainee.state_dict(),
-        "lsg": lsg.state_dict(),
-        "optimizer": None,
-        "iteration": 0,
-        "wall_time_s": 0.0,
-        "history": {},
-        "task_rng": None,
+        **untrained_state(trainee, lsg),
     }
 
 

@@ -22,6 +22,15 @@ FORMAT = "l2l.eprop.checkpoint/1"
 BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_onehot.pt"
 """The meta-trained checkpoint that ships with the package."""
 
+RECIPE_FIELDS = (
+    "alif_threshold_gradient",
+    "lsg_readout_init",
+    "clamp_angles_in_loss",
+    "adam_eps",
+    "bf16_backward",
+    "bf16_moments",
+)
+"""The training config's recipe fields (the authors' options and our speed-ups), shown together."""
 LEGACY_RECIPE = {
     "lr_from_iteration": 0,
     "alif_threshold_gradient": True,
@@ -56,17 +65,7 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
             k: config.get(k) for k in ("lr", "lr_from_iteration", "lr_decay", "lr_decay_every")
         },
         "task": config.get("task"),
-        "recipe": {
-            k: config.get(k)
-            for k in (
-                "alif_threshold_gradient",
-                "lsg_readout_init",
-                "clamp_angles_in_loss",
-                "adam_eps",
-                "bf16_backward",
-                "bf16_moments",
-            )
-        },
+        "recipe": {k: config.get(k) for k in RECIPE_FIELDS},
         "resumable": state.get("optimizer") is not None,
         "commands": commands_of(state),
         "imported_from": config.get("imported_from"),

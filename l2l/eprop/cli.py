@@ -8,6 +8,7 @@ import json
 import torch
 
 from l2l.drift import add_age_options
+from l2l.eprop.checkpoint import RECIPE_FIELDS
 from nmhw.cli.options import add_backend_options, backend_config
 
 
@@ -194,12 +195,7 @@ CONFIG_OPTIONS = (
     "lr_decay_every",
     "seed",
     "checkpoint_every_s",
-    "alif_threshold_gradient",
-    "lsg_readout_init",
-    "clamp_angles_in_loss",
-    "adam_eps",
-    "bf16_backward",
-    "bf16_moments",
+    *RECIPE_FIELDS,
 )
 """The train options that map one to one onto TrainConfig fields."""
 

@@ -102,7 +102,13 @@ class TrainConfig(BaseModel):
 def _initial_state(config: TrainConfig) -> dict[str, Any]:
     g = torch.Generator().manual_seed(config.seed)
     trainee = Trainee(g)
-    lsg = LearningSignalGenerator(g, readout_init=config.lsg_readout_init)
+    return untrained_state(
+        trainee, LearningSignalGenerator(g, readout_init=config.lsg_readout_init)
+    )
+
+
+def untrained_state(trainee: Trainee, lsg: LearningSignalGenerator) -> dict[str, Any]:
+    """A run's state before its first iteration, around the given networks."""
     return {
         "trainee": trainee.state_dict(),
         "lsg": lsg.state_dict(),

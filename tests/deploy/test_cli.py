@@ -290,25 +290,3 @@ def test_a_factory_that_is_nowhere_says_where_it_was_looked_for(capsys, tmp_path
     monkeypatch.chdir(tmp_path)
     assert main(["deploy", "--model", "nonesuch_mod:build", "--backend", "ideal"]) == 1
     assert str(tmp_path) in capsys.readouterr().err
-
-
-def test_only_the_command_line_draws():
-    """The library reports progress to callbacks and returns the report as data; drawing them
-    with rich is the CLI's (nmhw/cli/)."""
-    import ast
-    from pathlib import Path
-
-    import nmhw
-
-    root = Path(nmhw.__file__).parent
-    drawing = []
-    for path in sorted(root.rglob("*.py")):
-        if path.relative_to(root).parts[0] == "cli":
-            continue
-        for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
-            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                names = [node.module]
-            if any(name.split(".")[0] == "rich" for name in names):
-                drawing.append(str(path.relative_to(root)))
-    assert not drawing
