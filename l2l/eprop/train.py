@@ -154,6 +154,11 @@ def train(
         state, source = _initial_state(config), None
     if source and state.get("config", {}).get("task") != config.task.model_dump():
         log.warning("task_settings_differ", checkpoint=source)
+    inherited = state.get("config", {}).get("imported_from")
+    if config.imported_from is None and inherited is not None:  # fine-tuned released weights
+        config = config.model_copy(
+            update={"imported_from": ImportedWeights.model_validate(inherited)}
+        )
     iteration, wall = int(state["iteration"]), float(state["wall_time_s"])
     if config.lr_from_iteration is None:
         config = config.model_copy(

@@ -43,6 +43,18 @@ def test_import_maps_the_six_arrays_and_records_semantics_and_source(robot, tmp_
     assert info["recipe"]["alif_threshold_gradient"] is False
 
 
+def test_training_from_imported_weights_keeps_their_source(robot, tmp_path):
+    """A run started from the authors' bundle, and its resume, still say where it began."""
+    out = tmp_path / "authors.pt"
+    assert main(["eprop", "import", str(robot), "--out", str(out)]) == 0
+    source = read_checkpoint(out)["config"]["imported_from"]
+    run = ["eprop", "train", "--run-dir", str(tmp_path / "run"), "--batch", "1", "--no-progress"]
+    assert main([*run, "--iterations", "1", "--init-from", str(out)]) == 0
+    assert main([*run, "--iterations", "2"]) == 0  # a resume without --init-from
+    state = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["iteration"] == 2 and state["config"]["imported_from"] == source
+
+
 def test_imported_weights_learn_in_one_shot_in_software(robot, tmp_path):
     """Their weights in our code: one update takes the arm from barely moving to the target."""
     out = tmp_path / "authors.pt"
