@@ -51,6 +51,10 @@ class DistributedContext:
         return self.world_size > 1
 
 
+SINGLE_PROCESS = DistributedContext()
+"""The context of a run without torch.distributed: rank 0 of 1, collectives on the CPU."""
+
+
 def init_distributed(device: str | torch.device) -> DistributedContext:
     """Join the process group that ``torchrun`` describes in the environment (gloo on CPU, NCCL
     on CUDA); a plain single-process run gets a context of one. A bare ``cuda`` becomes this
@@ -126,7 +130,7 @@ class Checkpointer:
     """Atomic, resumable training checkpoints at one path (only rank 0 writes)."""
 
     def __init__(
-        self, path: str | os.PathLike[str], ctx: DistributedContext = DistributedContext()
+        self, path: str | os.PathLike[str], ctx: DistributedContext = SINGLE_PROCESS
     ) -> None:
         self.path = Path(path)
         self.ctx = ctx
@@ -151,7 +155,7 @@ class GracefulStop:
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
-    def __init__(self, ctx: DistributedContext = DistributedContext()) -> None:
+    def __init__(self, ctx: DistributedContext = SINGLE_PROCESS) -> None:
         self.ctx = ctx
         self.signal: str | None = None
         self._previous: dict[int, Any] = {}
@@ -186,7 +190,7 @@ class GracefulStop:
 
 
 def progress_reporter(
-    callback: ProgressCallback | None, ctx: DistributedContext = DistributedContext()
+    callback: ProgressCallback | None, ctx: DistributedContext = SINGLE_PROCESS
 ) -> ProgressCallback:
     """``callback`` on rank 0; elsewhere, or without one, a callback that does nothing."""
     if callback is None or not ctx.is_main:
