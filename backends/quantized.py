@@ -32,7 +32,7 @@ class QuantizedCore(SimulatedCore):
         self.step = torch.zeros(self.shape, dtype=torch.float32, device=self.device)
 
     def describe(self):
-        return self._description(weight_bits=self.config.weight_bits)
+        return self.make_description(weight_bits=self.config.weight_bits)
 
     def _program(self, weights, rows, cols, mask):
         top = 2 ** (self.config.weight_bits - 1) - 1

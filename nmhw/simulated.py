@@ -39,7 +39,7 @@ STATE_FORMAT = "nmhw.core/1"
 class SimulatedCore(MVMCore):
     """A core whose array lives in this process. Subclass it, set ``name``, ``Config``,
     ``state_tensors`` (names of tensor attributes that ``state_dict`` must save) and the four
-    ``_`` methods; override ``describe`` (through :meth:`_description`) unless it is exact."""
+    ``_`` methods; override ``describe`` (through :meth:`make_description`) unless it is exact."""
 
     state_tensors: ClassVar[tuple[str, ...]] = ()
 
@@ -87,9 +87,9 @@ class SimulatedCore(MVMCore):
     # ------------------------------------------------------------------ description
     def describe(self) -> CoreDescription:
         """An exact core that does not drift; a backend that is not overrides this."""
-        return self._description()
+        return self.make_description()
 
-    def _description(self, **capabilities: Any) -> CoreDescription:
+    def make_description(self, **capabilities: Any) -> CoreDescription:
         """This core's description: its backend and shape, and ``capabilities`` (bits, drift,
         devices per cell) where they differ from ``CoreDescription``'s defaults."""
         return CoreDescription(
@@ -222,8 +222,7 @@ class SimulatedCore(MVMCore):
                 f"damaged {self.name} core state, or one from another nmhw version "
                 f"({type(exc).__name__}: {exc})"
             ) from None
-        if not (np.isfinite(time_s) and time_s >= 0):
-            raise StateError(f"state entry 'time_s' must be finite and >= 0, got {time_s}")
+        _check_entry_types(state)
         shape = (config.rows, config.cols)
         arrays = (target, programmed)
         if not all(isinstance(t, torch.Tensor) and tuple(t.shape) == shape for t in arrays):
@@ -269,3 +268,27 @@ class SimulatedCore(MVMCore):
             f"<{type(self).__name__} {self.name!r} {self.config.rows}x{self.config.cols} "
             f"t={self._time_s:g}s>"
         )
+
+
+_STATE_TENSOR_DTYPES = {"generator": torch.uint8, "target": torch.float32, "programmed": torch.bool}
+
+
+def _check_entry_types(state: Mapping[str, Any]) -> None:
+    """The entries' types, checked before any is used: a state file or a network peer may hold
+    anything (``nmhw serve`` loads clients' states)."""
+    for key, dtype in _STATE_TENSOR_DTYPES.items():
+        t = state.get(key)
+        if not isinstance(t, torch.Tensor) or t.dtype != dtype:
+            raise StateError(
+                f"state entry {key!r} must be a {dtype} tensor of the configured shape"
+            )
+    stats = state.get("stats")
+    if not isinstance(stats, dict) or not all(type(v) in (int, float) for v in stats.values()):
+        raise StateError("state entry 'stats' must map counter names to numbers")
+    time_s = state.get("time_s")
+    if (
+        type(state.get("seed")) is not int
+        or type(time_s) not in (int, float)
+        or not 0 <= time_s < np.inf
+    ):
+        raise StateError("state entries 'seed' (an int) and 'time_s' (finite, >= 0) are required")

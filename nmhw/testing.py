@@ -148,6 +148,12 @@ class CoreConformance:
         assert len(ys) == 3 and all(y.shape == (6, c) for y in ys)
         assert torch.equal(core.output_gain, before)
         assert relative_error(ys[1], x @ w) <= self.rtol(core)  # gain 1: the backend's range
+        per_column = core.matvec_at_gains(x, [torch.ones(c)], rows=(0, r), cols=(0, c))
+        assert relative_error(per_column[0], x @ w) <= self.rtol(core)
+        for bad in (0.0, float("nan"), torch.ones(c + 1)):  # refused as set_output_gain does
+            with pytest.raises(CoreInputError):
+                core.matvec_at_gains(x, [bad], rows=(0, r), cols=(0, c))
+        assert torch.equal(core.output_gain, before)
 
     def test_output_gain_is_checked_and_kept_in_the_state(self, make_core, tmp_path):
         core = make_core(seed=3)

@@ -40,6 +40,10 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         (lambda s: {**s, "stats": 7}, DAMAGED),
         (lambda s: {**s, "seed": "x"}, DAMAGED),
         (lambda s: {**s, "target": None}, "shape"),
+        (
+            lambda s: {**s, "programmed": s["programmed"].float()},
+            "'programmed' must be a torch.bool",
+        ),
         (lambda s: {**s, "output_gain": torch.ones(7)}, "output_gain"),
         (lambda s: {**s, "output_gain": torch.zeros(8)}, "output_gain"),
         (lambda s: {**s, "output_gain": torch.full((8,), float("inf"))}, "output_gain"),
@@ -57,6 +61,7 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         "int-stats",
         "str-seed",
         "target-not-a-tensor",
+        "float-programmed",
         "short-gain",
         "zero-gain",
         "inf-gain",

@@ -21,7 +21,7 @@ class PairCore(SimulatedCore):
         self.weights = torch.zeros(self.shape)
 
     def describe(self):
-        return self._description(devices_per_cell=2)
+        return self.make_description(devices_per_cell=2)
 
     def _program(self, weights, rows, cols, mask):
         self.weights[rows, cols] = torch.where(mask, weights, self.weights[rows, cols])

@@ -141,7 +141,7 @@ class PCMConfig(CoreConfig):
     read_noise_draws: Literal["auto", "table", "fresh"] = Field(
         "auto",
         description="table: each MVM takes its normal draws from a window at a random "
-        "offset of a per-core table (see backends/pcm/core.py); fresh: new torch.randn draws; "
+        "offset of a per-core table (see backends/pcm/noise.py); fresh: new torch.randn draws; "
         "auto: table on CPU, where torch's serial normal generator would dominate an MVM, "
         "else fresh",
     )

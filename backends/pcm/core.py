@@ -55,8 +55,7 @@ from backends.pcm import cost, device, kernels
 from backends.pcm.config import ADC_BITS, DAC_BITS, PCMConfig
 from backends.pcm.noise import ReadNoiseDraws
 from nmhw import SimulatedCore
-from nmhw.core import check_batch, check_region
-from nmhw.errors import CoreInputError
+from nmhw.core import check_batch, check_gain, check_region
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
 
@@ -140,7 +139,7 @@ class PCMCore(SimulatedCore):
 
     def describe(self):
         """The study's 4 effective weight bits, the 8-bit DAC and ADC, and drift."""
-        return self._description(
+        return self.make_description(
             weight_bits=4, input_bits=DAC_BITS, output_bits=ADC_BITS, drifts=True
         )
 
@@ -321,9 +320,7 @@ class PCMCore(SimulatedCore):
         rs = check_region(rows, self.config.rows, "rows")
         cs = check_region(cols, self.config.cols, "cols")
         xt, squeeze = check_batch(x, rs)
-        gains = [float(g) for g in gains]
-        if not all(g > 0 and g < float("inf") for g in gains):
-            raise CoreInputError(f"gains must be finite and positive, got {gains}")
+        gains = [check_gain(g, cs).to(self.device) for g in gains]  # as set_output_gain checks
         out_device, xt = xt.device, xt.to(self.device)
         eff, dtype = self._effective(), self._array_dtype(xt.shape[0])
         ratios = [g / self._output_gain[cs] for g in gains]  # per column: new gain / current

@@ -21,12 +21,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, SecretStr, ValidationError, field_validator, model_validator
 
 from backends.remote.connection import Connection
 from nmhw import CoreConfig, CoreDescription, MVMCore, ProgramReport
 from nmhw.core import Region, check_batch, check_gain, check_matrix, check_region
 from nmhw.errors import ConfigError
+from nmhw.remote.errors import ProtocolError
 from nmhw.remote.keys import load_curve_keys, read_token_file
 from nmhw.remote.protocol import Hello
 
@@ -135,7 +136,19 @@ class RemoteCore(MVMCore):
     ) -> tuple[CoreDescription, RemoteConfig]:
         """The hosted core's description, and ``config`` with its index and shape (refused if the
         shape asked for disagrees)."""
-        d = CoreDescription.model_validate(server.descriptions[index])
+        given = server.descriptions[index] if index < len(server.descriptions) else {}
+        # every field is required on the wire but devices_per_cell, which servers before it had
+        # not sent (all theirs were 4): a description that omits bits must not pass as exact
+        missing = sorted(set(CoreDescription.model_fields) - {"devices_per_cell"} - set(given))
+        if missing:
+            raise ProtocolError(
+                f"{config.url} describes core {index} without {missing}: not an nmhw server of a "
+                "compatible version"
+            )
+        try:
+            d = CoreDescription.model_validate(given)
+        except ValidationError as exc:
+            raise ProtocolError(f"{config.url} describes core {index} badly: {exc}") from None
         for field in ("rows", "cols"):
             if field in config.model_fields_set and getattr(config, field) != getattr(d, field):
                 raise ConfigError(

@@ -25,7 +25,7 @@ from l2l.eprop.networks import Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
-from nmhw.deploy import AgeReport, OnProgress
+from nmhw.deploy import AgeReport
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
 
@@ -112,7 +112,6 @@ def _hardware_episode(
     backend: str,
     seed: int,
     backend_config: dict[str, Any] | None,
-    on_progress: OnProgress | None,
     drift_s: float,
     drift_correct: bool,
     first_run: str,
@@ -134,7 +133,6 @@ def _hardware_episode(
         calibration=u_range,
         calibrate_outputs=False,
         backend_config=backend_config or {},
-        on_progress=on_progress,
     )
     layer = getattr(chip.model, LAYER)
 
@@ -183,7 +181,6 @@ def evaluate(
     device: str = "cpu",
     backend_config: dict[str, Any] | None = None,
     arms: Mapping[str, Robot] | None = None,
-    on_progress: OnProgress | None = None,
     drift_s: float = 0.0,
     drift_correct: bool = True,
     first_run: str = "chip",
@@ -202,7 +199,7 @@ def evaluate(
     if first_run not in FIRST_RUNS:
         raise ValueError(f"first_run must be one of {FIRST_RUNS}, got {first_run!r}")
     if trajectories < 1:
-        raise ValueError(f"--trajectories must be at least 1, got {trajectories}")
+        raise ValueError(f"trajectories must be at least 1, got {trajectories}")
     state = read_checkpoint(checkpoint or BUNDLED)
     task_config = TaskConfig(**state["config"]["task"])
     trainee, lsg = networks_from(state)
@@ -229,7 +226,6 @@ def evaluate(
                 name,
                 seed,
                 config,
-                on_progress,
                 drift_s,
                 drift_correct,
                 first_run,

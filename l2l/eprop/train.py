@@ -168,7 +168,7 @@ def train(
         log.warning(
             "bf16_not_native",
             device=str(dev),
-            advice="this device has no native bfloat16 matmuls; --no-bf16-backward is faster here",
+            advice="this device has no native bfloat16 matmuls; bf16_backward=False is faster here",
         )
     trainee, lsg = networks_from(state)
     lsg.group = replace(lsg.group, threshold_gradient=config.alif_threshold_gradient)

@@ -12,7 +12,7 @@ from l2l.drift import add_age_options
 from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS
-from nmhw.cli.options import add_backend_options, backend_config
+from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
 
@@ -219,19 +219,20 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     _threads(args)
     backend, options = BackendSpec.parse(args.backend)
-    result = evaluate_checkpoint(
-        args.checkpoint,
-        backend=backend,
-        tasks=args.tasks,
-        seed=args.seed,
-        cores=args.cores,
-        backend_config=backend_config(args, options),
-        data_dir=args.data_dir,
-        rounding=args.rounding,
-        draw=args.draw,
-        drift_s=args.drift_s,
-        drift_correct=args.drift_correct,
-    )
+    with deploy_flag_hints():
+        result = evaluate_checkpoint(
+            args.checkpoint,
+            backend=backend,
+            tasks=args.tasks,
+            seed=args.seed,
+            cores=args.cores,
+            backend_config=backend_config(args, options),
+            data_dir=args.data_dir,
+            rounding=args.rounding,
+            draw=args.draw,
+            drift_s=args.drift_s,
+            drift_correct=args.drift_correct,
+        )
     print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
     return 0
 

@@ -11,17 +11,15 @@ one JSON object on stdout.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-from collections.abc import Iterator
 
 import torch
 from rich.console import Console
 
 from nmhw.cli.display import ProgressBars, print_report
-from nmhw.cli.options import add_backend_options, backend_config
+from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.constants import DEFAULT_CORES
-from nmhw.deploy import DeployError, deploy, load_model
+from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel, exported_batch
 from nmhw.deploy.report import mapping_report
@@ -154,28 +152,11 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
     return default_batch(shape, batch, args.seed), default_batch(shape, batch, args.seed + 1)
 
 
-FLAGS = {"cores": "--cores {}", "trust_pickle": "--trust-pickle", "factory": "--model {}"}
-"""The flag of each deploy parameter that an error may name as its fix (``DeployError.fix``)."""
-
-
-@contextlib.contextmanager
-def _flag_hints() -> Iterator[None]:
-    """A deploy error whose fix is a parameter names the parameter's flag too."""
-    try:
-        yield
-    except DeployError as exc:
-        if exc.fix is None or exc.fix[0] not in FLAGS:
-            raise
-        name, value = exc.fix
-        flag = FLAGS[name].format(value)
-        raise type(exc)(f"{exc} (on the command line: {flag})", exc.fix) from None
-
-
 def run(args: argparse.Namespace) -> int:
     if args.save:
         check_writable(args.save, "--save")  # before any core is programmed
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
-    with _flag_hints():
+    with deploy_flag_hints():
         loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
         calibration, check = _batches(args, loaded)
         backend, options = BackendSpec.parse(args.backend)

@@ -1,19 +1,22 @@
-"""Backend options on the command line: ``KEY=VALUE`` pairs and ``NAME:KEY=VALUE,...`` specs.
+"""Backend options on the command line: ``--backend NAME[:KEY=VALUE,...]`` and its options.
 
-One syntax for every command that names a backend, so ``nmhw deploy --backend-option
-preset=pcmlike`` and ``l2l maml report --backends pcm:preset=pcmlike`` mean the same thing.
-Values are read as JSON when they parse (numbers, booleans), else kept as strings. Commands that
-take one backend take its options as ``--backend-option KEY=VALUE`` (repeatable, see
-:func:`add_backend_options`); ``--backend-config JSON``, an older spelling of ``nmhw serve`` and
-``l2l maml evaluate``, is kept as an alias for now.
+The syntax itself — ``KEY=VALUE`` pairs read as JSON when they parse, ``NAME:KEY=VALUE,...``
+specs — is the library's (:class:`nmhw.registry.BackendSpec`, ``parse_backend_options``), so
+``nmhw deploy --backend-option preset=pcmlike`` and ``l2l maml report --backends
+pcm:preset=pcmlike`` mean the same thing. Commands that take one backend take its options as
+``--backend-option KEY=VALUE`` (repeatable, see :func:`add_backend_options`); ``--backend-config
+JSON``, an older spelling of ``nmhw serve`` and ``l2l maml evaluate``, is kept as an alias.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 from typing import Any
 
+from nmhw.deploy import DeployError
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, local_backends, parse_backend_options
 
@@ -69,3 +72,21 @@ def backend_config(args: argparse.Namespace, spec_options: dict[str, Any]) -> di
             )
         config.update(given)
     return {**config, **parse_backend_options(args.backend_option, what="--backend-option")}
+
+
+FLAGS = {"cores": "--cores {}", "trust_pickle": "--trust-pickle", "factory": "--model {}"}
+"""The flag of each deploy parameter that an error may name as its fix (``DeployError.fix``),
+in every command that deploys (``nmhw deploy``, ``l2l maml evaluate``)."""
+
+
+@contextlib.contextmanager
+def deploy_flag_hints() -> Iterator[None]:
+    """A deploy error whose fix is a parameter names the parameter's flag too."""
+    try:
+        yield
+    except DeployError as exc:
+        if exc.fix is None or exc.fix[0] not in FLAGS:
+            raise
+        name, value = exc.fix
+        flag = FLAGS[name].format(value)
+        raise type(exc)(f"{exc} (on the command line: {flag})", exc.fix) from None

@@ -160,22 +160,21 @@ class DeployedChip:
         return reports
 
     def calibrate_output_gains(
-        self, batch: torch.Tensor, *, on_progress: OnProgress | None = None
+        self,
+        batch: torch.Tensor,
+        *,
+        on_progress: OnProgress | None = None,
+        recorded: bool = False,
     ) -> dict[str, list[float]]:
         """Measure every fragment's output gain on ``batch`` (model inputs) and set it on its
         core (``calibration.calibrate_output_gains``); the gains, per layer. ``deploy`` does this
-        when given a calibration batch; call it again after the weights changed a lot."""
-        return self._calibrate_output_gains(
-            torch.as_tensor(batch, dtype=torch.float32), on_progress
-        )
-
-    def _calibrate_output_gains(
-        self, batch: torch.Tensor, on_progress: OnProgress | None, *, recorded: bool = False
-    ) -> dict[str, list[float]]:
+        when given a calibration batch; call it again after the weights changed a lot.
+        ``recorded``: the layers' inputs for this batch were recorded by the input calibration
+        just before (``deploy``'s single pass), so the batch is not run again."""
         gains = calibrate_output_gains(
             self.model,
             list(self._layers.values()),
-            batch,
+            torch.as_tensor(batch, dtype=torch.float32),
             recorded=recorded,
             static_batch=self.static_batch,
             on_progress=on_progress,
@@ -242,7 +241,7 @@ class DeployedChip:
     def close(self) -> None:
         """Stop the worker threads and close the cores that hold a connection (remote ones)."""
         self._executor.close()
-        _close_cores(self.cores)
+        close_cores(self.cores)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
@@ -303,7 +302,7 @@ class AgeReport(BaseModel):
         return f"aged {self.drift_s:g} s after programming ({what}); clock {self.chip_time_s:g} s"
 
 
-def _close_cores(cores: Sequence[MVMCore]) -> None:
+def close_cores(cores: Sequence[MVMCore]) -> None:
     """Close every core (a remote core's connection; others hold nothing)."""
     for core in cores:
         core.close()

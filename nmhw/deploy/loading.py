@@ -114,7 +114,7 @@ def import_factory(spec: str) -> Callable[[], nn.Module]:
     directory)."""
     module_name, sep, attr = spec.partition(":")
     if not sep or not module_name or not attr:
-        raise ModelLoadError(f"factory {spec!r}: write it as package.module:function")
+        raise ModelLoadError(f"factory {spec!r}: write it as package.module:function", FACTORY)
     try:
         with _importable_from_cwd():
             obj: Any = importlib.import_module(module_name)
@@ -122,10 +122,11 @@ def import_factory(spec: str) -> Callable[[], nn.Module]:
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as exc:
         raise ModelLoadError(
-            f"factory {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})"
+            f"factory {spec!r}: cannot import it ({exc}; looked on sys.path and in {os.getcwd()})",
+            FACTORY,
         ) from None
     if not callable(obj):
-        raise ModelLoadError(f"factory {spec!r} is not callable")
+        raise ModelLoadError(f"factory {spec!r} is not callable", FACTORY)
     return obj
 
 
@@ -137,11 +138,12 @@ def build_from_factory(spec: str) -> nn.Module:
         model = factory()
     except Exception as exc:  # noqa: BLE001 - user code: report whatever it raised in one line
         raise ModelLoadError(
-            f"factory {spec!r} failed when called with no arguments ({type(exc).__name__}: {exc})"
+            f"factory {spec!r} failed when called with no arguments ({type(exc).__name__}: {exc})",
+            FACTORY,
         ) from None
     if not isinstance(model, nn.Module):
         raise ModelLoadError(
-            f"factory {spec!r} returned a {type(model).__name__}, not a torch.nn.Module"
+            f"factory {spec!r} returned a {type(model).__name__}, not a torch.nn.Module", FACTORY
         )
     return model
 

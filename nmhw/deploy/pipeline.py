@@ -19,7 +19,7 @@ from torch import nn
 from nmhw.constants import DEFAULT_CORES
 from nmhw.core import MVMCore
 from nmhw.deploy.calibration import calibrate
-from nmhw.deploy.chip import STATE_FORMAT, DeployedChip, _close_cores
+from nmhw.deploy.chip import STATE_FORMAT, DeployedChip, close_cores
 from nmhw.deploy.loading import build_from_factory, exported_from_bytes
 from nmhw.deploy.mapping import Mapping, plan_mapping
 from nmhw.deploy.parsing import parse
@@ -71,7 +71,7 @@ def _assemble(
         ]
         hw_model = rewrite(parsed, built)
     except BaseException:
-        _close_cores(cores)
+        close_cores(cores)
         raise
     return hw_model, built, cores, mapping, executor
 
@@ -83,8 +83,8 @@ def deploy(
     seed: int | None = 0,
     calibration: torch.Tensor | None = None,
     backend_config: dict[str, Any] | None = None,
-    on_progress: OnProgress | None = None,
     *,
+    on_progress: OnProgress | None = None,
     calibrate_outputs: bool = True,
     parallel: bool = True,
     source: dict[str, str] | None = None,
@@ -121,7 +121,7 @@ def deploy(
             )
         reports = chip.program(on_progress=on_progress)
         if batch is not None and calibrate_outputs:
-            chip._calibrate_output_gains(batch, on_progress, recorded=True)
+            chip.calibrate_output_gains(batch, on_progress=on_progress, recorded=True)
     except BaseException:
         chip.close()
         raise
@@ -180,7 +180,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
                 None if scales is None else {int(k): float(v) for k, v in scales.items()}
             )
     except BaseException as exc:
-        _close_cores(cores)
+        close_cores(cores)
         if isinstance(exc, (KeyError, TypeError, ValueError, RuntimeError)):
             raise StateError(
                 f"{path}: corrupt deployed-chip file ({type(exc).__name__}: {str(exc)[:200]})"

@@ -11,7 +11,6 @@ nothing about sockets.
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -86,7 +85,7 @@ class HostedCores:
                 except StateError as exc:
                     raise StateError(
                         f"cannot restore core {i} from {path}: {exc}. Serve the backend and config "
-                        "it was saved with, or use another --state-dir"
+                        "it was saved with, or use another state_dir"
                     ) from None
                 restored.append(i)
         extra = sorted(
@@ -191,7 +190,6 @@ class HostedCores:
     def _load_state(core: MVMCore, a: LoadStateArgs, tensors: list[torch.Tensor]) -> None:
         """Load a client's state, all or nothing: a state that fails halfway is rolled back."""
         state = decode_tree(a.state, tensors)
-        _check_state_types(state)
         before = core.state_dict()
         try:
             core.load_state_dict(state)
@@ -206,25 +204,3 @@ def _core_index(path: Path) -> int | None:
     """The ``i`` of a ``core-<i>.pt`` file name (None for a name of another form)."""
     digits = path.stem.removeprefix("core-")
     return int(digits) if digits.isascii() and digits.isdigit() else None
-
-
-_STATE_TENSOR_DTYPES = {"generator": torch.uint8, "target": torch.float32, "programmed": torch.bool}
-
-
-def _check_state_types(state: dict[str, Any]) -> None:
-    """The types ``SimulatedCore.load_state_dict`` takes on trust; a state from the network is
-    checked."""
-    for key, dtype in _STATE_TENSOR_DTYPES.items():
-        t = state.get(key)
-        if not isinstance(t, torch.Tensor) or t.dtype != dtype:
-            raise StateError(f"state entry {key!r} must be a {dtype} tensor")
-    stats = state.get("stats")
-    if not isinstance(stats, dict) or not all(type(v) in (int, float) for v in stats.values()):
-        raise StateError("state entry 'stats' must map counter names to numbers")
-    time_s = state.get("time_s")
-    if (
-        type(state.get("seed")) is not int
-        or type(time_s) not in (int, float)
-        or not 0 <= time_s < math.inf
-    ):
-        raise StateError("state entries 'seed' (an int) and 'time_s' (finite, >= 0) are required")

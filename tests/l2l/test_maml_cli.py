@@ -116,6 +116,14 @@ def test_report_replot_draws_the_histograms_as_a_readable_grid(tmp_path):
     assert (tmp_path / "figures" / "maml_accuracy.png").is_file()
 
 
+def test_too_few_cores_name_the_parameter_and_its_flag(run_dir, capsys):
+    ckpt = run_dir / "checkpoint.pt"
+    argv = ["maml", "evaluate", "--checkpoint", str(ckpt), "--tasks", "1", "--cores", "1"]
+    capsys.readouterr()
+    assert main(argv) == 1
+    assert "cores=2 (on the command line: --cores 2)" in capsys.readouterr().err
+
+
 def test_evaluate_on_an_aged_chip_records_the_age(run_dir, capsys):
     args = ["maml", "evaluate", "--backend", "pcm", "--checkpoint", str(run_dir / "checkpoint.pt"),
             "--tasks", "1", "--drift-s", "3600", "--no-drift-correct", "--json"]  # fmt: skip

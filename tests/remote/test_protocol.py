@@ -90,6 +90,31 @@ def test_descriptions_in_hello_hold_the_fields_of_core_description_and_read_back
     ]
 
 
+@pytest.mark.parametrize("left_out", ["output_bits", "drifts"])
+def test_a_hosted_description_without_its_bits_is_refused_not_taken_as_exact(left_out):
+    """The description's defaults (exact, no drift) are for simulations that say nothing; a
+    server must say everything, or a client would plan a drifting 8-bit core as an exact one."""
+    from backends.remote.core import RemoteConfig, RemoteCore
+
+    full = nmhw.create_core("pcm", seed=0, rows=8, cols=4).describe().model_dump()
+    given = {k: v for k, v in full.items() if k != left_out}
+    hello = Hello(
+        protocol=PROTOCOL_VERSION,
+        cores=1,
+        descriptions=[given],
+        max_message_bytes=LIMIT,
+        persistent=False,
+    )
+    config = RemoteConfig(url="127.0.0.1:5555", token="t" * 43)
+    with pytest.raises(ProtocolError, match=left_out):
+        RemoteCore._fit(config, 0, hello)
+    old_server = {k: v for k, v in full.items() if k != "devices_per_cell"}  # it sent no count
+    described, _ = RemoteCore._fit(
+        config, 0, hello.model_copy(update={"descriptions": [old_server]})
+    )
+    assert described.devices_per_cell == 4 and not described.exact
+
+
 @pytest.mark.parametrize(
     "bad", [object(), {1: 2}, {"$array": 0}, torch.zeros(2, dtype=torch.complex64)]
 )

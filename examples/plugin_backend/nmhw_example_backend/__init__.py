@@ -29,7 +29,7 @@ class NoisyCore(SimulatedCore):
 
     def describe(self):
         # Not exact: tells planners and the conformance kit to expect noise.
-        return self._description(output_bits=32)
+        return self.make_description(output_bits=32)
 
     def _program(self, weights, rows, cols, mask):
         self.weights[rows, cols] = torch.where(mask, weights, self.weights[rows, cols])
