@@ -71,6 +71,12 @@ def _spike_matrix(
     )
 
 
+TRAJECTORIES_PER_CHUNK = 16
+"""Trajectories whose own recurrent weights (250 × 250 for the trainee's second run, 250 KB each)
+the backward pass takes through all steps together: they fit in cache, a batch of 90 does not
+(3.6× faster there on the dev machine's AMD EPYC, `torch.bmm` alone)."""
+
+
 class _SpikingRun(torch.autograd.Function):
     """Forward: the neuron equations for all T steps. Backward, with
     q_t = ∂L/∂z_t·ψ_t + ∂L/∂ψ_t·ψ'_t:
@@ -160,50 +166,60 @@ class _SpikingRun(torch.autograd.Function):
                 -DAMPENING / v_th**2
             )
         grad_current = torch.empty_like(zs)
-        delta = delta_b = None  # dL/dv_{t+1}, dL/db_{t+1}
-        for t in range(steps - 1, -1, -1):
-            if delta is None:
-                g = (
-                    grad_z[t].clone(memory_format=torch.contiguous_format)
-                    if grad_z is not None
-                    else zs.new_zeros(batch, n)
-                )
-            else:
-                if shared and ctx.bf16_backward:
-                    g = torch.mm(delta.to(w_t.dtype), w_t).to(delta.dtype)
-                    if grad_z is not None:
-                        g.add_(grad_z[t])
-                elif shared:
+        # Per-trajectory weights go through the steps a chunk of trajectories at a time, so the
+        # chunk's matrices stay in cache across the steps (the whole batch's do not fit).
+        chunk = batch if shared else TRAJECTORIES_PER_CHUNK
+        for start in range(0, batch, chunk):
+            rows = slice(start, min(start + chunk, batch))
+            w_rows = w_t if shared else w_t[rows]
+            delta = delta_b = None  # dL/dv_{t+1}, dL/db_{t+1}
+            for t in range(steps - 1, -1, -1):
+                if delta is None:
                     g = (
-                        torch.mm(delta, w_t)
-                        if grad_z is None
-                        else torch.addmm(grad_z[t], delta, w_t)
+                        grad_z[t, rows].clone(memory_format=torch.contiguous_format)
+                        if grad_z is not None
+                        else zs.new_zeros(rows.stop - rows.start, n)
                     )
                 else:
-                    g = torch.bmm(delta.unsqueeze(1), w_t).squeeze(1)
-                    if grad_z is not None:
-                        g.add_(grad_z[t])
-                g.sub_(delta, alpha=v_th)
-                if delta_b is not None:
-                    g[:, ada].addcmul_(bs[t + 1], delta[:, ada], value=-beta).add_(delta_b)
-            q = g.mul_(psi[t])
-            if slope_term is not None:
-                q.add_(slope_term[t])
-            delta = (
-                grad_current[t].copy_(q)
-                if delta is None
-                else torch.add(q, delta, alpha=alpha, out=grad_current[t])
-            )
-            if bs is not None:
-                # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset
-                # z_{t−1}·A_t
-                new_b = (
-                    q[:, ada].clone() if group.threshold_gradient else torch.zeros_like(q[:, ada])
+                    if shared and ctx.bf16_backward:
+                        g = torch.mm(delta.to(w_rows.dtype), w_rows).to(delta.dtype)
+                        if grad_z is not None:
+                            g.add_(grad_z[t, rows])
+                    elif shared:
+                        g = (
+                            torch.mm(delta, w_rows)
+                            if grad_z is None
+                            else torch.addmm(grad_z[t, rows], delta, w_rows)
+                        )
+                    else:
+                        g = torch.bmm(delta.unsqueeze(1), w_rows).squeeze(1)
+                        if grad_z is not None:
+                            g.add_(grad_z[t, rows])
+                    g.sub_(delta, alpha=v_th)
+                    if delta_b is not None:
+                        g[:, ada].addcmul_(bs[t + 1, rows], delta[:, ada], value=-beta).add_(
+                            delta_b
+                        )
+                q = g.mul_(psi[t, rows])
+                if slope_term is not None:
+                    q.add_(slope_term[t, rows])
+                delta = (
+                    grad_current[t, rows].copy_(q)
+                    if delta is None
+                    else torch.add(q, delta, alpha=alpha, out=grad_current[t, rows])
                 )
-                if t > 0:
-                    new_b.addcmul_(zs[t - 1, :, ada], delta[:, ada])
-                new_b.mul_(-beta)
-                delta_b = new_b if delta_b is None else new_b.add_(delta_b, alpha=rho)
+                if bs is not None:
+                    # ∂L/∂b_t: through the spike's threshold (q_t, unless stopped) and the reset
+                    # z_{t−1}·A_t
+                    new_b = (
+                        q[:, ada].clone()
+                        if group.threshold_gradient
+                        else torch.zeros_like(q[:, ada])
+                    )
+                    if t > 0:
+                        new_b.addcmul_(zs[t - 1, rows, ada], delta[:, ada])
+                    new_b.mul_(-beta)
+                    delta_b = new_b if delta_b is None else new_b.add_(delta_b, alpha=rho)
         grad_w = None
         if ctx.needs_input_grad[1]:
             grad_w = _spike_outer_sum(spikes, grad_current[1:], w_rec.shape)

@@ -7,7 +7,7 @@ from l2l.eprop.eligibility import leaky_filter
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.neurons import NeuronGroup, no_autapses
-from l2l.eprop.recurrent import simulate, spiking_run
+from l2l.eprop.recurrent import TRAJECTORIES_PER_CHUNK, simulate, spiking_run
 from l2l.eprop.reference import straightforward_episode
 from l2l.eprop.task import TaskConfig, sample_tasks
 
@@ -52,14 +52,20 @@ def test_fast_episode_gradients_match_autograd_through_plain_loop(seed):
 
 
 @pytest.mark.parametrize(
-    "per_trajectory,adaptive,threshold_gradient",
-    [(False, 0, True), (True, 0, True), (False, 5, True), (False, 5, False)],
+    "per_trajectory,adaptive,threshold_gradient,batch",
+    [
+        (False, 0, True, 3),
+        (True, 0, True, 3),
+        (False, 5, True, 3),
+        (False, 5, False, 3),
+        (True, 5, False, TRAJECTORIES_PER_CHUNK + 3),  # per-trajectory weights in two chunks
+    ],
 )
-def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive, threshold_gradient):
+def test_spiking_run_backward_matches_autograd(per_trajectory, adaptive, threshold_gradient, batch):
     torch.manual_seed(0)
     group = NeuronGroup(12, v_th=0.6, n_adaptive=adaptive, threshold_gradient=threshold_gradient)
-    current = (torch.randn(3, 40, 12) * 0.8).double().requires_grad_()
-    shape = (3, 12, 12) if per_trajectory else (12, 12)
+    current = (torch.randn(batch, 40, 12) * 0.8).double().requires_grad_()
+    shape = (batch, 12, 12) if per_trajectory else (12, 12)
     w = (torch.randn(*shape) * 0.4).double().requires_grad_()
     fast = spiking_run(current, no_autapses(w), group)
     plain = simulate(
