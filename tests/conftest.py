@@ -4,6 +4,8 @@ exists."""
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,7 +13,8 @@ import torch
 
 from l2l.models import omniglot_cnn
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
 SHARED_OMNIGLOT = SHARED / "data" / "omniglot"
 
 
@@ -23,6 +26,34 @@ def authors_checkpoints() -> Path:
     if not (folder / "robot-eprop.pickle").is_file():
         pytest.skip("the authors' weights not found: place them in ../shared/authors-checkpoints")
     return folder
+
+
+@pytest.fixture(scope="session")
+def example_plugin_env(tmp_path_factory) -> dict[str, str]:
+    """An environment in which the example plugin (examples/plugin_backend) is installed, in a
+    private target directory rather than this environment, once per test session."""
+    target = tmp_path_factory.mktemp("site")
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(target),
+            str(ROOT / "examples" / "plugin_backend"),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")]),
+    }
 
 
 @pytest.fixture(scope="session")

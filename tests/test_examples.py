@@ -3,7 +3,6 @@ named in their output."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,27 +15,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def plugin_env(tmp_path_factory) -> dict[str, str]:
-    """The example plugin installed in a private directory (not this environment)."""
-    target = tmp_path_factory.mktemp("site")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(target),
-            str(ROOT / "examples" / "plugin_backend"),
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    return {**os.environ, "PYTHONPATH": str(target), "OMP_NUM_THREADS": "1", "COLUMNS": "160"}
+def plugin_env(example_plugin_env) -> dict[str, str]:
+    return {**example_plugin_env, "OMP_NUM_THREADS": "1", "COLUMNS": "160"}
 
 
 def _run(env, *argv) -> str:

@@ -3,46 +3,17 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "plugin_backend"
 
 
-@pytest.fixture(scope="module")
-def installed_example(tmp_path_factory) -> dict[str, str]:
-    """Install the example distribution into a private target directory (not this environment)."""
-    target = tmp_path_factory.mktemp("site")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "--target",
-            str(target),
-            str(EXAMPLE),
-        ],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(target), env.get("PYTHONPATH", "")])
-    return env
-
-
-def test_listed_by_nmhw_backends(installed_example):
+def test_listed_by_nmhw_backends(example_plugin_env):
     out = subprocess.run(
         [sys.executable, "-m", "nmhw", "backends", "--json"],
-        env=installed_example,
+        env=example_plugin_env,
         capture_output=True,
         text=True,
         check=True,
@@ -53,7 +24,7 @@ def test_listed_by_nmhw_backends(installed_example):
     assert "ideal" in by_name
 
 
-def test_usable_through_create_core_and_passes_conformance(installed_example):
+def test_usable_through_create_core_and_passes_conformance(example_plugin_env):
     code = (
         "import torch, nmhw\n"
         "core = nmhw.create_core('noisy', seed=0, output_noise_std=0.0, rows=8, cols=4)\n"
@@ -64,7 +35,7 @@ def test_usable_through_create_core_and_passes_conformance(installed_example):
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
-        env=installed_example,
+        env=example_plugin_env,
         capture_output=True,
         text=True,
         check=True,
@@ -72,7 +43,7 @@ def test_usable_through_create_core_and_passes_conformance(installed_example):
     assert out.strip() == "nmhw_example_backend"
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(EXAMPLE / "tests")],
-        env=installed_example,
+        env=example_plugin_env,
         capture_output=True,
         text=True,
         cwd=EXAMPLE,

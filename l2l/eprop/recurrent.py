@@ -74,7 +74,7 @@ def _spike_matrix(
 TRAJECTORIES_PER_CHUNK = 16
 """Trajectories whose own recurrent weights (250 × 250 for the trainee's second run, 250 KB each)
 the backward pass takes through all steps together: they fit in cache, a batch of 90 does not
-(3.6× faster there on the dev machine's AMD EPYC, `torch.bmm` alone)."""
+(``benchmarks/bench_eprop.py`` times the whole iteration)."""
 
 
 class _SpikingRun(torch.autograd.Function):
