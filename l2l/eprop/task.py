@@ -137,7 +137,10 @@ def position_code(position_m: torch.Tensor, encoding: str) -> torch.Tensor:
         firing = (torch.arange(steps) % CLOCK_PERIOD_STEPS == 0).to(position_m)
         code = code * firing.view(steps, 1, 1)
     elif encoding == "binary":
-        value = ((position_m + 1.0) * 2**15).floor().clamp(0, 2**16 - 1).long()
+        # Bits above the 16th are dropped, as in the authors' code: with the shoulder raised the
+        # tip's z reaches 1.18 m, whose codes are those of −1…−0.82 m, a height the arm never
+        # reaches (a saturated code would give every height above 1 m one pattern).
+        value = ((position_m + 1.0) * 2**15).floor().long() % 2**n
         bits = 2 ** torch.arange(n)  # neuron k carries bit k, least significant first (SPEC §4a)
         code = ((value.unsqueeze(-1) // bits) % 2).to(position_m.dtype)
     else:

@@ -3,7 +3,7 @@ import math
 import torch
 
 from l2l.eprop.task import TaskConfig, clock, hann_smooth, position_code, sample_tasks
-from l2l.robot import JOINT_LIMITS_RAD, forward_kinematics, within_limits
+from l2l.robot import JOINT_LIMITS_RAD, forward_kinematics, within_limits, workspace_bounds
 
 
 def test_clock_fires_five_neurons_in_turn_at_100_hz():
@@ -63,6 +63,23 @@ def test_binary_code_is_the_authors_16_bit_code():
     for c, bits in zip((0.5, -0.25, 0.0), code, strict=True):
         value = int(sum(int(b) << i for i, b in enumerate(bits)))  # neuron k carries bit k
         assert value == math.floor((c + 1) * 2**15)
+
+
+def test_binary_code_drops_bits_above_the_16th_as_the_authors_code_does():
+    """The tip's z exceeds 1 m when the shoulder is raised; their code keeps bits 0…15 of
+    ⌊(z + 1)·2^15⌋, and their released LSG was trained on that (12 % of safe targets)."""
+    z = torch.tensor([1.05, 1.176])
+    code = position_code(torch.stack([z, z, z], -1).unsqueeze(-2), "binary").view(2, 3, 16)
+    for c, bits in zip(z.tolist(), code[:, 2], strict=True):
+        value = int(sum(int(b) << i for i, b in enumerate(bits)))
+        assert value == math.floor((c + 1) * 2**15) % 2**16
+    assert not torch.equal(code[0], code[1])
+
+
+def test_the_arm_reaches_heights_whose_codes_do_not_collide():
+    lo, hi = workspace_bounds()
+    assert hi[2] > 1.0  # the code wraps for the highest positions…
+    assert hi[2] - 2.0 < lo[2]  # …onto heights below any the arm reaches
 
 
 def test_sampling_is_reproducible():
