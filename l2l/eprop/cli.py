@@ -140,6 +140,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     report.add_argument(
         "--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)"
     )
+    report.add_argument(
+        "--authors-trajectories",
+        type=int,
+        default=256,
+        help="held-out targets for the authors' weights (256; their figures need ≥ 64)",
+    )
+    report.add_argument(
+        "--authors-code",
+        help="quote this saved output of benchmarks/eprop_authors_code.py compare",
+    )
     report.add_argument("--recipes", help="quote this saved output of benchmarks/eprop_recipes.py")
     _common(report)
     report.set_defaults(func=_report)
@@ -265,6 +275,8 @@ def _report(args: argparse.Namespace) -> int:
         device=args.device,
         benchmark=args.benchmark,
         authors=args.authors,
+        authors_trajectories=args.authors_trajectories,
+        authors_code=args.authors_code,
         recipes=args.recipes,
     )
     print(f"wrote {path}")

@@ -117,8 +117,10 @@ def _authors_section(
     trajectories: int,
     seed: int,
     device: str,
+    authors_code: str | os.PathLike[str] | None,
 ) -> list[str]:
-    """The authors' released weights (a bundle of ``l2l eprop import``) on the same targets."""
+    """The authors' released weights (a bundle of ``l2l eprop import``) on held-out targets, and
+    the saved output of ``benchmarks/eprop_authors_code.py`` (their code and ours, same targets)."""
     if authors is None:
         return []
     results = _evaluate_all(authors, backends, trajectories, seed, device)
@@ -128,12 +130,19 @@ def _authors_section(
         (
             f"`{authors}`, written by `l2l eprop import "
             f"../shared/authors-checkpoints/robot-eprop.pickle --out {authors}` (their binary "
-            f"code, 249 steps), on the same {trajectories} held-out targets. Their own code gives "
-            f"{AUTHORS_IN_THEIR_CODE}."
+            f"code, 249 steps), on {trajectories} held-out targets (seed {seed}). Their own code "
+            f"gives {AUTHORS_IN_THEIR_CODE}."
         ),
         "",
         *_table(results),
         "",
+        *quoted_benchmark(
+            authors_code,
+            "Their code and ours on the same targets",
+            "Their TensorFlow code runs their model on their target generator; ours runs on "
+            "exactly those inputs (the targets and their position code), as printed by "
+            "`benchmarks/eprop_authors_code.py compare` (its docstring gives the three steps):",
+        ),
     ]
 
 
@@ -281,11 +290,14 @@ def write_report(
     device: str = "cpu",
     benchmark: str | os.PathLike[str] | None = None,
     authors: str | os.PathLike[str] | None = None,
+    authors_trajectories: int = 256,
+    authors_code: str | os.PathLike[str] | None = None,
     recipes: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Evaluate ``checkpoint`` (and the authors' imported weights, ``authors``) on software and
-    ``backends``, plot, and write the page; the saved outputs of ``benchmarks/bench_eprop.py``
-    (``benchmark``) and ``benchmarks/eprop_recipes.py`` (``recipes``) are quoted."""
+    """Evaluate ``checkpoint`` (and the authors' imported weights, ``authors``, on
+    ``authors_trajectories`` targets) on software and ``backends``, plot, and write the page; the
+    saved outputs of ``benchmarks/bench_eprop.py`` (``benchmark``), ``benchmarks/eprop_recipes.py``
+    (``recipes``) and ``benchmarks/eprop_authors_code.py`` (``authors_code``) are quoted."""
     output = Path(output)
     source = Path(checkpoint) if checkpoint else BUNDLED
     state = read_checkpoint(source)
@@ -306,7 +318,7 @@ def write_report(
         *_checkpoint_section(state, source, results[SOFTWARE].encoding),
         *_results_section(results, state, trajectories, seed),
         *_figures_section(figures),
-        *_authors_section(authors, chosen, trajectories, seed, device),
+        *_authors_section(authors, chosen, authors_trajectories, seed, device, authors_code),
         *_recipes_section(recipes),
         *_speed(benchmark),
         *INTERPRETATIONS,

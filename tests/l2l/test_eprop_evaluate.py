@@ -129,6 +129,29 @@ def test_report_writes_page_and_figures(checkpoint, tmp_path):
         assert (tmp_path / "docs" / "figures" / name).stat().st_size > 1000
 
 
+def test_report_evaluates_the_authors_weights_on_their_own_count_and_quotes_their_code(
+    checkpoint, tmp_path
+):
+    from l2l.eprop.report import write_report
+
+    compare = tmp_path / "compare.txt"
+    compare.write_text("our code,   their targets: 0.0472 / 0.0425\n")
+    page = write_report(
+        tmp_path / "results-eprop.md",
+        checkpoint=checkpoint,
+        backends=[],
+        trajectories=2,
+        authors=checkpoint,
+        authors_trajectories=3,
+        authors_code=compare,
+    )
+    text = page.read_text()
+    section = text[text.index("## The authors' released weights") :]
+    assert "on 3 held-out targets (seed 1234)" in section
+    assert "| software, after the update |" in section
+    assert "## Their code and ours on the same targets" in section and "0.0425" in section
+
+
 def test_a_real_arm_driver_plugs_in(checkpoint):
     from l2l.robot import Robot
 
