@@ -264,7 +264,10 @@ INTERPRETATIONS = [
     (
         "- Position code: a one-hot neuron (and the clock) fires every 10th step (100 Hz), in "
         "phase with the clock; the workspace box that is split into 16 regions per axis is the "
-        "range the tip reaches within the joint limits."
+        "range the tip reaches within the joint limits. Binary code: neuron k carries bit k of "
+        "⌊(c + 1)·2^15⌋ and higher bits are dropped, as in the authors' code — with the shoulder "
+        "raised the tip's z exceeds 1 m (up to 1.18 m, on about 12 % of targets) and wraps onto "
+        "the codes of heights the arm never reaches."
     ),
     (
         "- Each trial starts from rest (v = z = 0, readout 0) in both runs. The LSG always runs "
