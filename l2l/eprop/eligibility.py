@@ -58,6 +58,6 @@ def weight_change(
     eta: float = ETA,
 ) -> torch.Tensor:
     """Δθ (batch, n_in + n, n) = −η Σ_t ū_tᵀ (ψ_t ⊙ L_t) from u (B, T, n_in + n), ψ and L
-    (B, T, n)."""
+    (B, T, n); u and ψ may have batch 1 (one run shared by every trajectory)."""
     traces = leaky_filter(u, alpha)
-    return -eta * torch.bmm(traces.transpose(1, 2), psi * learning_signal)
+    return -eta * torch.matmul(traces.transpose(1, 2), psi * learning_signal)

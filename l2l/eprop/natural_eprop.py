@@ -62,13 +62,14 @@ def run_episode(
     group = trainee.group
     theta = trainee.theta()
     learning_signal, lsg_spikes = lsg(tasks.lsg_input, bf16_backward=bf16_backward)
-    batch = len(tasks)
-    first = spiking_run(
-        (x @ theta[:CLOCK_NEURONS]).expand(batch, -1, -1), theta[CLOCK_NEURONS:], group
-    )
-    delta = weight_change(presynaptic(x, first.z), first.psi, learning_signal, group.alpha)
+    # The first run sees only the clock through the shared θ, so it is the same for every
+    # trajectory: it runs once, and the gradients of all trajectories meet in its expansion.
+    shared = spiking_run((x @ theta[:CLOCK_NEURONS]).unsqueeze(0), theta[CLOCK_NEURONS:], group)
+    delta = weight_change(presynaptic(x, shared.z), shared.psi, learning_signal, group.alpha)
     theta1 = apply_update(theta, delta)
     second = spiking_run(x @ theta1[:, :CLOCK_NEURONS], theta1[:, CLOCK_NEURONS:], group)
+    batch = len(tasks)
+    first = Run(shared.z.expand(batch, -1, -1), shared.psi.expand(batch, -1, -1))
     return Episode(
         learning_signal, lsg_spikes, first, theta, theta1, second, trainee.velocities(second.z)
     )
