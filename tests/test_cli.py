@@ -1,8 +1,14 @@
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
+
+import pytest
 
 from nmhw.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_backends_json_lists_the_builtins(capsys):
@@ -27,3 +33,24 @@ def test_console_script_runs_with_json_logs():
         check=True,
     )
     assert json.loads(result.stdout)  # logs go to stderr, never into the JSON on stdout
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["-m", "nmhw", "backends"],  # drawn by rich
+        ["-m", "l2l.cli", "eprop", "info", str(REPO / "l2l/checkpoints/eprop_onehot.pt")],  # print
+    ],
+)
+def test_a_reader_that_leaves_early_ends_the_command_quietly(command):
+    """``nmhw backends | head -1``: the reader closes the pipe; exit code 1, no traceback."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader has gone before the first write
+    try:
+        result = subprocess.run(
+            [sys.executable, *command], stdout=write_end, stderr=subprocess.PIPE, text=True
+        )
+    finally:
+        os.close(write_end)
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr and "BrokenPipe" not in result.stderr

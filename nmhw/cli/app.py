@@ -1,13 +1,15 @@
 """What every nmhw-style command line shares: logging options, subcommand modules, exit codes.
 
 ``nmhw`` and ``l2l`` are both built here, so their options and error handling stay the same:
-an expected error prints one line ``PROG COMMAND: error: …`` and exits 1; Ctrl-C exits 130.
+an expected error prints one line ``PROG COMMAND: error: …`` and exits 1; Ctrl-C exits 130; a
+reader that closes the output early (``| head``) ends the command quietly with exit code 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import shlex
 import sys
 from collections.abc import Sequence
@@ -64,3 +66,7 @@ def run(
     except KeyboardInterrupt:
         print(f"{parser.prog} {args.command}: {interrupted}", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (`| head`): stop quietly, as Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the exit's final flush must not fail again
+        return 1  # as Python's documentation suggests, and as rich's console does
