@@ -126,7 +126,7 @@ def _compare(args: argparse.Namespace) -> None:
     from l2l.eprop.checkpoint import read_checkpoint
     from l2l.eprop.evaluate import networks_from
     from l2l.eprop.natural_eprop import run_episode
-    from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
+    from l2l.eprop.task import TaskBatch, TaskConfig, clock, position_code, sample_tasks
 
     torch.set_num_threads(args.threads)
     d = np.load(args.theirs)
@@ -158,11 +158,19 @@ def _compare(args: argparse.Namespace) -> None:
     print(
         f"output before the update, max |ours − theirs|: {np.abs(before - d['before']).max():.2e}"
     )
-    gap = np.abs(after - d["after"]).max((1, 2))
+    code = position_code(torch.from_numpy(d["position_m"]), "binary").numpy()
+    wrong = code != d["code"]
     print(
-        f"output after the update: {(gap < 1e-4).sum()} of {n} trajectories agree within 1e-4 "
-        f"rad/s (median max |ours − theirs| {np.median(gap):.1e}); the others differ from the "
-        f"first spike that float32 rounding moves across the threshold (largest {gap.max():.3f})"
+        f"our binary code of their positions: {wrong.any((1, 2)).sum()} of {n} trajectories "
+        f"differ from theirs ({wrong.sum()} of {wrong.size} bits)"
+    )
+    diff = np.abs(after - d["after"]).max(-1)  # (B, T)
+    gap = diff.max(1)
+    apart = np.flatnonzero(gap >= 1e-4)
+    print(
+        f"output after the update: {n - len(apart)} of {n} trajectories agree within 1e-4 "
+        f"rad/s (median max |ours − theirs| {np.median(gap):.1e}); the others part at steps "
+        f"{[int(np.argmax(diff[i] >= 1e-4)) for i in apart]} (largest {gap.max():.3f})"
     )
     print("ω RMSE after the update, base / shoulder [rad/s] (median of the shoulder):")
     print(f"  their code, their targets: {fmt(_rmse(d['after'], d['omega'])[safe])}")

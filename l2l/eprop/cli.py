@@ -265,6 +265,14 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _report(args: argparse.Namespace) -> int:
     from l2l.eprop.report import write_report
 
+    if args.authors_code and not args.authors:
+        raise ValueError(
+            "--authors-code quotes a comparison of the authors' weights: add --authors"
+        )
+    if args.authors_trajectories < 1:
+        raise ValueError(
+            f"--authors-trajectories must be at least 1, got {args.authors_trajectories}"
+        )
     _threads(args)
     path = write_report(
         args.output,

@@ -131,7 +131,12 @@ def _authors_section(
             f"`{authors}`, written by `l2l eprop import "
             f"../shared/authors-checkpoints/robot-eprop.pickle --out {authors}` (their binary "
             f"code, 249 steps), on {trajectories} held-out targets (seed {seed}). Their own code "
-            f"gives {AUTHORS_IN_THEIR_CODE}."
+            f"gives {AUTHORS_IN_THEIR_CODE}"
+            + (
+                "; their code run here on another 900 targets of their generator: the next section."
+                if authors_code
+                else "."
+            )
         ),
         "",
         *_table(results),
@@ -266,7 +271,7 @@ INTERPRETATIONS = [
         "phase with the clock; the workspace box that is split into 16 regions per axis is the "
         "range the tip reaches within the joint limits. Binary code: neuron k carries bit k of "
         "⌊(c + 1)·2^15⌋ and higher bits are dropped, as in the authors' code — with the shoulder "
-        "raised the tip's z exceeds 1 m (up to 1.18 m, on about 12 % of targets) and wraps onto "
+        "raised the tip's z exceeds 1 m (up to 1.18 m, on 12–16 % of targets) and wraps onto "
         "the codes of heights the arm never reaches."
     ),
     (

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import select
 import shlex
 import sys
 from collections.abc import Sequence
@@ -55,7 +56,9 @@ def run(
     level = args.log_level or ("info" if getattr(args, "no_progress", False) else "warning")
     configure_logging(level, json=args.log_json)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a block-buffered stdout meets a closed pipe here, not at exit
+        return code
     except ValidationError as exc:  # a command's options checked by a pydantic model
         message = f"invalid {exc.title}: {validation_summary(exc)}"
         print(f"{parser.prog} {args.command}: error: {message}", file=sys.stderr)
@@ -66,7 +69,20 @@ def run(
     except KeyboardInterrupt:
         print(f"{parser.prog} {args.command}: {interrupted}", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # the reader left (`| head`): stop quietly, as Unix tools do
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())  # the exit's final flush must not fail again
-        return 1  # as Python's documentation suggests, and as rich's console does
+    except BrokenPipeError:
+        if not _output_closed():
+            raise  # another pipe or socket broke: a real error
+        # the reader left (`| head`): stop quietly, as Unix tools do; the exit's flush must not
+        # fail again, and 1 is what Python's documentation suggests and rich's console returns
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+def _output_closed() -> bool:
+    """Whether nobody reads stdout any more (a pipe whose reader has exited polls as an error)."""
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+    except (AttributeError, OSError, ValueError):  # no poll() here: take the error as stdout's
+        return True
