@@ -138,6 +138,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     report.add_argument("--output", default="docs/results-eprop.md")
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
     report.add_argument(
+        "--study",
+        help="also evaluate the study-schedule run's checkpoint (runs/eprop-study/checkpoint.pt)",
+    )
+    report.add_argument(
         "--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)"
     )
     report.add_argument(
@@ -282,6 +286,7 @@ def _report(args: argparse.Namespace) -> int:
         seed=args.seed,
         device=args.device,
         benchmark=args.benchmark,
+        study=args.study,
         authors=args.authors,
         authors_trajectories=args.authors_trajectories,
         authors_code=args.authors_code,

@@ -151,6 +151,37 @@ def _authors_section(
     ]
 
 
+def _study_section(
+    study: str | os.PathLike[str] | None,
+    backends: list[str],
+    trajectories: int,
+    seed: int,
+    device: str,
+) -> list[str]:
+    """The study-schedule run's checkpoint on the same targets: how far it is, and how good."""
+    if study is None:
+        return []
+    state = read_checkpoint(study)
+    config = state["config"]
+    commands = command_history(commands_of(state), 0, "")
+    done = state["iteration"]
+    return [
+        "## The study-schedule run, in progress",
+        "",
+        (
+            f"`{study}`: **{done:,} of the study's 100,000 iterations** ({done / 100_000:.1%}) at "
+            f"batch {config['batch']}, {state['wall_time_s'] / 3600:.1f} h of training wall time, "
+            f"{config['task']['encoding']} code; trained by "
+            + ", then ".join(format_command(c) for c in commands)
+            + f". On the same {trajectories} held-out targets as the bundle above; it becomes "
+            "the bundle (`l2l eprop bundle`) once it beats it there."
+        ),
+        "",
+        *_table(_evaluate_all(study, backends, trajectories, seed, device)),
+        "",
+    ]
+
+
 def _recipes_section(recipes: str | os.PathLike[str] | None) -> list[str]:
     section = quoted_benchmark(
         recipes,
@@ -297,12 +328,14 @@ def write_report(
     seed: int = 1234,
     device: str = "cpu",
     benchmark: str | os.PathLike[str] | None = None,
+    study: str | os.PathLike[str] | None = None,
     authors: str | os.PathLike[str] | None = None,
     authors_trajectories: int = 256,
     authors_code: str | os.PathLike[str] | None = None,
     recipes: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Evaluate ``checkpoint`` (and the authors' imported weights, ``authors``, on
+    """Evaluate ``checkpoint`` (and the study run's ``study`` on the same targets, and the
+    authors' imported weights, ``authors``, on
     ``authors_trajectories`` targets) on software and ``backends``, plot, and write the page; the
     saved outputs of ``benchmarks/bench_eprop.py`` (``benchmark``), ``benchmarks/eprop_recipes.py``
     (``recipes``) and ``benchmarks/eprop_authors_code.py`` (``authors_code``) are quoted."""
@@ -326,6 +359,7 @@ def write_report(
         *_checkpoint_section(state, source, results[SOFTWARE].encoding),
         *_results_section(results, state, trajectories, seed),
         *_figures_section(figures),
+        *_study_section(study, chosen, trajectories, seed, device),
         *_authors_section(authors, chosen, authors_trajectories, seed, device, authors_code),
         *_recipes_section(recipes),
         *_speed(benchmark),

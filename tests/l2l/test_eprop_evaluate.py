@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from l2l.cli import main
-from l2l.eprop.checkpoint import bundle
+from l2l.eprop.checkpoint import bundle, read_checkpoint
 from l2l.eprop.evaluate import evaluate
 from l2l.eprop.task import TaskConfig
 from l2l.eprop.train import TrainConfig, train
@@ -146,10 +146,28 @@ def test_report_evaluates_the_authors_weights_on_their_own_count_and_quotes_thei
         authors_code=compare,
     )
     text = page.read_text()
+    assert "## The study-schedule run" not in text  # only when asked for
     section = text[text.index("## The authors' released weights") :]
     assert "on 3 held-out targets (seed 1234)" in section
     assert "| software, after the update |" in section
     assert "## Their code and ours on the same targets" in section and "0.0425" in section
+
+
+def test_report_states_how_far_the_study_run_is(checkpoint, tmp_path):
+    from l2l.eprop.report import write_report
+
+    page = write_report(
+        tmp_path / "results-eprop.md",
+        checkpoint=checkpoint,
+        backends=["ideal"],
+        trajectories=2,
+        study=checkpoint,
+    )
+    text = page.read_text()
+    section = text[text.index("## The study-schedule run") :]
+    iterations = read_checkpoint(checkpoint)["iteration"]
+    assert f"**{iterations:,} of the study's 100,000 iterations**" in section
+    assert "| ideal, after the update |" in section
 
 
 def test_a_real_arm_driver_plugs_in(checkpoint):
