@@ -16,7 +16,6 @@ from l2l.drift import AGES_S
 from l2l.maml.evaluate import evaluate_checkpoint
 from nmhw.io import atomic_write_bytes
 from nmhw.logs import get_logger
-from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 
@@ -133,17 +132,15 @@ def evaluate_run(
     data_dir: str | os.PathLike[str] | None,
 ) -> dict[str, Any]:
     """One run, as the JSON keeps it."""
-    name, options = BackendSpec.parse(backend)
     ablation = ABLATIONS[run.ablation]
-    options = {**options, **ablation.backend_options}
     age = {"drift_s": AGES_S[run.age], "drift_correct": run.corrected, **ablation.options}
     if run.learner == "maml":
         result = evaluate_checkpoint(
             run.checkpoint,
-            backend=name,
+            backend=backend,
             tasks=tasks,
             seed=maml_seed,
-            backend_config=options,
+            backend_config=ablation.backend_options,
             data_dir=data_dir,
             **age,
         )

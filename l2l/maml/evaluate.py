@@ -38,6 +38,7 @@ from nmhw.deploy import deploy
 from nmhw.errors import ConfigError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
+from nmhw.registry import BackendSpec
 
 log = get_logger(__name__)
 
@@ -308,9 +309,13 @@ def evaluate_checkpoint(
     batch_norm: str = "task",
     head: str = "fresh",
 ) -> EvaluationResult:
-    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``,
-    on a chip aged ``drift_s`` seconds (see :func:`evaluate_on_backend`); ``draw="authors"``
-    draws the test tasks as the authors' evaluation does."""
+    """``l2l maml evaluate``: a checkpoint (default: the bundled 32bit-noise model) on ``backend``
+    (a name or spec such as ``"pcm:preset=pcmlike"``, as :func:`l2l.eprop.evaluate` takes it;
+    ``backend_config`` adds options), on a chip aged ``drift_s`` seconds (see
+    :func:`evaluate_on_backend`); ``draw="authors"`` draws the test tasks as the authors'
+    evaluation does."""
+    backend, options = BackendSpec.parse(backend)
+    backend_config = {**options, **(backend_config or {})}
     meta = load_meta_trained(checkpoint)
     batch, calibration = omniglot_test_tasks(
         tasks,

@@ -134,3 +134,16 @@ def test_evaluate_on_an_aged_chip_records_the_age(run_dir, capsys):
                              "backend_drifts": True}  # fmt: skip
     assert main([*args[:-2], "--drift-s", "-1"]) == 1  # a clear error, not a traceback
     assert "age must be a finite number of seconds" in capsys.readouterr().err
+
+
+def test_evaluate_checkpoint_takes_a_backend_spec_as_e_prop_does(run_dir):
+    """One convention: ``"pcm:preset=pcmlike"`` is ``"pcm"`` with ``{"preset": "pcmlike"}``."""
+    from l2l.maml.evaluate import evaluate_checkpoint
+
+    ckpt = run_dir / "checkpoint.pt"
+    spec = evaluate_checkpoint(ckpt, backend="pcm:preset=pcmlike", tasks=1)
+    same = evaluate_checkpoint(ckpt, backend="pcm", backend_config={"preset": "pcmlike"}, tasks=1)
+    plain = evaluate_checkpoint(ckpt, backend="pcm", tasks=1)
+    assert spec.label == same.label != plain.label  # the label names the preset
+    assert spec.histograms.tolist() == same.histograms.tolist()
+    assert spec.per_task.tolist() == same.per_task.tolist()
