@@ -29,9 +29,6 @@ import numpy as np
 
 AUTHORS_PICKLE = "../shared/authors-checkpoints/robot-eprop.pickle"
 BATCH = 90
-STEPS = 249
-LIMITS_DEG = (130.0, 70.0)
-INTEGRATION_STEP = 0.01
 
 
 def _weights(args: argparse.Namespace) -> None:
@@ -110,12 +107,6 @@ def _theirs(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
-def _safe(omega: np.ndarray) -> np.ndarray:
-    """Targets whose integrated angles never reach a joint limit (their generator clips there)."""
-    angles = INTEGRATION_STEP * np.cumsum(omega, axis=1)
-    return (np.abs(angles) <= np.deg2rad(LIMITS_DEG)).all(-1).all(-1)
-
-
 def _rmse(omega: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.sqrt(((omega - target) ** 2).mean(1))  # (B, 2) per trajectory and joint
 
@@ -127,6 +118,7 @@ def _compare(args: argparse.Namespace) -> None:
     from l2l.eprop.evaluate import networks_from
     from l2l.eprop.natural_eprop import run_episode
     from l2l.eprop.task import TaskBatch, TaskConfig, clock, position_code, sample_tasks
+    from l2l.robot import forward_kinematics, integrate_velocity, within_limits
 
     torch.set_num_threads(args.threads)
     d = np.load(args.theirs)
@@ -139,7 +131,8 @@ def _compare(args: argparse.Namespace) -> None:
         torch.from_numpy(d["position_m"]),
         torch.cat([clock(steps).expand(n, -1, -1), torch.from_numpy(d["code"])], -1),
     )
-    safe = _safe(d["omega"])
+    # their generator clips the angles at the limits: keep the targets that never reach one
+    safe = within_limits(integrate_velocity(theirs.omega, clamp=False)).numpy()
     with torch.no_grad():
         ep = run_episode(trainee, lsg, theirs)
         before = trainee.velocities(ep.first.z).numpy()
@@ -155,6 +148,12 @@ def _compare(args: argparse.Namespace) -> None:
         return f"{e.mean(0)[0]:.4f} / {e.mean(0)[1]:.4f} (median {np.median(e[:, 1]):.4f})"
 
     print(f"{n} targets of their generator, {safe.sum()} within the joint limits")
+    high = (d["position_m"][safe].max(1) >= 1.0).any(-1).mean()
+    own_high = (forward_kinematics(own.angles).amax(1) >= 1.0).any(-1).float().mean()
+    print(
+        f"targets within the limits with a coordinate ≥ 1 m (where the binary code wraps): "
+        f"{high:.1%} of theirs, {own_high:.1%} of ours"
+    )
     print(
         f"output before the update, max |ours − theirs|: {np.abs(before - d['before']).max():.2e}"
     )

@@ -163,7 +163,6 @@ def _study_section(
         return []
     state = read_checkpoint(study)
     config = state["config"]
-    commands = command_history(commands_of(state), 0, "")
     done = state["iteration"]
     return [
         "## The study-schedule run, in progress",
@@ -171,10 +170,9 @@ def _study_section(
         (
             f"`{study}`: **{done:,} of the study's 100,000 iterations** ({done / 100_000:.1%}) at "
             f"batch {config['batch']}, {state['wall_time_s'] / 3600:.1f} h of training wall time, "
-            f"{config['task']['encoding']} code; trained by "
-            + ", then ".join(format_command(c) for c in commands)
-            + f". On the same {trajectories} held-out targets as the bundle above; it becomes "
-            "the bundle (`l2l eprop bundle`) once it beats it there."
+            f"{config['task']['encoding']} code; trained by {_trained_by(state)}. On the same "
+            f"{trajectories} held-out targets as the bundle above; it becomes the bundle "
+            "(`l2l eprop bundle`) once it beats it there."
         ),
         "",
         *_table(_evaluate_all(study, backends, trajectories, seed, device)),
@@ -199,6 +197,11 @@ def _command(source: Path, trajectories: int, seed: int) -> str:
     return f"l2l eprop report --checkpoint {source} --trajectories {trajectories} --seed {seed}"
 
 
+def _trained_by(state: dict) -> str:
+    """The commands that trained ``state``, in order, each with the iteration it took over."""
+    return ", then ".join(format_command(c) for c in command_history(commands_of(state), 0, ""))
+
+
 def _checkpoint_section(state: dict, source: Path, encoding: str) -> list[str]:
     """Which checkpoint, how it was trained, and the study's full schedule."""
     config = state["config"]
@@ -206,12 +209,10 @@ def _checkpoint_section(state: dict, source: Path, encoding: str) -> list[str]:
         shown = source.resolve().relative_to(Path.cwd())
     except ValueError:
         shown = source
-    commands = command_history(commands_of(state), 0, "")
     return [
         "## The checkpoint",
         "",
-        f"- file: `{shown}`; meta-trained by "
-        + ", then ".join(format_command(c) for c in commands),
+        f"- file: `{shown}`; meta-trained by {_trained_by(state)}",
         (
             f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch "
             f"{config['batch']} ({state['iteration'] * config['batch']:,} trajectories), "
@@ -302,7 +303,7 @@ INTERPRETATIONS = [
         "phase with the clock; the workspace box that is split into 16 regions per axis is the "
         "range the tip reaches within the joint limits. Binary code: neuron k carries bit k of "
         "⌊(c + 1)·2^15⌋ and higher bits are dropped, as in the authors' code — with the shoulder "
-        "raised the tip's z exceeds 1 m (up to 1.18 m, on 12–16 % of targets) and wraps onto "
+        "raised the tip's z exceeds 1 m (up to 1.18 m, on about 15 % of targets) and wraps onto "
         "the codes of heights the arm never reaches."
     ),
     (
@@ -334,11 +335,11 @@ def write_report(
     authors_code: str | os.PathLike[str] | None = None,
     recipes: str | os.PathLike[str] | None = None,
 ) -> Path:
-    """Evaluate ``checkpoint`` (and the study run's ``study`` on the same targets, and the
-    authors' imported weights, ``authors``, on
-    ``authors_trajectories`` targets) on software and ``backends``, plot, and write the page; the
-    saved outputs of ``benchmarks/bench_eprop.py`` (``benchmark``), ``benchmarks/eprop_recipes.py``
-    (``recipes``) and ``benchmarks/eprop_authors_code.py`` (``authors_code``) are quoted."""
+    """Evaluate ``checkpoint``, the study run's ``study`` on the same targets and the authors'
+    imported weights ``authors`` on ``authors_trajectories`` targets, on software and
+    ``backends``; plot, and write the page. The saved outputs of ``benchmarks/bench_eprop.py``
+    (``benchmark``), ``benchmarks/eprop_recipes.py`` (``recipes``) and
+    ``benchmarks/eprop_authors_code.py`` (``authors_code``) are quoted."""
     output = Path(output)
     source = Path(checkpoint) if checkpoint else BUNDLED
     state = read_checkpoint(source)

@@ -66,7 +66,7 @@ def test_binary_code_is_the_authors_16_bit_code():
 
 
 def test_binary_code_drops_bits_above_the_16th_as_the_authors_code_does():
-    """The tip's z exceeds 1 m when the shoulder is raised (12–16 % of the targets within the
+    """The tip's z exceeds 1 m when the shoulder is raised (about 15 % of the targets within the
     joint limits); their code keeps bits 0…15 of ⌊(z + 1)·2^15⌋, and their LSG learnt that."""
     z = torch.tensor([1.05, 1.176])
     code = position_code(torch.stack([z, z, z], -1).unsqueeze(-2), "binary").view(2, 3, 16)
