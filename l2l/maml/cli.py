@@ -152,6 +152,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py"
     )
     r.add_argument(
+        "--authors",
+        type=Path,
+        help="also evaluate the authors' weights, as written by `l2l maml import`",
+    )
+    r.add_argument("--authors-tasks", type=int, default=500, help="tasks for --authors")
+    r.add_argument(
+        "--authors-backends",
+        nargs="+",
+        default=["pcm", "pcm:preset=pcmlike"],
+        help="backend specs for --authors, besides software (which also runs on tasks drawn as "
+        "the authors' evaluation draws them)",
+    )
+    r.add_argument(
         "--replot",
         action="store_true",
         help="only redraw the figures drawn from OUT's saved numbers (accuracy, head "
@@ -283,6 +296,9 @@ def run_report(args: argparse.Namespace) -> int:
         seed=args.seed,
         data_dir=args.data_dir,
         benchmark=args.benchmark,
+        authors=args.authors,
+        authors_tasks=args.authors_tasks,
+        authors_backends=tuple(args.authors_backends),
     )
     print(f"wrote {path}")
     return 0

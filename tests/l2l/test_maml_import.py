@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from l2l.cli import main
-from l2l.maml.evaluate import load_meta_trained
+from l2l.maml.evaluate import bundled_checkpoint, load_meta_trained
 from l2l.maml.importer import KERNELS, authors_model, import_authors_maml
 from l2l.provenance import AUTHORS_COMMIT, AUTHORS_REPOSITORY
 from nmhw.errors import StateError
@@ -135,3 +135,32 @@ def test_an_imported_bundle_evaluates_through_the_normal_commands(
     assert info["config"]["network"] == {"conv_bias": False, "batch_norm_eps": 1e-3}
     assert info["config"]["resize"] == "tf-bilinear" and info["config"]["imported_from"] is None
     assert info["initialized_from"]["model"] == "authors' 32-bit"
+
+
+def test_the_report_evaluates_an_import_beside_their_codes_figures(
+    authors_maml, omniglot_dir, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setenv("NMHW_DATA_DIR", str(omniglot_dir))
+    bundle = tmp_path / "authors.pt"
+    assert main(["maml", "import", str(authors_maml), "--out", str(bundle)]) == 0
+    ours = str(bundled_checkpoint("32bit"))
+    out = tmp_path / "docs" / "results-maml.md"
+    report = ["maml", "report", "--out", str(out), "--checkpoints", ours, "--backends",
+              "ideal", "--tasks", "2", "--authors-tasks", "3", "--authors-backends",
+              "quantized"]  # fmt: skip
+    capsys.readouterr()
+    assert main([*report, "--authors", ours]) == 1  # refused before anything is evaluated
+    assert "is not an import of the authors' weights" in capsys.readouterr().err
+    assert not out.exists()
+
+    assert main([*report, "--authors", str(bundle)]) == 0
+    text = out.read_text()
+    section = text[text.index("## The authors' released weights") : text.index("## Protocol")]
+    assert AUTHORS_COMMIT in section and "network.conv_bias: false" in section
+    for run in ("ours, `ideal` | 3 | 0 |", "ours, `ideal`, `--draw authors` | 3 | 0 |",
+                "ours, `quantized` | 3 | 0 |", "their code, software | 500 |"):  # fmt: skip
+        assert f"| {run}" in section
+    assert "After update 4, `ideal` reaches" in section
+    raw = json.loads(out.with_suffix(".json").read_text())
+    assert [r["run"] for r in raw["authors"]][2] == "ours, `quantized`"
+    assert all(r["tasks"] == 3 and r["accuracy"][0] == pytest.approx(0.2) for r in raw["authors"])
