@@ -15,3 +15,8 @@ def quoted_benchmark(path: str | os.PathLike[str] | None, heading: str, intro: s
         return []
     text = Path(path).read_text().strip()
     return [f"## {heading}", "", intro, "", "```", text, "```", ""]
+
+
+def percent_interval(fraction: float, interval: float) -> str:
+    """A fraction and its 95 % interval as the pages print them: ``98.3 ± 0.2``."""
+    return f"{100 * fraction:.1f} ± {100 * interval:.1f}"

@@ -13,39 +13,22 @@ from pathlib import Path
 
 import torch
 
+from l2l.maml.authors_report import (
+    AUTHORS_BACKENDS,
+    authors_section,
+    evaluate_authors,
+    imported_from,
+)
 from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_checkpoint
 from l2l.maml.figures import plot_accuracy, plot_histograms, plot_training
 from l2l.maml.result import EvaluationResult
 from l2l.maml.train import model_label
-from l2l.reporting import quoted_benchmark
+from l2l.reporting import percent_interval, quoted_benchmark
 from l2l.training import command_history, format_command
 from nmhw.io import atomic_write_bytes, load_state
 from nmhw.registry import BackendSpec, available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
-AUTHORS_BACKENDS = ("pcm", "pcm:preset=pcmlike")
-
-AUTHORS_IN_THEIR_CODE = (
-    "| their code, software | 500 | – | 20.0 | 35.8 | 88.8 | 97.4 | 98.2 (a second run: 98.4) |",
-    "| their code, their PCM noise model | 500 | – | – | – | – | – | 97.6 (98.0) |",
-)
-"""Their code's figures on this kind of machine (shared/authors-checkpoints/README.md)."""
-
-AUTHORS_SEMANTICS = """\
-What their network computes beyond its weights is in the checkpoint's config (`l2l maml \
-info`), not in forks of the code: `network.conv_bias: false` (their convs have none: 9 + 3 × 504 \
-crossbar rows), `network.batch_norm_eps: 0.001` (Keras' default; our models use PyTorch's 1e-5), \
-`resize: tf-bilinear` (their `tf.image.resize` interpolates without antialiasing; our models see \
-PIL's antialiased bilinear filter), and `imported_from` (file name, sha256, repository, commit, \
-path). Their HWIO kernels become PyTorch's OIHW by a transpose, no flip: their im2col is a plain \
-cross-correlation with zero padding 1 and stride 2 (`tests/l2l/test_maml_import.py` checks every \
-layer against a transcription of it).
-
-`--draw authors` draws the test tasks as their evaluation does (`omniglot_v2.py`, run with \
-`--batch_size=1`, so statistics per task as here): classes with replacement, and all five query \
-slots of a class hold one image, so the query batch norm sees five images, one per class. Our \
-default tasks have distinct classes and 25 distinct query images."""
-
 PROTOCOL = """## Protocol
 
 - **Data**: Omniglot, 105 × 105 PNGs → bilinear 28 × 28 in [0, 1], not inverted (SPEC §3a).
@@ -125,10 +108,6 @@ def replot(out: str | os.PathLike[str] = "docs/results-maml.md") -> list[Path]:
     return paths
 
 
-def _pct(a: float, c: float) -> str:
-    return f"{100 * a:.1f} ± {100 * c:.1f}"
-
-
 def _public(result: EvaluationResult) -> dict:
     """The result as JSON, naming the checkpoint by file name (no machine-specific path)."""
     return dict(result.public(), checkpoint=Path(result.checkpoint).name)
@@ -155,7 +134,6 @@ def _evaluate(
     tasks: int,
     seed: int,
     data_dir: str | os.PathLike[str] | None,
-    draw: str = "distinct",
 ) -> EvaluationResult:
     """One model on one backend (``spec``: its name and options)."""
     _, path, rounding = variant
@@ -168,103 +146,6 @@ def _evaluate(
         seed=seed,
         data_dir=data_dir,
         rounding=rounding,
-        draw=draw,
-    )
-
-
-AuthorsRow = tuple[str, EvaluationResult]
-"""One evaluation of the authors' imported weights: how it was run, and its result."""
-
-
-def _evaluate_authors(
-    authors: str | os.PathLike[str],
-    specs: dict[str, tuple[str, dict]],
-    tasks: int,
-    seed: int,
-    data_dir: str | os.PathLike[str] | None,
-) -> list[AuthorsRow]:
-    """The imported weights in software (first), in software on the tasks drawn as the authors'
-    evaluation draws them, and on each backend of ``specs``."""
-    variant = ("the authors' weights", str(authors), "stochastic")
-    return [
-        ("ours, `ideal`", _evaluate(variant, ("ideal", {}), tasks, seed, data_dir)),
-        (
-            "ours, `ideal`, `--draw authors`",
-            _evaluate(variant, ("ideal", {}), tasks, seed, data_dir, draw="authors"),
-        ),
-        *(
-            (f"ours, `{spec}`", _evaluate(variant, parsed, tasks, seed, data_dir))
-            for spec, parsed in specs.items()
-        ),
-    ]
-
-
-def _imported_from(authors: str | os.PathLike[str]) -> dict:
-    """Where the imported weights in ``authors`` came from; refused if it is not an import."""
-    source = load_state(authors)["config"].get("imported_from")
-    if source is None:
-        raise ValueError(
-            f"{authors} is not an import of the authors' weights: write one with `l2l maml "
-            "import ../shared/authors-checkpoints/omniglot-maml.pickle --out FILE`"
-        )
-    return source
-
-
-def _authors_section(
-    authors: str | os.PathLike[str], source: dict, rows: list[AuthorsRow], seed: int
-) -> list[str]:
-    """The authors' released weights (``authors``, a checkpoint of ``l2l maml import`` from
-    ``source``) on our backends, next to their own code's figures."""
-    table = [
-        "| run | tasks | seed | " + " | ".join(f"step {s}" for s in range(5)) + " |",
-        "|---|---|---|" + "---|" * 5,
-    ]
-    for label, r in rows:
-        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
-        table.append(f"| {label} | {r.tasks} | {seed} | {cells} |")
-    return [
-        "## The authors' released weights",
-        "",
-        (
-            "The study's authors released their meta-trained 32-bit model "
-            f"(`{source['path']}` of {source['repository']} at commit {source['commit']}, "
-            f"sha256 {source['sha256'][:12]}…, copied to "
-            f"`../shared/authors-checkpoints/{source['file']}`). `l2l maml import` reads it "
-            "with an allow-list unpickler (a pickle that names anything else is refused in one "
-            f"line and nothing in it runs) and wrote `{authors}` (`l2l maml import "
-            f"../shared/authors-checkpoints/{source['file']} --out {authors}`), which every "
-            "`l2l maml` command, `l2l demo --maml-checkpoint` and `examples/maml_omniglot.py "
-            "--checkpoint` take on every backend."
-        ),
-        "",
-        AUTHORS_SEMANTICS,
-        "",
-        (
-            "Query accuracy (%, mean ± 95 % interval over tasks) after 0–4 updates; the authors' "
-            "rows are their code on this kind of machine "
-            "(`../shared/authors-checkpoints/README.md`, 500 tasks, about ±0.5 points):"
-        ),
-        "",
-        *table,
-        *AUTHORS_IN_THEIR_CODE,
-        "",
-        _after_last_update(rows),
-        "",
-    ]
-
-
-def _after_last_update(rows: list[AuthorsRow]) -> str:
-    """One sentence comparing each run's accuracy after the last update with software's."""
-    software = rows[0][1]
-    last = len(software.accuracy) - 1
-    others = "; ".join(
-        f"{label.removeprefix('ours, ')}: {100 * r.accuracy[last]:.1f} % "
-        f"({100 * (r.accuracy[last] - software.accuracy[last]):+.1f} points)"
-        for label, r in rows[1:]
-    )
-    return (
-        f"After update {last}, {rows[0][0].removeprefix('ours, ')} reaches "
-        f"{100 * software.accuracy[last]:.1f} %; {others}."
     )
 
 
@@ -308,7 +189,7 @@ def _accuracy_table(rows: list[tuple[str, EvaluationResult]]) -> list[str]:
         "|---|---|---|" + "---|" * 6,
     ]
     for label, r in rows:
-        cells = " | ".join(_pct(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
+        cells = " | ".join(percent_interval(a, c) for a, c in zip(r.accuracy, r.ci95, strict=True))
         lines.append(
             f"| {label} | {r.label} | {r.tasks} | {cells} | {r.public()['devices_per_update']:,} |"
         )
@@ -404,7 +285,7 @@ def write_report(
     ``authors_backends`` on ``authors_tasks`` tasks, then write the page; the saved output of
     ``benchmarks/bench_maml.py`` in ``benchmark`` is quoted as the speed section."""
     out = Path(out)
-    source = _imported_from(authors) if authors is not None else None
+    source = imported_from(authors) if authors is not None else None
     figures = out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     if checkpoints is None:
@@ -435,7 +316,7 @@ def write_report(
         ]
 
     authors_rows = (
-        _evaluate_authors(
+        evaluate_authors(
             authors, {b: specs[b] for b in authors_backends}, authors_tasks, seed, data_dir
         )
         if authors is not None
@@ -450,7 +331,7 @@ def write_report(
     raw["authors"] = [dict(_public(r), run=label) for label, r in authors_rows]
     atomic_write_bytes(out.with_suffix(".json"), json.dumps(raw, indent=1).encode())
     rows = [(label, r) for label, rs in results.items() for r in rs] + larger
-    section = _authors_section(authors, source, authors_rows, seed) if authors else []
+    section = authors_section(authors, source, authors_rows, seed) if authors else []
     page = _page(out, states, rows, tasks, seed, benchmark, section)
     atomic_write_bytes(out, ("\n".join(page) + "\n").encode())
     return out
