@@ -28,10 +28,16 @@ from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import Self
 
 from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL
-from nmhw.errors import CoreInputError
+from nmhw.errors import ConfigError, CoreInputError
 
 Region = slice | tuple[int, int] | None
 """A contiguous index range: ``slice(start, stop)``, ``(start, stop)`` or ``None`` (all)."""
+SEED_LIMIT = 1 << 63
+"""Seeds are integers in [0, SEED_LIMIT): torch's generators take them (and the seeds a backend
+derives from them), and a random seed is drawn from that range."""
+OUTPUT_GAIN_RANGE = (1e-6, 1e6)
+"""Output gains allowed (``set_output_gain``): calibration picks 0.5 to 16; far beyond, the
+converters' steps underflow or overflow float32 and products become NaN."""
 
 
 class CoreConfig(BaseModel):
@@ -113,6 +119,8 @@ class MVMCore(abc.ABC):
                 f"{type(self).__name__} needs a {self.Config.__name__}, got {type(config).__name__}"
             )
         self.config = config
+        if seed is not None and not is_seed(seed):
+            raise ConfigError(f"seed must be an integer in [0, 2**63), got {seed!r}")
         self.seed = secrets.randbits(63) if seed is None else int(seed)
 
     # ------------------------------------------------------------------ description
@@ -227,6 +235,15 @@ class MVMCore(abc.ABC):
 
 
 # ---------------------------------------------------------------------- input checks
+def is_seed(value: Any) -> bool:
+    """Whether ``value`` is an integer in [0, ``SEED_LIMIT``) (not a bool)."""
+    return (
+        isinstance(value, (int, np.integer))
+        and not isinstance(value, bool)
+        and 0 <= value < SEED_LIMIT
+    )
+
+
 def check_region(region: Region, size: int, what: str) -> slice:
     """``region`` of an axis of ``size`` as a slice, or a ``CoreInputError`` that says why not."""
     if region is None:
@@ -307,7 +324,8 @@ def check_matrix(value: Any, what: str) -> torch.Tensor:
 
 
 def check_gain(gain: Any, cols: slice) -> torch.Tensor:
-    """Output gains for ``cols`` (one positive number, or one per column) as a float32 vector."""
+    """Output gains for ``cols`` (one number in ``OUTPUT_GAIN_RANGE``, or one per column) as a
+    float32 vector."""
     if isinstance(gain, (int, float)) and not isinstance(gain, bool):
         gain = torch.tensor(float(gain))
     g = check_tensor(gain, "gain")
@@ -319,8 +337,10 @@ def check_gain(gain: Any, cols: slice) -> torch.Tensor:
             f"gain must be one number or {n} of them (one per column {cols.start}:{cols.stop}), "
             f"got shape {tuple(g.shape)}"
         )
-    if not bool((g > 0).all()):
+    low, high = OUTPUT_GAIN_RANGE
+    if not bool(((g >= low) & (g <= high)).all()):
         raise CoreInputError(
-            "gain must be positive (1 is the backend's own range); got values <= 0"
+            f"gain must be positive, from {low:g} to {high:g} (1 is the backend's own range); "
+            f"got values from {float(g.min()):g} to {float(g.max()):g}"
         )
     return g

@@ -27,6 +27,7 @@ from nmhw.core import (
     check_gain,
     check_matrix,
     check_region,
+    is_seed,
 )
 from nmhw.errors import CoreInputError, StateError
 from nmhw.logs import get_logger
@@ -217,7 +218,7 @@ class SimulatedCore(MVMCore):
             seed, time_s, stats = int(state["seed"]), float(state["time_s"]), dict(state["stats"])
             generator = torch.Generator(self.generator.device)
             generator.set_state(state["generator"])
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError, RuntimeError) as exc:
             raise StateError(
                 f"damaged {self.name} core state, or one from another nmhw version "
                 f"({type(exc).__name__}: {exc})"
@@ -236,11 +237,12 @@ class SimulatedCore(MVMCore):
             isinstance(output_gain, torch.Tensor)
             and output_gain.dtype == torch.float32
             and tuple(output_gain.shape) == (config.cols,)
-            and bool(((output_gain > 0) & output_gain.isfinite()).all())
         ):
-            raise StateError(
-                f"state entry 'output_gain' must hold {config.cols} finite positive float32 values"
-            )
+            raise StateError(f"state entry 'output_gain' must hold {config.cols} float32 values")
+        try:
+            check_gain(output_gain, slice(0, config.cols))
+        except CoreInputError as exc:
+            raise StateError(f"state entry 'output_gain': {exc}") from None
         for n, t in tensors.items():
             current = getattr(self, n)
             if (
@@ -249,6 +251,10 @@ class SimulatedCore(MVMCore):
                 or t.dtype != current.dtype
             ):
                 raise StateError(f"state tensor {n!r} has the wrong shape or dtype")
+        for n, t in {"target": target, **tensors}.items():
+            if t.is_floating_point() and not bool(t.isfinite().all()):
+                raise StateError(f"state tensor {n!r} holds NaN or infinite values")
+        self._check_state_tensors(tensors, time_s)
         self.seed, self._time_s, self._stats = seed, time_s, stats
         self.generator.set_state(generator.get_state())
         self.target = target.to(self.device).clone()
@@ -257,6 +263,11 @@ class SimulatedCore(MVMCore):
             setattr(self, n, t.to(self.device).clone())
         self._output_gain = torch.empty_like(self._output_gain)
         self._set_output_gain(output_gain.to(self.device), slice(0, config.cols))
+
+    def _check_state_tensors(self, tensors: Mapping[str, torch.Tensor], time_s: float) -> None:
+        """Refuse (``StateError``) state tensors this backend could never have made, before any
+        is loaded: a state file or a network peer may hold anything. Shapes, dtypes and
+        finiteness are checked already; a backend with obvious physical bounds checks them."""
 
     # ------------------------------------------------------------------ helpers
     def _count(self, **increments: float) -> None:
@@ -288,7 +299,10 @@ def _check_entry_types(state: Mapping[str, Any]) -> None:
     time_s = state.get("time_s")
     if (
         type(state.get("seed")) is not int
+        or not is_seed(state["seed"])
         or type(time_s) not in (int, float)
         or not 0 <= time_s < np.inf
     ):
-        raise StateError("state entries 'seed' (an int) and 'time_s' (finite, >= 0) are required")
+        raise StateError(
+            "state entries 'seed' (an int in [0, 2**63)) and 'time_s' (finite, >= 0) are required"
+        )

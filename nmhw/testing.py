@@ -161,7 +161,8 @@ class CoreConformance:
         core.program(w)
         cols = core.shape[1]
         before = core.state_dict()
-        for bad in (0.0, -1.0, float("nan"), torch.ones(cols + 1), torch.ones(2, 2), "2", True):
+        bad_gains = (0.0, -1.0, float("nan"), 1e-45, 3e38, torch.ones(cols + 1), torch.ones(2, 2))
+        for bad in (*bad_gains, "2", True):
             with pytest.raises(CoreInputError):
                 core.set_output_gain(bad)
         assert same_state(core.state_dict(), before)

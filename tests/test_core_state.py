@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import nmhw
-from nmhw.errors import StateError
+from nmhw.errors import ConfigError, StateError
 
 
 def _without(state: dict, key: str) -> dict:
@@ -50,6 +50,19 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         (lambda s: {**s, "output_gain": torch.ones(8, dtype=torch.float64)}, "output_gain"),
         (lambda s: {**s, "time_s": float("inf")}, "time_s"),
         (lambda s: {**s, "time_s": -1.0}, "time_s"),
+        (lambda s: {**s, "time_s": 10**400}, "OverflowError"),
+        (lambda s: {**s, "seed": 2**64}, "seed"),
+        (lambda s: {**s, "seed": 2**63}, "seed"),
+        (lambda s: {**s, "seed": -1}, "seed"),
+        (lambda s: {**s, "target": torch.full_like(s["target"], float("nan"))}, "'target' holds"),
+        (
+            lambda s: {**s, "output_gain": torch.full_like(s["output_gain"], 1e-45)},
+            "output_gain.*from 1e-06",
+        ),
+        (
+            lambda s: {**s, "output_gain": torch.full_like(s["output_gain"], 3e38)},
+            "output_gain.*to 1e\\+06",
+        ),
     ],
     ids=[
         "no-seed",
@@ -68,6 +81,13 @@ DAMAGED = "damaged ideal core state, or one from another nmhw version"
         "float64-gain",
         "inf-time",
         "negative-time",
+        "overflowing-time",
+        "seed-2**64",
+        "seed-2**63",
+        "negative-seed",
+        "nan-target",
+        "tiny-gain",
+        "huge-gain",
     ],
 )
 def test_a_damaged_state_is_a_state_error_and_changes_nothing(saved, damage, match):
@@ -96,3 +116,11 @@ def test_a_state_saved_before_output_gains_loads_with_the_backends_own_range(sav
     core.set_output_gain(3.0)
     core.load_state_dict(_without(state, "output_gain"))
     assert torch.equal(core.output_gain, torch.ones(core.shape[1]))
+
+
+@pytest.mark.parametrize("seed", [2**64, 2**63, -1, True])
+def test_a_core_is_not_created_with_a_seed_its_generators_cannot_take(seed):
+    """Before: 2**64 failed inside torch (pcm: at the first matvec), -1 was taken."""
+    with pytest.raises(ConfigError, match=r"seed must be an integer in \[0, 2\*\*63\)"):
+        nmhw.create_core("ideal", seed=seed)
+    assert nmhw.create_core("ideal", seed=2**63 - 1).seed == 2**63 - 1

@@ -386,6 +386,9 @@ class PCMCore(SimulatedCore):
         self._count(calibration_mvms=n, **counters)
         log.debug("drift_correct", backend=self.name, time_s=self.time_s, columns=int(valid.sum()))
 
+    def _check_state_tensors(self, tensors, time_s):
+        device.check_state(tensors, time_s)
+
     def load_state_dict(self, state):
         super().load_state_dict(state)
         self._version += 1

@@ -26,6 +26,7 @@ import math
 import torch
 
 from backends.pcm.config import DevicePreset, PCMConfig
+from nmhw.errors import StateError
 
 DEVICES_PER_POLARITY = 2
 _SQRT2 = math.sqrt(2.0)
@@ -98,3 +99,19 @@ def read_sigma_uS(
     growth = torch.log(t + preset.t_read_s) - math.log(2.0 * preset.t_read_s)
     growth = growth.sqrt().to(g_now_uS.dtype)
     return (_SQRT2 * cfg.read_noise_scale) * preset.read_q(x_prog) * g_now_uS * growth
+
+
+def check_state(tensors: dict[str, torch.Tensor], time_s: float) -> None:
+    """Refuse a saved state's device tensors unless programming and ``drift_correct`` could have
+    made them (finite ones: the core checks that): anything else computes NaN or nonsense."""
+    at = tensors["programmed_at_s"]
+    bounds = {
+        "g_prog_uS": (tensors["g_prog_uS"] >= 0, ">= 0"),
+        "nu": (tensors["nu"] >= 0, ">= 0"),
+        "programmed_at_s": ((at >= 0) & (at <= time_s), f"in [0, time_s] = [0, {time_s:g}]"),
+        "w_scale": (tensors["w_scale"] > 0, "> 0"),
+        "col_gain": (tensors["col_gain"] > 0, "> 0"),
+    }
+    for name, (ok, allowed) in bounds.items():
+        if not bool(ok.all()):
+            raise StateError(f"state tensor {name!r} must hold values {allowed}")

@@ -5,6 +5,8 @@ with that id. After a timeout the socket is closed and a new one made — whatev
 restarted server left queued is dropped — and idempotent operations (``IDEMPOTENT_OPS``) are sent
 again, up to ``retries`` times; one that changes the core is never resent, since the server may
 have applied it. libzmq reconnects on its own, so a restarted server is reached by the next try.
+A request the server answers ``busy`` (it holds as many of this connection's as it queues) was
+not run, whatever it does: it is resent once an earlier one is answered, within the same deadline.
 
 The token is also the handshake's credential (:mod:`nmhw.remote.zap`): the PLAIN password, or
 with CURVE a key pair derived from it. Until a socket's handshake has succeeded, its replies are
@@ -44,6 +46,9 @@ from nmhw.remote.protocol import (
 )
 
 log = get_logger(__name__)
+
+BUSY_PAUSE_S = 0.01
+"""Wait before resending a request answered ``busy`` when no other of ours is on its way."""
 
 
 class Connection:
@@ -205,10 +210,13 @@ class Connection:
         """Send the messages not yet in ``replies``, at most ``window`` unanswered at a time, and
         collect their replies by id; False on a timeout, True when all are in or one is an error.
 
-        A reply without an id (the server could not read the request) answers for all of them."""
+        A reply without an id (the server could not read the request) answers for all of them;
+        one answered ``busy`` goes back to the end of the queue, the window shrunk to those still
+        on their way (the server's own limit for this connection)."""
         sock = self._socket
         assert sock is not None
         todo = [m for m in messages if m[0] not in replies]
+        by_id = dict(todo)
         waiting: set[int] = set()
         sent, total = 0, len(todo)
         full_ms = max(1, int(self.timeout_s * 1000))
@@ -236,6 +244,15 @@ class Connection:
                 reply = parse_header(Reply, views[0]) or validate(
                     Reply, read_header(views[0]), "reply header from the server"
                 )
+                if reply.id in waiting and reply.error is not None and reply.error.code == "busy":
+                    waiting.discard(reply.id)
+                    todo.append((reply.id, by_id[reply.id]))
+                    total, window = total + 1, max(1, len(waiting))
+                    if time.monotonic() > deadline:  # busy replies do not extend the deadline
+                        return False
+                    if not waiting:
+                        time.sleep(BUSY_PAUSE_S)
+                    continue
                 if reply.id in waiting or reply.id is None:
                     replies[reply.id] = reply, decode_arrays(reply.arrays, views[1:])
                     if not reply.ok:

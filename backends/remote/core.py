@@ -29,11 +29,9 @@ from nmhw.core import Region, check_batch, check_gain, check_matrix, check_regio
 from nmhw.errors import ConfigError
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.keys import load_curve_keys, read_token_file
-from nmhw.remote.protocol import Hello
+from nmhw.remote.protocol import Hello, vectors_that_fit
 
 _URL = re.compile(r"^(?:tcp://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
-HEADER_ALLOWANCE_BYTES = 4096
-"""Room left for the JSON header when a matvec batch is split to fit the message limit."""
 
 
 class RemoteConfig(CoreConfig):
@@ -239,8 +237,8 @@ class RemoteCore(MVMCore):
 
     def _chunk(self, x: torch.Tensor, cols: slice) -> int:
         """The most vectors of batch ``x`` that fit in one message, their results too."""
-        per_vector = 4 * max(x.shape[1], cols.stop - cols.start)
-        return max(1, (self.server.max_message_bytes - HEADER_ALLOWANCE_BYTES) // per_vector)
+        floats = max(x.shape[1], cols.stop - cols.start)
+        return max(1, vectors_that_fit(self.server.max_message_bytes, floats))
 
     def _outgoing(self, x: Any, rows: slice) -> tuple[torch.Tensor, bool, torch.device | None]:
         """The batch to send, whether it was one vector, and the device its result goes to (None:

@@ -17,8 +17,9 @@ import torch
 from rich.console import Console
 
 from nmhw.cli.display import ProgressBars, print_report
-from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
+from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints, integer_in
 from nmhw.constants import DEFAULT_CORES
+from nmhw.core import SEED_LIMIT
 from nmhw.deploy import deploy, load_model
 from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel, exported_batch
@@ -90,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=integer_in(0, SEED_LIMIT - 1),
         default=0,
         help="seeds the cores, the default batches and a factory-built model",
     )

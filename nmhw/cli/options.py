@@ -6,6 +6,9 @@ specs — is the library's (:class:`nmhw.registry.BackendSpec`, ``parse_backend_
 pcm:preset=pcmlike`` mean the same thing. Commands that take one backend take its options as
 ``--backend-option KEY=VALUE`` (repeatable, see :func:`add_backend_options`); ``--backend-config
 JSON``, an older spelling of ``nmhw serve`` and ``l2l maml evaluate``, is kept as an alias.
+
+Numbers with bounds (ports, seeds, sizes) are checked as argparse parses them
+(:func:`integer_in`, :func:`positive_number`), so a bad one is argparse's one-line usage error.
 """
 
 from __future__ import annotations
@@ -13,12 +16,44 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-from collections.abc import Iterator
+import math
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from nmhw.deploy import DeployError
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, local_backends, parse_backend_options
+
+
+def integer_in(low: int, high: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer from ``low`` to ``high`` (a port, a seed), or an error
+    that says which are allowed (argparse's ``int`` would pass any, for a later traceback)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be from {low} to {high}, got {value}")
+        return value
+
+    return parse
+
+
+def positive_number(high: float) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number in (0, ``high``] (a size), else one clear error."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (math.isfinite(value) and 0 < value <= high):
+            raise argparse.ArgumentTypeError(f"must be above 0 and at most {high:.15g}, got {text}")
+        return value
+
+    return parse
 
 
 def add_backend_list(parser: argparse.ArgumentParser) -> None:

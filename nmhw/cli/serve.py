@@ -13,8 +13,9 @@ import signal
 
 import torch
 
-from nmhw.cli.options import add_backend_options, backend_config
+from nmhw.cli.options import add_backend_options, backend_config, integer_in, positive_number
 from nmhw.constants import DEFAULT_CORES
+from nmhw.core import SEED_LIMIT
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, create_core
 from nmhw.remote.hosting import HostedCores
@@ -23,6 +24,8 @@ from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
 from nmhw.remote.server import DEFAULT_BUSY_POLL_US, CoreServer, is_loopback
 
 DEFAULT_PORT = 5555
+MAX_MESSAGE_MIB = float(1 << 20)
+"""Largest ``--max-message-mib`` (1 TiB): far above any memory, and within libzmq's int64."""
 SIGNAL_CHECK_S = 0.5
 
 
@@ -43,10 +46,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_backend_options(p)
     p.add_argument(
-        "--seed", type=int, default=None, help="core i gets seed SEED + i (default: random)"
+        "--seed",
+        type=integer_in(0, SEED_LIMIT - 1),
+        default=None,
+        help="core i gets seed SEED + i (default: random)",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port; 0 picks a free one")
+    p.add_argument(
+        "--port",
+        type=integer_in(0, 65535),
+        default=DEFAULT_PORT,
+        help="TCP port; 0 picks a free one",
+    )
     p.add_argument("--token-file", help="file holding the bearer token clients must send")
     p.add_argument("--state-dir", help="persist core states here and restore them at start")
     p.add_argument(
@@ -72,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--max-message-mib",
-        type=float,
+        type=positive_number(MAX_MESSAGE_MIB),
         default=DEFAULT_MAX_MESSAGE_BYTES / 2**20,
         help="largest message accepted (default: %(default)g MiB)",
     )

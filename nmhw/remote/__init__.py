@@ -12,6 +12,7 @@ from nmhw.remote.errors import (
     ProtocolError,
     RemoteError,
     RemoteTimeoutError,
+    ServerBusyError,
     ServerError,
 )
 from nmhw.remote.hosting import HostedCores
@@ -26,5 +27,6 @@ __all__ = [
     "ProtocolError",
     "RemoteError",
     "RemoteTimeoutError",
+    "ServerBusyError",
     "ServerError",
 ]

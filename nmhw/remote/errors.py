@@ -23,3 +23,8 @@ class RemoteTimeoutError(RemoteError, TimeoutError):
 
 class ServerError(RemoteError):
     """The server failed while executing a valid request; its log has the details."""
+
+
+class ServerBusyError(RemoteError):
+    """The server holds as many of this connection's requests as it queues; this one was not
+    run. The remote backend resends it once an earlier request is answered."""

@@ -5,8 +5,9 @@ After every operation that changes a core (``MUTATING_OPS``) its full ``state_di
 atomically to ``state_dir/core-<i>.pt`` while the lock is still held, so the file's weights, clock
 and config always match the last acknowledged mutating operation: a server killed at any moment
 restarts with exactly the weights its clients were told were programmed. Read-only operations are
-not saved, so the RNG state and the counters in the file may lag behind them. This module knows
-nothing about sockets.
+not saved, so the RNG state and the counters in the file may lag behind them. If a save fails, the
+core is put back to the state it last saved (so memory never holds a change a restart would
+lose) and the client gets a ``StateError``. This module knows nothing about sockets.
 """
 
 from __future__ import annotations
@@ -18,9 +19,9 @@ from typing import Any
 
 import torch
 
-from nmhw.core import MVMCore
+from nmhw.core import MVMCore, check_region
 from nmhw.errors import CoreInputError, StateError
-from nmhw.io import load_state, remove_orphans, save_state
+from nmhw.io import check_writable, load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.protocol import (
@@ -33,6 +34,7 @@ from nmhw.remote.protocol import (
     RegionArgs,
     decode_tree,
     validate,
+    vectors_that_fit,
 )
 
 log = get_logger(__name__)
@@ -42,7 +44,12 @@ BUSY = object()
 
 
 class HostedCores:
-    """Cores served to clients; ``execute`` is the whole server-side behaviour of the protocol."""
+    """Cores served to clients; ``execute`` is the whole server-side behaviour of the protocol.
+
+    ``max_reply_bytes`` (set by the server to its message limit) bounds a matvec's reply before
+    it is computed: a small request must not make the server build a huge one."""
+
+    max_reply_bytes: int | None = None
 
     def __init__(self, cores: Sequence[MVMCore], state_dir: str | Path | None = None) -> None:
         if not cores:
@@ -50,6 +57,10 @@ class HostedCores:
         self.cores = list(cores)
         self.locks = [threading.Lock() for _ in self.cores]
         self.state_dir = None if state_dir is None else Path(state_dir)
+        if self.state_dir is not None:  # refused now, not at the first write a client asks for
+            check_writable(self.state_path(0), "the state file of core 0")
+        # per core, what a failed save puts back: the state last saved, or the one it started with
+        self._saved = [None if self.state_dir is None else c.state_dict() for c in self.cores]
         self._ops: dict[str, Callable[[MVMCore, Any, list[torch.Tensor]], Any]] = {
             "program": self._program,
             "read": self._read,
@@ -81,12 +92,13 @@ class HostedCores:
                 log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
             if path.exists():
                 try:
-                    core.load_state_dict(load_state(path))
+                    core.load_state_dict(state := load_state(path))
                 except StateError as exc:
                     raise StateError(
                         f"cannot restore core {i} from {path}: {exc}. Serve the backend and config "
                         "it was saved with, or use another state_dir"
                     ) from None
+                self._saved[i] = state
                 restored.append(i)
         extra = sorted(
             (index, path)
@@ -103,9 +115,8 @@ class HostedCores:
         self._check_index("hello with a seed", index)
         with self.locks[index]:
             core = self.cores[index]
-            self.cores[index] = fresh = type(core)(core.config, seed=seed)
-            if self.state_dir is not None:
-                save_state(fresh.state_dict(), self.state_path(index))
+            self.cores[index] = type(core)(core.config, seed=seed)
+            self._persist(index, undo=lambda: self.cores.__setitem__(index, core))
         log.info("session_started", core=index, seed=seed)
 
     def describe(self) -> list[dict[str, Any]]:
@@ -132,11 +143,27 @@ class HostedCores:
             return BUSY
         try:
             result = self._ops[op](core, parsed, tensors)
-            if op in MUTATING_OPS and self.state_dir is not None:
-                save_state(core.state_dict(), self.state_path(index))
+            if op in MUTATING_OPS:
+                self._persist(index, undo=lambda: core.load_state_dict(self._saved[index]))
         finally:
             lock.release()
         return result
+
+    def _persist(self, index: int, undo: Callable[[], None]) -> None:
+        """Save core ``index``'s state (under its lock); if that fails, ``undo`` the change."""
+        if self.state_dir is None:
+            return
+        state = self.cores[index].state_dict()
+        try:
+            save_state(state, self.state_path(index))
+        except OSError as exc:
+            undo()
+            raise StateError(
+                f"cannot save core {index}'s state in {self.state_dir} ({exc}); the change was "
+                "undone: make that directory writable, or restart `nmhw serve` with another "
+                "--state-dir"
+            ) from None
+        self._saved[index] = state
 
     def _check_index(self, what: str, index: int | None) -> None:
         if index is None:
@@ -172,7 +199,16 @@ class HostedCores:
 
     def _matvec(self, core: MVMCore, a: RegionArgs, tensors: list[torch.Tensor]) -> torch.Tensor:
         x = self._one_matrix(tensors, "matvec inputs")
-        return core.matvec(x, rows=self._span(a.rows), cols=self._span(a.cols))
+        cols = check_region(self._span(a.cols), core.shape[1], "cols")
+        n, limit = x.shape[0], self.max_reply_bytes
+        if limit is not None and n > (fit := vectors_that_fit(limit, cols.stop - cols.start)):
+            raise ProtocolError(
+                f"the reply to a matvec of {n} vectors onto {cols.stop - cols.start} columns "
+                f"would exceed the server's message limit of {limit} bytes; send at most {fit} "
+                "vectors per request (the remote backend splits its batches itself), or raise "
+                "`nmhw serve --max-message-mib`"
+            )
+        return core.matvec(x, rows=self._span(a.rows), cols=cols)
 
     def _set_output_gain(self, core: MVMCore, a: ColumnsArgs, tensors: list[torch.Tensor]) -> None:
         if len(tensors) != 1 or tensors[0].dtype != torch.float32 or tensors[0].dim() != 1:

@@ -12,7 +12,8 @@ as ``{"$array": i}``. A request header::
 
 and its reply ``{"v": 1, "id": 7, "ok": true, "result": {"$array": 0}, "arrays": [...]}`` or
 ``{"v": 1, "id": 7, "ok": false, "error": {"code": "input", "message": "…"}}``.
-A peer that speaks another ``v`` gets a ``protocol`` error naming both versions. A ``hello``
+A peer that speaks another ``v`` gets a ``protocol`` error naming both versions; a ``busy`` error
+means the request was not run and may be sent again, whatever its operation. A ``hello``
 with ``args: {"seed": S}`` and a ``core`` starts a reproducible session on that core (a fresh core
 seeded ``S``); without arguments it only asks what the server hosts.
 """
@@ -28,8 +29,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, ValidationError
 from pydantic_core import from_json, to_json
 
+from nmhw.core import SEED_LIMIT
 from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError
-from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerError
+from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerBusyError, ServerError
 
 PROTOCOL_VERSION = 2
 """2 added ``set_output_gain`` and the output gains in ``status``; a peer of another version is
@@ -44,6 +46,8 @@ MAX_DIM = (1 << 31) - 1
 even an empty frame cannot declare a dimension that numpy or torch cannot make."""
 DEFAULT_MAX_MESSAGE_BYTES = 64 << 20
 """Default bound on one message (all frames): a 256 × 256 float32 block is 256 KiB."""
+HEADER_ALLOWANCE_BYTES = 4096
+"""Room for the JSON header in a message whose arrays are sized to the limit (below)."""
 ARRAY_KEY = "$array"
 COPY_BELOW_BYTES = 512 << 10
 """Frames smaller than this are copied when sent: pyzmq's zero-copy path hands each frame's release
@@ -167,7 +171,7 @@ class HelloArgs(_Strict):
     seed: int | None = Field(
         None,
         ge=0,
-        lt=2**63,
+        lt=SEED_LIMIT,
         description="start a reproducible session: the header's core becomes a fresh core of "
         "its backend and config with this seed (what it held is discarded)",
     )
@@ -206,6 +210,7 @@ _ERROR_CODES: tuple[tuple[str, type[NmhwError]], ...] = (
     ("input", CoreInputError),
     ("state", StateError),
     ("config", ConfigError),
+    ("busy", ServerBusyError),
 )
 
 
@@ -302,6 +307,12 @@ def pack(header: dict[str, Any], *, arrays: Sequence[Any] = (), **trees: Any) ->
         specs.append({"dtype": DTYPE_NAMES[a.dtype], "shape": list(a.shape)})
     # NaN is written as Python's json writes it (the core refuses it); arrays go as their buffers.
     return [to_json(body, inf_nan_mode="constants"), *out]
+
+
+def vectors_that_fit(max_message_bytes: int, floats_per_vector: int) -> int:
+    """Float32 vectors of ``floats_per_vector`` that fit one message: the client splits matvec
+    batches to this for requests and replies, the server refuses a matvec whose reply would not."""
+    return max(0, (max_message_bytes - HEADER_ALLOWANCE_BYTES) // (4 * floats_per_vector))
 
 
 def check_frames(frames: Sequence[Any], max_message_bytes: int) -> list[memoryview]:

@@ -15,8 +15,9 @@ Oversized frames never reach Python: libzmq's ``MAXMSGSIZE`` drops the sending c
 What a peer can make the server hold is bounded (``docs/remote.md``, "Threat model and limits"):
 a peer without the token is refused at the handshake (:mod:`nmhw.remote.zap`) and dropped if it
 does not finish one within ``HANDSHAKE_TIMEOUT_MS``; a peer that stops answering heartbeats is
-dropped; and replies a peer does not read are capped per connection
-(:class:`~nmhw.remote.unread.UnreadReplies`).
+dropped; replies a peer does not read are capped per connection
+(:class:`~nmhw.remote.unread.UnreadReplies`), and so are its requests waiting for the workers
+(:class:`~nmhw.remote.backlog.WorkerBacklog`: past ``REQUESTS_AT_WORKERS``, ``busy``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from typing_extensions import Self
 
 from nmhw.errors import ConfigError
 from nmhw.logs import get_logger
+from nmhw.remote.backlog import WorkerBacklog
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import load_curve_keys, token_matches
@@ -87,7 +89,8 @@ HEARTBEAT_IVL_MS, HEARTBEAT_TIMEOUT_MS = 10_000, 30_000
 """The server pings every connection this often and closes one that has not answered in time."""
 REQUESTS_QUEUED = 8
 """Per connection, at most this many requests wait in libzmq for the socket's thread; then
-libzmq stops reading that peer's connection (TCP pushes back; nothing is dropped)."""
+libzmq stops reading that peer's connection (TCP pushes back; nothing is dropped). Those it has
+read and left to the workers are bounded by ``backlog.REQUESTS_AT_WORKERS``."""
 SMALL_REPLIES_QUEUED = 64
 """Per connection, at most this many replies wait in libzmq for a peer that does not read (more
 are dropped); a client's own I/O thread reads replies as they come, so a live client never
@@ -141,6 +144,8 @@ class CoreServer:
         self._token = token
         self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
         self._unread = UnreadReplies(self.max_message_bytes)
+        self._backlog = WorkerBacklog()
+        hosted.max_reply_bytes = self.max_message_bytes  # replies obey the requests' limit
         self._large_since_trim = False
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
@@ -266,7 +271,9 @@ class CoreServer:
                 if zap in ready:
                     self._authenticator.answer(zap)
                 if replies in ready:
-                    self._reply(frontend, replies.recv_multipart(copy=False))
+                    frames = replies.recv_multipart(copy=False)
+                    self._backlog.done(bytes(frames[0]))
+                    self._reply(frontend, frames)
                 if frontend in ready:
                     self._request(frontend)
                 last = time.perf_counter()
@@ -279,8 +286,10 @@ class CoreServer:
         frames = frontend.recv_multipart(copy=False)
         if len(frames) > 1 and memoryview(frames[-1]).nbytes >= TRIM_AFTER_BYTES:
             self._large_since_trim = True
-        reply = self.handle(frames[1:], wait=False)
+        peer = bytes(frames[0])
+        reply = self.handle(frames[1:], wait=False, room=self._backlog.has_room(peer))
         if reply is None:
+            self._backlog.add(peer)
             self._jobs.put(frames)
         else:
             self._reply(frontend, [frames[0], *reply])
@@ -321,12 +330,14 @@ class CoreServer:
             sock.close()
 
     # ------------------------------------------------------------------ one request
-    def handle(self, frames: list[Any], *, wait: bool = True) -> list[Any] | None:
+    def handle(
+        self, frames: list[Any], *, wait: bool = True, room: bool = True
+    ) -> list[Any] | None:
         """The reply frames for one request's frames; never raises.
 
         ``wait=False`` (the socket's thread) answers None instead of running an operation that
         changes a core or would wait for the core's lock: those go to a worker, which calls
-        this again with ``wait=True``."""
+        this again with ``wait=True``; or, without ``room`` for the peer's, ``busy``."""
         rid = None
         op = None
         try:
@@ -352,15 +363,15 @@ class CoreServer:
                 seed = validate(OP_ARGS[op], request.args, "hello arguments").seed
                 if seed is not None:  # a session on a fresh core: a worker may wait for its lock
                     if not wait:
-                        return None
+                        return self._backlog.defer(room)
                     self.hosted.start_session(request.core, seed)
                 result = self.hello()
             elif not wait and op in MUTATING_OPS:
-                return None
+                return self._backlog.defer(room)
             else:
                 result = self.hosted.execute(op, request.core, request.args, tensors, wait=wait)
                 if result is BUSY:
-                    return None
+                    return self._backlog.defer(room)
             return pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)
         except Exception as exc:  # every failure becomes a reply; the server keeps serving
             code = error_code(exc)

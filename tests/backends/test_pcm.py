@@ -10,8 +10,10 @@ import torch
 import nmhw
 from backends.pcm import PRESETS
 from backends.pcm.cost import mvm_time_s
+from nmhw.core import OUTPUT_GAIN_RANGE
+from nmhw.errors import CoreInputError, StateError
 from nmhw.metrics import relative_error
-from nmhw.testing import CoreConformance
+from nmhw.testing import CoreConformance, same_state
 
 PRESET_NAMES = sorted(PRESETS)
 DAY_S = 86400.0
@@ -466,3 +468,45 @@ def test_when_every_device_drifts_alike_the_correction_undoes_a_year():
         core.drift_correct()
         added[name] = relative_error(core.matvec(x), x @ w) - fresh
     assert added["alike"] < 0.3 * added["published"]
+
+
+@pytest.mark.parametrize("gain", [1e-45, 1e-7, 2e6, 3e38])
+def test_output_gains_outside_their_range_are_refused_and_its_ends_compute(gain):
+    """Before: 1e-45 and 3e38 were taken, and the matvecs after them were NaN."""
+    core = nmhw.create_core("pcm", seed=0, rows=8, cols=8)
+    core.program(torch.full((8, 8), 0.5))
+    with pytest.raises(CoreInputError, match=r"from 1e-06 to 1e\+06"):
+        core.set_output_gain(gain)
+    for allowed in OUTPUT_GAIN_RANGE:
+        core.set_output_gain(allowed)
+        assert bool(core.matvec(torch.full((8,), 0.5)).isfinite().all())
+        core.drift_correct()
+        assert bool(core.matvec(torch.full((8,), 0.5)).isfinite().all())
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "match"),
+    [
+        ("g_prog_uS", float("inf"), "holds NaN or infinite"),
+        ("g_prog_uS", -1.0, "'g_prog_uS' must hold values >= 0"),
+        ("nu", float("nan"), "holds NaN or infinite"),
+        ("nu", -0.1, "'nu' must hold values >= 0"),
+        ("programmed_at_s", 1e9, "'programmed_at_s' must hold values in \\[0, time_s\\]"),
+        ("w_scale", 0.0, "'w_scale' must hold values > 0"),
+        ("col_gain", 0.0, "'col_gain' must hold values > 0"),
+        ("col_offset", float("-inf"), "holds NaN or infinite"),
+    ],
+)
+def test_a_state_holding_device_values_no_core_makes_is_refused(name, value, match):
+    """Before: an infinite conductance loaded, and every matvec after it was NaN."""
+    source = nmhw.create_core("pcm", seed=0, rows=8, cols=8)
+    source.program(torch.full((8, 8), 0.5))
+    source.advance_time(60.0)
+    state = source.state_dict()
+    state["tensors"][name] = torch.full_like(state["tensors"][name], value)
+    core = nmhw.create_core("pcm", seed=1, rows=8, cols=8)
+    before = core.state_dict()
+    with pytest.raises(StateError, match=match):
+        core.load_state_dict(state)
+    assert same_state(core.state_dict(), before)
+    core.load_state_dict(source.state_dict())  # the state as the core made it loads

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import re
+import shutil
+
 import pytest
+import torch
 
 import nmhw
 from nmhw.errors import StateError
@@ -52,3 +56,44 @@ def test_a_session_starts_a_fresh_core_of_the_same_config_and_persists_it(tmp_pa
         hosted.start_session(3, 7)
     with pytest.raises(ProtocolError, match="index of a core"):
         hosted.start_session(None, 7)
+
+
+def test_a_state_file_whose_clock_overflows_is_a_state_error_on_restore(tmp_path):
+    """Before: an OverflowError traceback stopped `nmhw serve` at start."""
+    state = nmhw.create_core("ideal", seed=0).state_dict()
+    state["time_s"] = 10**400
+    save_state(state, tmp_path / "core-0.pt")
+    with pytest.raises(StateError, match="cannot restore core 0 .*OverflowError"):
+        hosted(1, tmp_path).restore()
+
+
+def test_a_state_dir_that_is_a_file_is_refused_before_serving(tmp_path):
+    """Before: the server started; its first program was applied in memory, then failed as an
+    internal error (FileExistsError) and was never saved."""
+    path = tmp_path / "state"
+    path.write_text("")
+    with pytest.raises(StateError, match=re.escape(f"{path} is not a writable directory")):
+        hosted(1, path)
+
+
+def test_a_failed_save_undoes_the_change_and_names_the_directory(tmp_path):
+    state_dir = tmp_path / "state"
+    cores = hosted(1, state_dir)
+    w = torch.rand(4, 4)
+    cores.execute("program", 0, {}, [w])
+    shutil.rmtree(state_dir)
+    state_dir.write_text("")  # the directory went away while serving, a file took its place
+    failed = re.escape(f"cannot save core 0's state in {state_dir}") + ".*the change was undone"
+    with pytest.raises(StateError, match=failed):
+        cores.execute("program", 0, {"row": 4}, [torch.ones(4, 4)])
+    assert torch.equal(cores.cores[0].read(rows=(0, 8), cols=(0, 4)), torch.cat([w, 0 * w]))
+    assert cores.cores[0].stats["program_calls"] == 1
+    old = cores.cores[0]
+    with pytest.raises(StateError, match=failed):
+        cores.start_session(0, 9)
+    assert cores.cores[0] is old
+    state_dir.unlink()  # writable again: the next change is saved
+    cores.execute("program", 0, {"row": 4}, [torch.ones(4, 4)])
+    restarted = hosted(1, state_dir)
+    assert restarted.restore() == [0]
+    assert torch.equal(restarted.cores[0].read(rows=(4, 8), cols=(0, 4)), torch.ones(4, 4))

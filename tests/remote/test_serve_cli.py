@@ -13,7 +13,10 @@ from pathlib import Path
 import pytest
 import torch
 
+import nmhw
 from nmhw.cli import main
+from nmhw.cli import serve as serve_cli
+from nmhw.io import save_state
 
 from .conftest import ServeProcess, remote
 
@@ -67,6 +70,54 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
 def test_bad_options_are_refused_before_serving(argv, message, capsys):
     assert main(["serve", "--port", "0", *argv]) == 1
     assert message in capsys.readouterr().err
+
+
+@pytest.fixture
+def never_serve(monkeypatch):
+    """A command that would start serving fails the test at once instead of serving for good."""
+
+    def start(self):
+        raise AssertionError("the server started")
+
+    monkeypatch.setattr(serve_cli.CoreServer, "start", start)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--port", "70000"], "argument --port: must be from 0 to 65535, got 70000"),
+        (["--port", "-1"], "argument --port: must be from 0 to 65535, got -1"),
+        (["--port", "x"], "argument --port: 'x' is not an integer"),
+        (["--seed", "99999999999999999999999"], "argument --seed: must be from 0 to 9223372036"),
+        (["--seed", "-1"], "argument --seed: must be from 0 to 9223372036854775807, got -1"),
+        (["--max-message-mib", "nan"], "argument --max-message-mib: must be above 0"),
+        (["--max-message-mib", "inf"], "argument --max-message-mib: must be above 0"),
+        (["--max-message-mib", "0"], "argument --max-message-mib: must be above 0"),
+    ],
+)
+def test_numbers_out_of_range_are_argparse_errors(argv, message, capsys, never_serve):
+    """Before: nan and inf sizes and a 23-digit seed were tracebacks, and port 70000 printed
+    tcp://127.0.0.1:70000 while listening on 4464."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["serve", "--backend", "ideal", *argv])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and message in err and "Traceback" not in err
+
+
+def test_a_state_dir_that_cannot_be_served_is_a_one_line_error(tmp_path, capsys, never_serve):
+    """Before: a file as --state-dir started serving; a state whose clock overflows stopped the
+    start with a traceback."""
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("")
+    argv = ["serve", "--port", "0", "--backend", "ideal", "--state-dir"]
+    assert main([*argv, str(not_a_dir)]) == 1
+    assert f"{not_a_dir} is not a writable directory" in capsys.readouterr().err
+    state = nmhw.create_core("ideal", seed=0).state_dict()
+    state["time_s"] = 10**400
+    save_state(state, tmp_path / "state" / "core-0.pt")
+    assert main([*argv, str(tmp_path / "state")]) == 1
+    err = capsys.readouterr().err
+    assert "error: cannot restore core 0" in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow

@@ -23,6 +23,8 @@ from nmhw.remote import (
     ProtocolError,
     RemoteTimeoutError,
 )
+from nmhw.remote import server as server_module
+from nmhw.remote.backlog import REQUESTS_AT_WORKERS
 from nmhw.remote.hosting import BUSY
 from nmhw.remote.keys import PLAIN_USERNAME
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
@@ -226,6 +228,7 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
         ("set_output_gain", (torch.ones(3),), {"cols": [0, 4]}, "one per column"),
         ("set_output_gain", (torch.ones(2, 256),), {}, "one 1-D float32"),
         ("set_output_gain", (torch.full((256,), float("nan")),), {}, "NaN"),
+        ("set_output_gain", (torch.full((256,), 1e-45),), {}, "from 1e-06 to 1e+06"),
     ],
 )
 def test_invalid_tensors_and_ranges_get_input_errors(server, op, arrays, args, match):
@@ -233,6 +236,90 @@ def test_invalid_tensors_and_ranges_get_input_errors(server, op, arrays, args, m
     assert reply["ok"] is False and reply["error"]["code"] == "input", reply
     assert match in reply["error"]["message"]
     assert_still_serving(server)
+
+
+def test_a_matvec_whose_reply_would_exceed_the_limit_is_refused_before_it_runs():
+    """Before: a 200,000 × 1 batch onto all 256 columns (800 kB) made a 205 MB reply under a
+    1 MiB limit."""
+    with thread_server(cores=1, max_message_bytes=1 << 20) as server:
+        x = torch.ones(200_000, 1)
+        reply = raw_request(server.url, request("matvec", arrays=(x,), args={"rows": [0, 1]}))
+        assert reply["error"]["code"] == "protocol", reply
+        assert "send at most 1020 vectors per request" in reply["error"]["message"]
+        assert server.hosted.cores[0].stats["mvms"] == 0  # refused before it was computed
+        core = remote(server)  # the client splits such a batch itself, for its replies too
+        w = torch.rand(1, 256)
+        core.program(w)
+        x = torch.rand(5000, 1)
+        assert torch.equal(core.matvec(x, rows=(0, 1)), x @ w)
+        core.close()
+
+
+def _reply(sock: zmq.Socket) -> dict:
+    assert sock.poll(REPLY_WAIT_MS), "no reply"
+    return json.loads(sock.recv_multipart()[0])
+
+
+def test_requests_past_a_connections_worker_backlog_are_answered_busy_and_not_run():
+    """Before: the socket's thread queued every request it read for the workers (300 pipelined
+    256 KiB programs on one connection left 263 waiting in the server's memory)."""
+    n = 3 * REQUESTS_AT_WORKERS
+    with thread_server(cores=1) as server:
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.linger = 0
+        sock.plain_username, sock.plain_password = PLAIN_USERNAME, TOKEN.encode()
+        sock.connect(server.url)
+        try:
+            with server.hosted.locks[0]:  # the core is busy: every request is left to the workers
+                for i in range(n):
+                    sock.send_multipart(request("advance_time", id=i, args={"seconds": 1.0}))
+                refused = [_reply(sock) for _ in range(n - REQUESTS_AT_WORKERS)]
+            answered = [_reply(sock) for _ in range(REQUESTS_AT_WORKERS)]
+        finally:
+            sock.close()
+        assert {r["error"]["code"] for r in refused} == {"busy"}
+        assert "resend it once an earlier one is answered" in refused[0]["error"]["message"]
+        assert all(r["ok"] for r in answered)
+        assert sorted(r["id"] for r in refused + answered) == list(range(n))
+        assert server.hosted.cores[0].time_s == REQUESTS_AT_WORKERS  # the refused were not run
+        assert_still_serving(server)
+
+
+def test_a_client_with_more_in_flight_than_the_backlog_resends_what_was_busy(monkeypatch):
+    refusals = []  # recorded at the logger: the CLI tests' configure_logging stops caplog's records
+    monkeypatch.setattr(server_module.log, "info", lambda event, **kw: refusals.append(kw))
+    with thread_server(cores=1) as server:
+        core = remote(server, requests_in_flight=4 * REQUESTS_AT_WORKERS)
+        w = torch.rand(256, 256)
+        core.program(w)
+        xs = [torch.rand(2, 256) for _ in range(6 * REQUESTS_AT_WORKERS)]
+        lock = server.hosted.locks[0]
+        lock.acquire()  # busy for a while: the matvecs wait for a worker, up to the backlog
+        threading.Timer(0.5, lock.release).start()
+        for x, y in zip(xs, core.matvec_many(xs), strict=True):
+            assert torch.equal(y, x @ w)
+        core.close()
+    assert any(kw.get("code") == "busy" for kw in refusals)
+
+
+def test_a_state_that_fails_its_checks_is_neither_loaded_nor_written(tmp_path):
+    """Before: a seed of 2**64 was loaded and written to core-0.pt, and every matvec after it
+    failed as an internal error, restarts included."""
+    with thread_server("pcm", cores=1, state_dir=tmp_path) as server:
+        core = remote(server)
+        core.program(torch.full((8, 8), 0.5))
+        saved, good = (tmp_path / "core-0.pt").read_bytes(), core.state_dict()
+        infinite = torch.full_like(good["tensors"]["g_prog_uS"], float("inf"))
+        for bad in (
+            {**good, "seed": 2**64},
+            {**good, "time_s": 10**400},
+            {**good, "tensors": {**good["tensors"], "g_prog_uS": infinite}},
+        ):
+            with pytest.raises(StateError):
+                core.load_state_dict(bad)
+        assert (tmp_path / "core-0.pt").read_bytes() == saved
+        assert bool(core.matvec(torch.rand(3, 256)).isfinite().all())
+        core.close()
 
 
 def test_an_error_message_that_is_not_utf8_still_gets_a_reply(server, monkeypatch):
