@@ -11,9 +11,11 @@ from __future__ import annotations
 import functools
 import importlib.metadata as md
 import json
+import types
+import typing
 import warnings
 from collections.abc import Iterable
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import pluggy
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -100,6 +102,13 @@ class BackendInfo(BaseModel):
         """Whether a core can be made without options (``remote`` needs a server's url)."""
         return not any(f.is_required() for f in self.core_class.Config.model_fields.values())
 
+    def restorable_options(self) -> frozenset[str]:
+        """The options a saved file may set: those holding only numbers, booleans or fixed
+        choices. Any other (a url, a file path, a token, a device) could make loading the file
+        connect somewhere or read a local file, so it has to come from the caller."""
+        fields = self.core_class.Config.model_fields
+        return frozenset(name for name, f in fields.items() if _inert(f.annotation))
+
     def public(self) -> dict[str, Any]:
         """JSON-friendly fields."""
         return {
@@ -111,6 +120,16 @@ class BackendInfo(BaseModel):
             "plugin": self.plugin,
             "class": f"{self.core_class.__module__}.{self.core_class.__qualname__}",
         }
+
+
+def _inert(annotation: Any) -> bool:
+    """Whether a field of this type can only hold numbers, booleans, None or a ``Literal``."""
+    origin = typing.get_origin(annotation)
+    if origin is Literal:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return all(_inert(a) for a in typing.get_args(annotation))
+    return annotation in (bool, int, float, type(None))
 
 
 class Registry:

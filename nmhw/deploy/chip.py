@@ -6,7 +6,8 @@
 
 A saved chip holds the mapping, every core's ``state_dict()``, each layer's programming targets
 and input scales and the host layers' state, written atomically with ``nmhw.io.save_state``;
-loading restores the outputs exactly.
+loading restores the outputs exactly. Where the cores connect (a remote chip's url, its token
+file) is the loader's to give again, never the file's (``load_chip``).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@ from nmhw.deploy.runtime import Executor, HardwareMVM
 from nmhw.errors import ConfigError, StateError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
-from nmhw.registry import create_core
+from nmhw.registry import create_core, default_registry
 
 log = get_logger(__name__)
 
@@ -136,15 +136,46 @@ def deploy(
     return chip
 
 
-def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None) -> DeployedChip:
+def _restored_config(
+    path: str | os.PathLike[str], state: dict[str, Any], given: dict[str, Any]
+) -> dict[str, Any]:
+    """The saved backend's options to create the cores with: the file's numbers, booleans and
+    fixed choices (``BackendInfo.restorable_options``), then the caller's ``given``. A file
+    never chooses where its cores connect or which local file they read: a saved option of any
+    other kind (a remote core's ``url`` or ``token_file``, a device) must be given again."""
+    saved = state.get("backend_config")
+    if not isinstance(state.get("backend"), str) or not isinstance(saved, dict):
+        raise StateError(f"{path}: corrupt deployed-chip file (no backend or backend_config)")
+    restorable = default_registry().get(state["backend"]).restorable_options()
+    missing = sorted(set(saved) - restorable - set(given))
+    if missing:
+        fields = ", ".join(f"{k!r}: ..." for k in missing)
+        raise StateError(
+            f"{path}: the chip was saved with {state['backend']!r} options that a file may not "
+            f"choose ({', '.join(missing)}: they could connect elsewhere or read a local file); "
+            f"pass your own: load_chip(path, ..., backend_config={{{fields}}})"
+        )
+    return {**{k: v for k, v in saved.items() if k in restorable}, **given}
+
+
+def load_chip(
+    path: str | os.PathLike[str],
+    model: ModelLike | str | None = None,
+    *,
+    backend_config: dict[str, Any] | None = None,
+) -> DeployedChip:
     """Restore a chip saved with :meth:`DeployedChip.save`.
 
     ``model`` gives the architecture (the software model, or a ``package.module:factory``);
     it may be left out when the chip was deployed from a ``torch.export`` program.
+    ``backend_config`` gives the backend options the file may not set (a remote chip's ``url``
+    and ``token_file``, say) and overrides saved ones; the file restores only options that are
+    numbers, booleans or fixed choices, so a chip file cannot make loading connect somewhere.
     """
     state = load_state(path)
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise StateError(f"{path}: not a deployed-chip file (missing or unknown 'format')")
+    config = _restored_config(path, state, dict(backend_config or {}))
     cores: list[MVMCore] = []
     try:
         if model is None:
@@ -162,7 +193,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
         saved = Mapping.model_validate(state["mapping"])
         seeds = [c["seed"] for c in state["cores"]]
         hw_model, layers, cores, mapping, executor = _assemble(
-            model, state["backend"], len(saved.cores), seeds, dict(state["backend_config"]), True
+            model, state["backend"], len(saved.cores), seeds, config, True
         )
         if mapping != saved:
             raise StateError(
@@ -193,7 +224,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
         mapping,
         executor,
         backend=state["backend"],
-        backend_config=dict(state["backend_config"]),
+        backend_config=config,
         seed=state["seed"],
         source=state["source"],
         exported=model if isinstance(model, torch.export.ExportedProgram) else None,

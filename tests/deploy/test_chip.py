@@ -136,6 +136,36 @@ def test_bad_chip_files(tmp_path, omniglot):
         load_chip(path, model=omniglot)
 
 
+def test_a_chip_file_cannot_choose_where_loading_connects_or_what_it_reads(tmp_path, monkeypatch):
+    """A file naming a remote backend with its own url and token file would send that file's
+    contents to its host: such options are refused before any core is made."""
+    from nmhw.io import load_state, save_state
+
+    chip = deploy(nn.Linear(30, 10), backend="quantized", cores=1)
+    chip.save(tmp_path / "chip.pt")
+    state = load_state(tmp_path / "chip.pt")
+    hostile = {**state, "backend": "remote"}
+    hostile["backend_config"] = {"url": "127.0.0.1:9", "token_file": "/etc/passwd", "retries": 0}
+    save_state(hostile, tmp_path / "hostile.pt")
+    made = []
+    monkeypatch.setattr("nmhw.deploy.pipeline.create_core", lambda *a, **k: made.append(a))
+    with pytest.raises(StateError, match=r"may not choose \(token_file, url.*backend_config="):
+        load_chip(tmp_path / "hostile.pt", model=nn.Linear(30, 10))
+    assert made == []
+
+
+def test_a_saved_chip_restores_its_inert_options_and_the_caller_gives_the_rest(tmp_path):
+    model, x = nn.Linear(30, 10), torch.rand(4, 30)
+    config = {"weight_bits": 3, "device": "cpu"}
+    chip = deploy(model, backend="quantized", cores=1, backend_config=config)
+    chip.save(tmp_path / "chip.pt")
+    with pytest.raises(StateError, match=r"\(device: .*backend_config=\{'device': ...\}"):
+        load_chip(tmp_path / "chip.pt", model=model)
+    restored = load_chip(tmp_path / "chip.pt", model=model, backend_config={"device": "cpu"})
+    assert restored.backend_config == config and restored.cores[0].config.weight_bits == 3
+    assert torch.equal(restored(x), chip(x))
+
+
 def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypatch):
     chip = deploy(omniglot, backend="ideal", calibration=images)
     path = tmp_path / "chip.pt"

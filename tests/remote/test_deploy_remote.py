@@ -40,7 +40,9 @@ def test_omniglot_on_remote_cores_equals_local_ideal(model_and_images, token_fil
         for core in chip.cores:
             core.close()
         chip.close()
-        restored = load_chip(tmp_path / "chip.pt", model=model)
+        # where to connect and the token are the caller's, never the file's
+        connection = {"url": server.url, "token_file": str(token_file)}
+        restored = load_chip(tmp_path / "chip.pt", model=model, backend_config=connection)
         with torch.no_grad():
             assert torch.equal(restored(images), expected)
         for core in restored.cores:
