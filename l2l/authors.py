@@ -3,9 +3,10 @@
 Their files (``shared/authors-checkpoints/``) pickle ``functools.partial(ResourceVariable,
 initial_value=<numpy array>, name=..., ...)`` objects; ``pickle.load`` would import TensorFlow
 and call whatever the file names. :func:`read_authors_weights` resolves only an allow-list:
-numpy's array reconstruction (non-object dtypes only), ``functools.partial`` and the two
-TensorFlow names, each mapped to an inert stand-in that just keeps its arguments. Any other
-global, or a partial of anything but a variable, is refused before it is built.
+numpy's array construction (non-object dtypes, no larger than the file could hold),
+``functools.partial`` and the two TensorFlow names, each mapped to an inert stand-in that just
+keeps its arguments. Any other global, or a partial of anything but a variable, is refused
+before it is built.
 """
 
 from __future__ import annotations
@@ -64,14 +65,20 @@ def _plain_dtype(dtype: Any) -> np.dtype:
     return dtype
 
 
-def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
-    """numpy's ``_reconstruct`` for plain ndarrays; the pickle's BUILD then fills the data."""
-    if subtype is not np.ndarray:
-        raise pickle.UnpicklingError("an array subclass")
+def _ndarray(shape: Any, dtype: Any = float) -> np.ndarray:
+    """``numpy.ndarray(shape, dtype)`` as a pickle may call it, refusing an array larger than
+    the file could hold: a few bytes naming a huge shape must not allocate it."""
     dtype = _plain_dtype(dtype)
     if math.prod(np.atleast_1d(shape).tolist()) * dtype.itemsize > MAX_FILE_BYTES:
         raise pickle.UnpicklingError("an array larger than the file could hold")
     return np.ndarray.__new__(np.ndarray, shape, dtype)
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    """numpy's ``_reconstruct`` for plain ndarrays; the pickle's BUILD then fills the data."""
+    if subtype is not _ndarray:
+        raise pickle.UnpicklingError("an array subclass")
+    return _ndarray(shape, dtype)
 
 
 def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
@@ -88,7 +95,7 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("functools", "partial"): _Partial,
     ("tensorflow.python.ops.resource_variable_ops", "ResourceVariable"): _Variable,
     ("tensorflow.python.framework.dtypes", "as_dtype"): _DType,
-    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "ndarray"): _ndarray,
     ("numpy", "dtype"): _dtype,
 }
 for _module in ("numpy.core", "numpy._core"):

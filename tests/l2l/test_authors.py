@@ -56,3 +56,31 @@ def test_truncated_and_missing_files_are_clear_errors(tmp_path):
     (tmp_path / "cut.pickle").write_bytes(pickle.dumps({"a": 1})[:5])
     with pytest.raises(StateError, match="refused"):
         read_authors_weights(tmp_path / "cut.pickle")
+
+
+def _variable_of_shape(n: int) -> bytes:
+    """A pickle of the released files' form whose array is ``numpy.ndarray((n,), "f4")``,
+    called by name: a few hundred bytes asking for ``4 n`` (the auditor's, from 227 bytes)."""
+
+    def name(module, attr):
+        return b"c" + module.encode() + b"\n" + attr.encode() + b"\n"
+
+    def text(t):
+        return b"X" + len(t).to_bytes(4, "little") + t.encode()
+
+    var = name("tensorflow.python.ops.resource_variable_ops", "ResourceVariable")
+    array = name("numpy", "ndarray") + b"J" + n.to_bytes(4, "little") + b"\x85" + text("f4")
+    return (
+        b"\x80\x02]" + name("functools", "partial") + var + b"\x85R(" + var + b")}"
+        + text("name") + text("kernel1") + b"s"
+        + text("initial_value") + array + b"\x86Rs"
+        + b"Ntba."
+    )  # fmt: skip
+
+
+def test_an_array_called_by_name_is_bounded_by_the_file_size(tmp_path, monkeypatch):
+    monkeypatch.setattr("l2l.authors.MAX_FILE_BYTES", 2**16)  # keeps the old code's array small
+    path = tmp_path / "bomb.pickle"
+    path.write_bytes(_variable_of_shape(2**16))
+    with pytest.raises(StateError, match="larger than the file could hold"):
+        read_authors_weights(path)
