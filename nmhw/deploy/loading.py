@@ -288,6 +288,10 @@ def _check_export_archive(path: Path, zf: zipfile.ZipFile) -> None:
         elif name.endswith(("_weights_config.json", "_constants_config.json")):
             try:
                 config = json.loads(zf.read(name))["config"]
+                if not isinstance(config, dict) or not all(
+                    isinstance(p, dict) for p in config.values()
+                ):  # valid JSON of another shape: torch.export would fail deep inside
+                    raise TypeError(name)
             except (ValueError, KeyError, TypeError):
                 raise ModelLoadError(
                     f"{path}: corrupt torch.export archive ({name} is unreadable)"

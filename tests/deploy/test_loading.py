@@ -107,6 +107,22 @@ def test_export_archive_with_a_pickled_payload_is_refused(exported, tmp_path):
         load_model(tampered)
 
 
+@pytest.mark.parametrize(
+    "config", [{"config": {"w": 1}}, {"config": [1]}, [1, 2], {"config": {"w": [1]}}]
+)
+def test_an_export_archive_config_of_the_wrong_shape_is_one_line(exported, tmp_path, config):
+    """Valid JSON of another shape than ``{"config": {fqn: {...}}}`` (before: AttributeError)."""
+    tampered = tmp_path / "tampered.pt2"
+    with zipfile.ZipFile(exported) as src, zipfile.ZipFile(tampered, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename.endswith("_weights_config.json"):
+                data = json.dumps(config).encode()
+            dst.writestr(item, data)
+    with pytest.raises(ModelLoadError, match="corrupt torch.export archive .*unreadable"):
+        load_model(tampered)
+
+
 def _bomb(path, exported, mib: int):
     """The real archive plus one deflated member of ``mib`` MiB of zeros (about 1 KiB per MiB)."""
     with zipfile.ZipFile(exported) as src, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
