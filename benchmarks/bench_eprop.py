@@ -27,11 +27,11 @@ from pathlib import Path
 
 import torch
 
+from l2l.eprop.config import AUTHORS_TASK
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.reference import straightforward_episode
 from l2l.eprop.task import sample_tasks
-from l2l.eprop.train import AUTHORS_TASK
 from nmhw.precision import native_bf16
 
 SCHEDULE_ITERATIONS = 100_000

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import torch
 
+from l2l.eprop.config import AUTHORS_TASK
 from l2l.eprop.evaluate import evaluate
 from l2l.eprop.task import TaskConfig
-from l2l.eprop.train import AUTHORS_TASK, TrainConfig, train
+from l2l.eprop.train import TrainConfig, train
 
 OLD = {
     "alif_threshold_gradient": True,

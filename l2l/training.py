@@ -4,7 +4,8 @@
   of the meta-batch, and gradients are all-reduced so every rank applies the identical update —
   the same update one process would make on the whole meta-batch.
 * Resumable checkpoints written atomically (``nmhw.io``): a run killed at any moment restarts
-  from the last complete checkpoint, RNG states included, so it continues exactly.
+  from the last complete checkpoint, RNG states included, so it continues exactly. Each
+  algorithm's checkpoint has a schema, checked once on loading (:func:`check_checkpoint`).
 * Progress told to a callback on rank 0 only (``l2l.cli.progress`` draws it as a bar).
 * A graceful stop: SIGTERM (a scheduler's pre-emption, ``kill``) or a first Ctrl-C ends the run
   after the current iteration with a checkpoint, so no work since the last one is lost.
@@ -22,8 +23,10 @@ from typing import Any, TypeVar
 
 import torch
 import torch.distributed as dist
+from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
 
-from nmhw.io import load_state, remove_orphans, save_state
+from nmhw.errors import StateError, validation_summary
+from nmhw.io import check_writable, load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -126,6 +129,34 @@ def format_command(entry: dict[str, Any]) -> str:
     return f"`{entry['command']}`{start}"
 
 
+CHECKPOINT_SCHEMA = ConfigDict(extra="allow", arbitrary_types_allowed=True)
+"""The config of a checkpoint's schema: the fields its commands read are checked (tensors by
+type), the others are kept as they are."""
+
+
+def check_checkpoint(state: dict[str, Any], schema: type[BaseModel], source: str) -> dict[str, Any]:
+    """``state`` once ``schema`` accepts it: a file with the right format tag but damaged or
+    foreign contents stops here in one line naming the fields, not deep inside a command."""
+    try:
+        schema.model_validate(state)
+    except ValidationError as exc:
+        raise StateError(f"{source}: a damaged checkpoint ({validation_summary(exc)})") from None
+    return state
+
+
+def recorded(*keys: str) -> BeforeValidator:
+    """For a checkpoint's config: every run wrote these ``keys``, and the config model's
+    defaults must not stand in for them when a file lacks them."""
+
+    def check(config: Any) -> Any:
+        missing = [k for k in keys if k not in config] if isinstance(config, dict) else []
+        if missing:
+            raise ValueError(f"no {', '.join(missing)}")
+        return config
+
+    return BeforeValidator(check)
+
+
 class Checkpointer:
     """Atomic, resumable training checkpoints at one path (only rank 0 writes)."""
 
@@ -134,6 +165,8 @@ class Checkpointer:
     ) -> None:
         self.path = Path(path)
         self.ctx = ctx
+        if ctx.is_main:  # a run that could not save must not start: it would lose its work
+            check_writable(self.path, "the checkpoint")
         if ctx.is_main and (orphans := remove_orphans(self.path)):  # from a run killed mid-write
             log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
 

@@ -45,10 +45,18 @@ def validation_summary(exc: ValidationError, model: type[BaseModel] | None = Non
     parts = []
     for error in exc.errors(include_url=False):
         field = ".".join(str(p) for p in error["loc"]) or "value"
-        given = f"={error['input']!r}" if "input" in error and error["loc"] else ""
+        given = ""  # (a missing field's "input" is the object that lacks it)
+        if "input" in error and error["loc"] and error["type"] != "missing":
+            given = "=" + _short_repr(error["input"])
         if error["type"] == "extra_forbidden" and model is not None:
             allowed = f"not an option (allowed: {', '.join(sorted(model.model_fields))})"
         else:
             allowed = error["msg"][0].lower() + error["msg"][1:]
         parts.append(f"{field}{given}: {allowed}")
     return "; ".join(parts)
+
+
+def _short_repr(value: object, limit: int = 60) -> str:
+    """``repr(value)`` on one line of at most ``limit`` characters (a tensor's is many)."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"

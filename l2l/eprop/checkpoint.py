@@ -12,9 +12,14 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import torch
+from pydantic import BaseModel, Field
+
+from l2l.eprop.config import TrainConfig
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
+from l2l.training import CHECKPOINT_SCHEMA, check_checkpoint, recorded
 from nmhw.errors import StateError
 from nmhw.io import atomic_write_bytes, load_state, save_state
 
@@ -41,11 +46,29 @@ LEGACY_RECIPE = {
 """What a checkpoint from before these recipe fields trained with; a resume keeps it."""
 
 
+class EpropCheckpoint(BaseModel):
+    """What every e-prop checkpoint or bundle holds for the commands that read it."""
+
+    model_config = CHECKPOINT_SCHEMA
+
+    config: Annotated[TrainConfig, recorded("batch", "seed", "task")]
+    trainee: dict[str, torch.Tensor]
+    lsg: dict[str, torch.Tensor]
+    optimizer: dict[str, Any] | None
+    iteration: int = Field(ge=0)
+    wall_time_s: float = Field(ge=0)
+    history: dict[str, list[float]]
+    task_rng: torch.Tensor | None
+    commands: list[dict[str, Any] | str] = []
+    history_pending: dict[str, list[float]] = {}
+
+
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint or bundle at ``path``, its fields checked once here for every command."""
     state = load_state(path)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise StateError(f"{path}: not an e-prop checkpoint (expected format {FORMAT})")
-    return state
+    return check_checkpoint(state, EpropCheckpoint, str(path))
 
 
 def commands_of(state: dict[str, Any]) -> list[Any]:
@@ -76,8 +99,12 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
 def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerator]:
     """The trainee and LSG a checkpoint holds."""
     trainee, lsg = Trainee(), LearningSignalGenerator()
-    trainee.load_state_dict(state["trainee"])
-    lsg.load_state_dict(state["lsg"])
+    try:
+        trainee.load_state_dict(state["trainee"])
+        lsg.load_state_dict(state["lsg"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise StateError(f"the checkpoint's networks are not e-prop's ({first})") from None
     return trainee, lsg
 
 

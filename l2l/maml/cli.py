@@ -180,24 +180,24 @@ def _threads(args: argparse.Namespace) -> None:
 
 def run_train(args: argparse.Namespace) -> int:
     from l2l.cli.progress import progress_bar
-    from l2l.maml.train import SEMANTIC_FIELDS, MetaTrainer, TrainConfig, require_maml_checkpoint
+    from l2l.maml.train import SEMANTIC_FIELDS, MetaTrainer, TrainConfig, read_maml_checkpoint
     from l2l.omniglot.data import load_omniglot, split_classes
     from l2l.training import Checkpointer, init_distributed
-    from nmhw.io import load_state
 
     _threads(args)
     given = {f: getattr(args, f) for f in TRAIN_FIELDS if getattr(args, f) is not None}
     out = args.out or Path(f"runs/maml-{given.get('bits', 32)}bit")
-    resume = args.resume or (out / "checkpoint.pt")
-    state = load_state(resume) if resume.is_file() else None
+    ctx = init_distributed(args.device)
+    checkpointer = Checkpointer(out / "checkpoint.pt", ctx)  # OUT writable, before any work
+    resume = args.resume or checkpointer.path
+    state = read_maml_checkpoint(resume) if resume.is_file() else None
     source = None
     if state is None and args.init_from is not None:
-        source = require_maml_checkpoint(load_state(args.init_from), str(args.init_from))
+        source = read_maml_checkpoint(args.init_from)
     base = state["config"] if state is not None else {}
     if source is not None:  # the source's weights keep their meaning
         base = {k: source["config"][k] for k in SEMANTIC_FIELDS if k in source["config"]}
     config = TrainConfig(**{**base, **given})
-    ctx = init_distributed(args.device)
     device = ctx.device
     train_images, test_images = split_classes(
         load_omniglot(args.data_dir, resize=config.resize), config.split
@@ -208,7 +208,7 @@ def run_train(args: argparse.Namespace) -> int:
         test_images,
         device=device,
         ctx=ctx,
-        checkpointer=Checkpointer(out / "checkpoint.pt", ctx),
+        checkpointer=checkpointer,
         command=args.command_line,
         task_chunk=args.task_chunk or (None if device.type == "cuda" else CPU_TASK_CHUNK),
     )
@@ -252,14 +252,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 def run_info(args: argparse.Namespace) -> int:
     from l2l.maml.evaluate import bundled_checkpoint
-    from l2l.maml.train import checkpoint_summary
-    from nmhw.io import load_state
+    from l2l.maml.train import checkpoint_summary, read_maml_checkpoint
 
-    print(
-        json.dumps(
-            checkpoint_summary(load_state(args.checkpoint or bundled_checkpoint())), indent=2
-        )
-    )
+    state = read_maml_checkpoint(args.checkpoint or bundled_checkpoint())
+    print(json.dumps(checkpoint_summary(state), indent=2))
     return 0
 
 

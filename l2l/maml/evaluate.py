@@ -29,14 +29,13 @@ from torch import nn
 from l2l.maml.algorithm import head_residual
 from l2l.maml.quantize import ROUNDINGS, nearest_round_4bit, stochastic_round_4bit
 from l2l.maml.result import HISTOGRAM_EDGES, EvaluationResult, normalised_histogram
-from l2l.maml.train import TrainConfig, model_label, require_maml_checkpoint
+from l2l.maml.train import TrainConfig, model_label, read_maml_checkpoint
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import Resize, load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy
-from nmhw.errors import ConfigError
-from nmhw.io import load_state
+from nmhw.errors import ConfigError, StateError
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
 
@@ -78,10 +77,14 @@ def load_meta_trained(path: str | os.PathLike[str] | None = None) -> MetaTrained
     """The network and settings stored in a ``l2l maml train`` (or ``import``) checkpoint; the
     settings with every field, older checkpoints' missing ones at their defaults."""
     path = Path(path) if path is not None else bundled_checkpoint()
-    state = require_maml_checkpoint(load_state(path), str(path))
+    state = read_maml_checkpoint(path)
     config = TrainConfig.model_validate(state["config"])
     model = OmniglotCNN.from_config(config.network, ways=config.ways)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise StateError(f"{path}: its weights do not fit its config's network ({first})") from None
     return MetaTrained(model.eval(), config.model_dump(), path, int(state["iteration"]))
 
 

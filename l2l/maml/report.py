@@ -16,10 +16,10 @@ import torch
 from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_checkpoint
 from l2l.maml.figures import plot_accuracy, plot_histograms, plot_training
 from l2l.maml.result import EvaluationResult
-from l2l.maml.train import model_label
+from l2l.maml.train import model_label, read_maml_checkpoint
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
-from nmhw.io import atomic_write_bytes, load_state
+from nmhw.io import atomic_write_bytes
 from nmhw.registry import BackendSpec, available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
@@ -201,7 +201,7 @@ def _evaluate_authors(
 
 def _imported_from(authors: str | os.PathLike[str]) -> dict:
     """Where the imported weights in ``authors`` came from; refused if it is not an import."""
-    source = load_state(authors)["config"].get("imported_from")
+    source = read_maml_checkpoint(authors)["config"].get("imported_from")
     if source is None:
         raise ValueError(
             f"{authors} is not an import of the authors' weights: write one with `l2l maml "
@@ -417,7 +417,7 @@ def write_report(
     }
     states = {}
     for path in checkpoints:
-        state = load_state(path)
+        state = read_maml_checkpoint(path)
         states[model_label(state["config"])] = state | {"path": str(path)}
     variants = _variants(states)
     results = {

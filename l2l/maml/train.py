@@ -11,31 +11,35 @@ rank, so such a data-parallel run is statistically, not bitwise, the same as one
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Annotated, Any
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, Field
 
 from l2l.maml.algorithm import MAML
+from l2l.maml.config import TrainConfig
 from l2l.maml.quantize import GRID_FIT_QUANTILE, GRID_TOP, quantize_ste
-from l2l.models import NetworkConfig, OmniglotCNN, rescale_conv_channels
-from l2l.omniglot.data import Resize
+from l2l.models import OmniglotCNN, rescale_conv_channels
 from l2l.omniglot.tasks import TaskSampler
-from l2l.provenance import ImportedWeights
 from l2l.training import (
+    CHECKPOINT_SCHEMA,
     Checkpointer,
     DistributedContext,
     GracefulStop,
     ProgressCallback,
     all_reduce_mean,
     average_gradients,
+    check_checkpoint,
     command_history,
     progress_reporter,
+    recorded,
     shard,
 )
 from nmhw.errors import ConfigError, StateError
+from nmhw.io import load_state
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -52,48 +56,42 @@ SCHEDULE_FIELDS = {"meta_lr", "weight_noise"}
 from that iteration on, which the checkpoint's command history records."""
 
 
-class TrainConfig(BaseModel):
-    """One meta-training run (defaults: SPEC §3, except where the CLI scales them down)."""
+def _rows(table: torch.Tensor) -> torch.Tensor:
+    if table.dim() != 2 or table.shape[1] != 3:
+        raise ValueError(f"rows of (iteration, loss, accuracy), (N, 3), not {tuple(table.shape)}")
+    return table
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
-    bits: Literal[32, 4] = Field(32, description="32: float weights; 4: stochastic 4-bit forward")
-    weight_noise: float = Field(
-        0.0,
-        ge=0.0,
-        le=1.0,
-        description="σ of forward-pass weight noise, relative to each output channel's max|w| "
-        "(0: off)",
-    )
-    iterations: int = Field(30_000, ge=0)
-    meta_batch: int = Field(40, ge=1)
-    ways: int = Field(5, ge=2)
-    shots: int = Field(5, ge=1)
-    queries: int = Field(5, ge=1)
-    inner_steps: int = Field(4, ge=0)
-    inner_lr: float = Field(0.1, gt=0)
-    meta_lr: float = Field(1e-3, gt=0)
-    first_order: bool = False
-    adapt: str = "head"
-    split: Literal["background", "finn"] = "background"
-    seed: int = 0
-    val_every: int = Field(250, ge=0, description="iterations between validations (0: never)")
-    val_tasks: int = Field(100, ge=1)
-    resize: Resize = Field(
-        "pil-bilinear", description="how the 105 × 105 images become 28 × 28 (data.RESIZES)"
-    )
-    network: NetworkConfig = NetworkConfig()
-    imported_from: ImportedWeights | None = Field(
-        None, description="weights trained elsewhere and imported (`l2l maml import`), not here"
-    )
+class MamlCheckpoint(BaseModel):
+    """What every MAML checkpoint (trained or imported) holds for the commands that read it."""
+
+    model_config = CHECKPOINT_SCHEMA
+
+    config: Annotated[TrainConfig, recorded("bits")]
+    commands: list[dict[str, Any] | str]
+    iteration: int = Field(ge=0)
+    elapsed_s: float = Field(ge=0)
+    world_size: int = Field(ge=1)
+    model: dict[str, torch.Tensor]
+    history: Annotated[torch.Tensor, AfterValidator(_rows)]
+    validation: Annotated[torch.Tensor, AfterValidator(_rows)]
+    optimizer: dict[str, Any] | None = None
+    sampler: torch.Tensor | None = None
+    initialized_from: dict[str, Any] | None = None
 
 
 def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
-    """``state`` if it is a checkpoint written by ``l2l maml train``, else a clear error."""
+    """``state`` if it is a checkpoint written by ``l2l maml train`` or ``import``, else a
+    one-line error naming what is wrong: every command checks a loaded checkpoint here."""
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         found = state.get("format") if isinstance(state, dict) else type(state).__name__
         raise StateError(f"{source}: not a MAML checkpoint written by `l2l maml train` ({found!r})")
-    return state
+    return check_checkpoint(state, MamlCheckpoint, source)
+
+
+def read_maml_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint at ``path``, checked (:func:`require_maml_checkpoint`)."""
+    return require_maml_checkpoint(load_state(path), str(path))
 
 
 def model_label(config: dict[str, Any]) -> str:
@@ -251,7 +249,7 @@ class MetaTrainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         require_maml_checkpoint(state, "resumed state")
-        if "optimizer" not in state:
+        if state.get("optimizer") is None or state.get("sampler") is None:
             raise StateError(
                 "the checkpoint holds imported weights without training state (optimiser, "
                 "samplers), so it cannot be resumed"

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from l2l.cli import main
-from l2l.eprop.checkpoint import bundle, networks_from, read_checkpoint
+from l2l.eprop.checkpoint import BUNDLED, bundle, networks_from, read_checkpoint
 from l2l.eprop.task import TaskConfig
 from l2l.eprop.train import TrainConfig, train
 from nmhw.errors import StateError
@@ -223,3 +223,48 @@ def test_lr_schedule_decays_from_its_anchor():
         [1e-3, 1e-3, 5e-4, 2.5e-4]
     )
     assert TrainConfig(lr=1e-3).lr_at(600) == pytest.approx(0.99e-3)
+
+
+@pytest.mark.parametrize(
+    ("contents", "named"),
+    [
+        ({}, "config: field required; trainee: field required"),
+        ({"config": 3, "trainee": {}, "lsg": {}}, "config=3: input should be a valid dictionary"),
+        ({"config": {"task": {"steps": "x"}}}, "value error, no batch, seed"),
+    ],
+)
+@pytest.mark.parametrize("command", ["info", "evaluate", "init-from", "bundle"])
+def test_a_checkpoint_of_the_right_format_but_wrong_contents_is_one_line(
+    tmp_path, capsys, contents, named, command
+):
+    """Before: AttributeError, KeyError, TypeError deep inside each command."""
+    from nmhw.io import save_state
+
+    path = save_state({"format": "l2l.eprop.checkpoint/1", **contents}, tmp_path / "bad.pt")
+    args = {
+        "info": ["eprop", "info", str(path)],
+        "evaluate": ["eprop", "evaluate", "--checkpoint", str(path)],
+        "init-from": ["eprop", "train", "--run-dir", str(tmp_path / "run"), "--init-from",
+                      str(path), "--no-progress"],
+        "bundle": ["eprop", "bundle", "--run-dir", str(tmp_path), "--output", str(tmp_path / "b")],
+    }[command]  # fmt: skip
+    (tmp_path / "checkpoint.pt").write_bytes(path.read_bytes())  # the run dir `bundle` reads
+    capsys.readouterr()
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert "a damaged checkpoint (" in err and named in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_networks_of_another_shape_are_one_line(tmp_path):
+    state = {**read_checkpoint(BUNDLED), "trainee": {"readout": torch.zeros(2)}}
+    with pytest.raises(StateError, match="networks are not e-prop's"):
+        networks_from(state)
+
+
+def test_train_into_a_run_dir_that_is_a_file_fails_before_any_work(tmp_path, capsys):
+    """Before: it trained, then failed writing its first checkpoint (FileExistsError)."""
+    (tmp_path / "run").write_text("")
+    args = ["eprop", "train", "--run-dir", str(tmp_path / "run"), "--iterations", "100000"]
+    assert main([*args, "--no-progress"]) == 1
+    assert "is not a writable directory" in capsys.readouterr().err

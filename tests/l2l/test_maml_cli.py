@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from l2l.cli import main
 
@@ -147,3 +148,40 @@ def test_evaluate_checkpoint_takes_a_backend_spec_as_e_prop_does(run_dir):
     assert spec.label == same.label != plain.label  # the label names the preset
     assert spec.histograms.tolist() == same.histograms.tolist()
     assert spec.per_task.tolist() == same.per_task.tolist()
+
+
+@pytest.mark.parametrize(
+    ("contents", "named"),
+    [
+        ({}, "config: field required; commands: field required"),
+        ({"history": torch.zeros(3), "validation": 5, "iteration": "x"}, "iteration='x'"),
+    ],
+)
+@pytest.mark.parametrize("command", ["info", "evaluate", "resume", "init-from"])
+def test_a_checkpoint_of_the_right_format_but_wrong_contents_is_one_line(
+    tmp_path, capsys, contents, named, command
+):
+    """Before: KeyError 'history' / 'config', IndexError, deep inside each command."""
+    from nmhw.io import save_state
+
+    path = save_state({"format": "l2l.maml/1", **contents}, tmp_path / "bad.pt")
+    train = ["maml", "train", "--out", str(tmp_path / "run"), "--no-progress"]
+    args = {
+        "info": ["maml", "info", str(path)],
+        "evaluate": ["maml", "evaluate", "--checkpoint", str(path)],
+        "resume": [*train, "--resume", str(path)],
+        "init-from": [*train, "--init-from", str(path)],
+    }[command]
+    capsys.readouterr()
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert f"{path}: a damaged checkpoint (" in err and named in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_train_into_an_out_that_is_a_file_fails_before_any_work(tmp_path, capsys, monkeypatch):
+    """Before: it trained, then failed writing its first checkpoint (FileExistsError)."""
+    monkeypatch.setattr("l2l.omniglot.data.load_omniglot", lambda *a, **k: pytest.fail("work"))
+    (tmp_path / "out").write_text("")
+    assert main(["maml", "train", "--out", str(tmp_path / "out"), "--no-progress"]) == 1
+    assert "is not a writable directory" in capsys.readouterr().err
