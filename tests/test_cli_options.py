@@ -159,3 +159,51 @@ def test_invalid_options_are_one_line_naming_field_value_and_what_is_allowed(
     assert len(err.splitlines()) == 1 and "pydantic.dev" not in err, err
     for needle in needles:
         assert needle in err
+
+
+def test_integer_options_are_checked_by_argparse_in_one_line():
+    import argparse
+    import re
+
+    from nmhw.cli.numbers import SEED, count, integer
+
+    assert count(5)("5") == 5 and SEED("0") == 0 and SEED(str(2**63 - 1)) == 2**63 - 1
+    assert integer(0, 3)("0") == 0
+    for parse, text, message in [
+        (count(5), "0", "from 1 to 5, got 0"),
+        (count(5), "6", "from 1 to 5, got 6"),
+        (SEED, "-1", "from 0 to 2**63 - 1, got -1"),
+        (SEED, str(2**63), "2**63 - 1, got 9223372036854775808"),
+        (count(5), "x", "'x' is not an integer"),
+    ]:
+        with pytest.raises(argparse.ArgumentTypeError, match=re.escape(message)):
+            parse(text)
+
+
+OUT_OF_RANGE = [
+    ("nmhw", ["deploy", "--backend", "ideal", "--cores", "-3"], "--cores"),
+    ("nmhw", ["deploy", "--backend", "ideal", "--seed", "-1"], "--seed"),
+    ("nmhw", ["deploy", "--backend", "ideal", "--batch", "100000000000000"], "--batch"),
+    ("l2l", ["maml", "evaluate", "--tasks", "-1"], "--tasks"),
+    ("l2l", ["maml", "evaluate", "--tasks", "0"], "--tasks"),
+    ("l2l", ["maml", "evaluate", "--cores", "-1"], "--cores"),
+    ("l2l", ["maml", "evaluate", "--tasks", "100000"], "--tasks"),
+    ("l2l", ["maml", "report", "--more-tasks", "-1"], "--more-tasks"),
+    ("l2l", ["maml", "train", "--seed", "-1"], "--seed"),
+    ("l2l", ["eprop", "evaluate", "--trajectories", "0"], "--trajectories"),
+    ("l2l", ["eprop", "train", "--batch", "100000"], "--batch"),
+    ("l2l", ["eprop", "report", "--authors-trajectories", "0"], "--authors-trajectories"),
+    ("l2l", ["drift", "report", "--tasks", "0"], "--tasks"),
+    ("l2l", ["demo", "--seed", "-1"], "--seed"),
+    ("l2l", ["drift", "report", "--threads", "-2"], "--threads"),
+]
+
+
+@pytest.mark.parametrize(("prog", "argv", "flag"), OUT_OF_RANGE)
+def test_out_of_range_counts_and_seeds_are_usage_errors_before_any_work(capsys, prog, argv, flag):
+    """Before: OverflowError, ValueError or RuntimeError tracebacks (or `nan %` and exit 0)."""
+    with pytest.raises(SystemExit) as info:
+        (nmhw_main if prog == "nmhw" else l2l_main)(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith(f"{prog} ") and f"argument {flag}: must be an integer from" in err[-1]

@@ -9,14 +9,17 @@ study's figures alongside.
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
 from l2l.demo import run_demo
+from l2l.eprop.task import MAX_TRAJECTORIES
 from l2l.omniglot.data import DATA_DIR_HELP
+from l2l.omniglot.tasks import MAX_TASKS
+from nmhw.cli.app import json_text
+from nmhw.cli.numbers import SEED, count
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
 STUDY_EPROP = {
@@ -36,9 +39,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="pcm",
         help="backend to adapt on, NAME or NAME:KEY=VALUE,... (default: pcm)",
     )
-    p.add_argument("--tasks", type=int, default=100, help="Omniglot 5-way 5-shot test tasks")
-    p.add_argument("--trajectories", type=int, default=4, help="held-out robot-arm targets")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--tasks", type=count(MAX_TASKS), default=100, help="Omniglot 5-way 5-shot test tasks"
+    )
+    p.add_argument(
+        "--trajectories", type=count(MAX_TRAJECTORIES), default=4, help="held-out robot-arm targets"
+    )
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument(
         "--maml-checkpoint",
@@ -78,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         on_run=announce,
     )
     if args.json:
-        print(json.dumps(results, indent=2))
+        print(json_text(results))
         return 0
     console.print(maml_table(results["maml"]))
     console.print(eprop_table(results["eprop"]))

@@ -8,6 +8,9 @@ from pathlib import Path
 import torch
 
 from l2l.drift import AGES_S
+from l2l.eprop.task import MAX_TRAJECTORIES
+from l2l.omniglot.tasks import MAX_TASKS
+from nmhw.cli.numbers import SEED, THREADS, count
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,10 +29,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--eprop-checkpoint", type=Path, help="default: the bundled e-prop model")
     r.add_argument("--backend", default="pcm", help="NAME or NAME:KEY=VALUE,... (pcm)")
     r.add_argument("--ages", nargs="+", choices=list(AGES_S), help="default: all")
-    r.add_argument("--tasks", type=int, default=100, help="MAML test tasks (100)")
-    r.add_argument("--trajectories", type=int, default=32, help="e-prop held-out targets (32)")
-    r.add_argument("--maml-seed", type=int, default=0)
-    r.add_argument("--eprop-seed", type=int, default=7)
+    r.add_argument("--tasks", type=count(MAX_TASKS), default=100, help="MAML test tasks (100)")
+    r.add_argument(
+        "--trajectories",
+        type=count(MAX_TRAJECTORIES),
+        default=32,
+        help="e-prop held-out targets (32)",
+    )
+    r.add_argument("--maml-seed", type=SEED, default=0)
+    r.add_argument("--eprop-seed", type=SEED, default=7)
     r.add_argument("--data-dir", type=Path)
     r.add_argument(
         "--reuse",
@@ -39,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_drift.py"
     )
-    r.add_argument("--threads", type=int)
+    r.add_argument("--threads", type=THREADS)
     r.set_defaults(func=run_report)
 
 

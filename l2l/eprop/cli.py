@@ -9,6 +9,8 @@ import torch
 
 from l2l.drift import add_age_options
 from l2l.eprop.checkpoint import RECIPE_FIELDS
+from l2l.eprop.task import MAX_TRAJECTORIES
+from nmhw.cli.numbers import SEED, THREADS, count
 from nmhw.cli.options import add_backend_options, backend_config
 
 
@@ -22,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     # Unset options come from the run's checkpoint when it resumes, else from TrainConfig (SPEC §4).
     train.add_argument("--iterations", type=int, help="total outer iterations (100,000)")
-    train.add_argument("--batch", type=int, help="trajectories per iteration (90)")
+    train.add_argument(
+        "--batch", type=count(MAX_TRAJECTORIES), help="trajectories per iteration (90)"
+    )
     train.add_argument(
         "--lr",
         type=float,
@@ -31,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     train.add_argument("--lr-decay-every", type=int, help="iterations between ×0.99 decays (500)")
-    train.add_argument("--seed", type=int, help="(0)")
+    train.add_argument("--seed", type=SEED, help="(0)")
     train.add_argument(
         "--encoding",
         choices=["onehot", "binary"],
@@ -115,9 +119,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="'software', or a registered backend: NAME or NAME:KEY=VALUE,... (backend options)",
     )
     evaluate.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
-    evaluate.add_argument("--trajectories", type=int, default=16)
+    evaluate.add_argument("--trajectories", type=count(MAX_TRAJECTORIES), default=16)
     evaluate.add_argument(
-        "--seed", type=int, default=1234, help="seeds the test targets and the cores"
+        "--seed", type=SEED, default=1234, help="seeds the test targets and the cores"
     )
     evaluate.add_argument("--json", action="store_true", help="print the results as JSON")
     add_backend_options(evaluate)
@@ -133,8 +137,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="backends to compare, NAME or NAME:KEY=VALUE,... (default: all registered)",
     )
-    report.add_argument("--trajectories", type=int, default=16)
-    report.add_argument("--seed", type=int, default=1234)
+    report.add_argument("--trajectories", type=count(MAX_TRAJECTORIES), default=16)
+    report.add_argument("--seed", type=SEED, default=1234)
     report.add_argument("--output", default="docs/results-eprop.md")
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
     report.add_argument(
@@ -146,7 +150,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     report.add_argument(
         "--authors-trajectories",
-        type=int,
+        type=count(MAX_TRAJECTORIES),
         default=256,
         help="held-out targets for the authors' weights (256; their figures need ≥ 64)",
     )
@@ -161,7 +165,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device for the software networks")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=THREADS, default=None, help="torch CPU threads")
 
 
 def _threads(args: argparse.Namespace) -> None:
@@ -272,10 +276,6 @@ def _report(args: argparse.Namespace) -> int:
     if args.authors_code and not args.authors:
         raise ValueError(
             "--authors-code quotes a comparison of the authors' weights: add --authors"
-        )
-    if args.authors_trajectories < 1:
-        raise ValueError(
-            f"--authors-trajectories must be at least 1, got {args.authors_trajectories}"
         )
     _threads(args)
     path = write_report(

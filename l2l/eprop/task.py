@@ -29,6 +29,8 @@ CLOCK_WINDOW_STEPS = 50
 POSITION_NEURONS_PER_AXIS = 16
 LSG_INPUTS = CLOCK_NEURONS + 3 * POSITION_NEURONS_PER_AXIS
 """The LSG's input neurons: the clock and the target position's code on each of 3 axes."""
+MAX_TRAJECTORIES = 1024
+"""The most targets one batch draws: they run at once, about 4 MB each (1,024: 4 GB)."""
 
 
 class TaskConfig(BaseModel):

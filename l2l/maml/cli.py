@@ -11,7 +11,9 @@ import torch
 from l2l.drift import add_age_options
 from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
-from l2l.omniglot.tasks import DRAWS
+from l2l.omniglot.tasks import DRAWS, MAX_TASKS
+from nmhw.cli.app import json_text
+from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
@@ -61,15 +63,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--first-order", action="store_const", const=True, help="first-order MAML")
     t.add_argument("--adapt", help="inner-loop parameters: a submodule ('head') or 'all'")
     t.add_argument("--split", choices=["background", "finn"])
-    t.add_argument("--seed", type=int)
+    t.add_argument("--seed", type=SEED)
     t.add_argument("--val-every", type=int, help="iterations between validations (250; 0 = never)")
     t.add_argument("--val-tasks", type=int)
     t.add_argument("--checkpoint-every-s", type=float, default=180.0)
     t.add_argument("--device", default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)")
-    t.add_argument("--threads", type=int, help="torch CPU threads per process")
+    t.add_argument("--threads", type=THREADS, help="torch CPU threads per process")
     t.add_argument(
         "--task-chunk",
-        type=int,
+        type=count(MAX_TASKS),
         help="tasks per conv-body call (default: 4 on CPU, where it measured fastest "
         "(benchmarks/bench_maml.py); all at once on CUDA)",
     )
@@ -82,9 +84,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--backend", default="ideal", help="NAME or NAME:KEY=VALUE,... (backend options)"
     )
     e.add_argument("--checkpoint", type=Path, help="default: the bundled 32bit-noise model")
-    e.add_argument("--tasks", type=int, default=100)
-    e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--cores", type=int, help="cores to deploy onto (default: the deploy default)")
+    e.add_argument("--tasks", type=count(MAX_TASKS), default=100)
+    e.add_argument("--seed", type=SEED, default=0)
+    e.add_argument(
+        "--cores", type=count(MAX_CORES), help="cores to deploy onto (default: the deploy default)"
+    )
     add_backend_options(e)
     e.add_argument(
         "--rounding",
@@ -103,7 +107,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "authors' evaluation does, to compare with their figures (SPEC §3a)",
     )
     e.add_argument("--json", action="store_true", help="print the result as JSON")
-    e.add_argument("--threads", type=int)
+    e.add_argument("--threads", type=THREADS)
     e.set_defaults(func=run_evaluate)
 
     i = cmds.add_parser(
@@ -131,10 +135,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         nargs="+",
         help="NAME or NAME:KEY=VALUE,... each (default: ideal quantized pcm)",
     )
-    r.add_argument("--tasks", type=int, default=100)
+    r.add_argument("--tasks", type=count(MAX_TASKS), default=100)
     r.add_argument(
         "--more-tasks",
-        type=int,
+        type=integer(0, MAX_TASKS),
         default=0,
         help="also evaluate the first checkpoint, and the first 4-bit one at its nearest levels, "
         "on this many tasks",
@@ -145,9 +149,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=["ideal", "pcm"],
         help="backend specs for --more-tasks",
     )
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=SEED, default=0)
     r.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
-    r.add_argument("--threads", type=int)
+    r.add_argument("--threads", type=THREADS)
     r.add_argument(
         "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py"
     )
@@ -156,7 +160,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=Path,
         help="also evaluate the authors' weights, as written by `l2l maml import`",
     )
-    r.add_argument("--authors-tasks", type=int, default=500, help="tasks for --authors")
+    r.add_argument(
+        "--authors-tasks", type=count(MAX_TASKS), default=500, help="tasks for --authors"
+    )
     r.add_argument(
         "--authors-backends",
         nargs="+",
@@ -246,7 +252,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
             drift_s=args.drift_s,
             drift_correct=args.drift_correct,
         )
-    print(json.dumps(result.public(), indent=2) if args.json else format_result(result))
+    print(json_text(result.public()) if args.json else format_result(result))
     return 0
 
 

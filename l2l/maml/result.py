@@ -89,7 +89,8 @@ def format_result(result: EvaluationResult) -> str:
     drawn = ", drawn as the authors' evaluation draws them" if "draw" in result.extra else ""
     lines = [f"{result.label}, {model} model, {result.tasks} tasks{drawn} ({result.checkpoint})"]
     for step, (a, c) in enumerate(zip(result.accuracy, result.ci95, strict=True)):
-        lines.append(f"  after {step} update(s): {100 * a:6.2f} % ± {100 * c:.2f}")
+        interval = f" ± {100 * c:.2f}" if math.isfinite(c) else ""  # (none over one task)
+        lines.append(f"  after {step} update(s): {100 * a:6.2f} %{interval}")
     lines.append(f"  devices re-programmed per update: {result.public()['devices_per_update']}")
     if "age" in result.extra:
         lines.append(f"  chip: {AgeReport(**result.extra['age']).describe()}")

@@ -41,6 +41,10 @@ comparing with their figures only — classes with replacement (a task may hold 
 under two labels), and all query slots of a class hold the same image, so the query batch's
 statistics are those of one image per class (SPEC §3a)."""
 
+MAX_TASKS = 10_000
+"""The most tasks one evaluation draws: they are drawn at once, a 5-way 5-shot task's images
+about 160 kB (10,000: 1.6 GB)."""
+
 
 class TaskSampler:
     """Distinct classes per task, distinct images per class (support and query disjoint); or,

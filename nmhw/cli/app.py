@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
+import math
 import os
 import select
 import shlex
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -76,6 +79,22 @@ def run(
         # fail again, and 1 is what Python's documentation suggests and rich's console returns
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+
+
+def json_text(obj: Any) -> str:
+    """``obj`` as the JSON a command prints: standard JSON that other tools read, so a float
+    that is not finite (a 95 % interval over one task) is ``null``, not a bare ``NaN``."""
+    return json.dumps(_finite(obj), indent=2)
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def _output_closed() -> bool:

@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 import torch
 from rich.console import Console
 
 from nmhw.cli.display import ProgressBars, print_report
+from nmhw.cli.numbers import MAX_CORES, SEED, count
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.constants import DEFAULT_CORES
 from nmhw.deploy import deploy, load_model
@@ -26,6 +28,9 @@ from nmhw.deploy.report import mapping_report
 from nmhw.errors import ConfigError
 from nmhw.io import check_writable, load_state
 from nmhw.registry import BackendSpec
+
+MAX_BATCH_VALUES = 2**28
+"""The most values a drawn calibration batch may hold (1 GiB of float32, drawn twice)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +55,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_backend_options(p)
     p.add_argument(
         "--cores",
-        type=int,
+        type=count(MAX_CORES),
         default=DEFAULT_CORES,
         help=f"number of cores (default {DEFAULT_CORES})",
     )
@@ -75,7 +80,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--batch",
-        type=int,
+        type=count(MAX_BATCH_VALUES),
         default=DEFAULT_BATCH,
         help="uniform [0, 1) inputs drawn for calibration, and again for --verify, of "
         "--input-shape or an export archive's input shape (an archive exported at a static batch "
@@ -90,7 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=SEED,
         default=0,
         help="seeds the cores, the default batches and a factory-built model",
     )
@@ -149,6 +154,12 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
         shape = (first.in_features,)
     if batch < 1 or any(v < 1 for v in shape):
         raise ConfigError("--batch and --input-shape must be positive")
+    if math.prod((batch, *shape)) > MAX_BATCH_VALUES:
+        raise ConfigError(
+            f"--batch {batch} of --input-shape {','.join(map(str, shape))} is "
+            f"{math.prod((batch, *shape)):,} values, over {MAX_BATCH_VALUES:,} (1 GiB of float32); "
+            "draw fewer inputs or pass --calibration FILE"
+        )
     return default_batch(shape, batch, args.seed), default_batch(shape, batch, args.seed + 1)
 
 

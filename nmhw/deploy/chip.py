@@ -28,7 +28,7 @@ from nmhw.deploy.mapping import Mapping
 from nmhw.deploy.progress import OnProgress, ProgressEvent
 from nmhw.deploy.runtime import Executor, HardwareMVM, LayerProgramReport
 from nmhw.deploy.verification import VerifyReport, verify
-from nmhw.errors import ConfigError, CoreInputError
+from nmhw.errors import ConfigError, CoreInputError, StateError
 from nmhw.io import save_state
 from nmhw.logs import get_logger
 
@@ -273,8 +273,14 @@ class DeployedChip:
         }
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the programmed chip atomically (the old file or the new one, never half)."""
-        save_state(self.state_dict(), path)
+        """Write the programmed chip atomically (the old file or the new one, never half); a
+        path the system refuses is one line (it may pass ``check_writable``: ``/proc/…``)."""
+        try:
+            save_state(self.state_dict(), path)
+        except OSError as exc:
+            raise StateError(
+                f"cannot write {path} ({exc.strerror or exc}); save the chip elsewhere"
+            ) from None
 
     def __repr__(self) -> str:
         return f"<DeployedChip {self.backend!r} {len(self.cores)} cores, layers {self.layer_names}>"

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from nmhw.constants import DEFAULT_CORES
+from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
 from nmhw.core import MVMCore
 from nmhw.deploy.calibration import calibrate
 from nmhw.deploy.chip import STATE_FORMAT, DeployedChip, close_cores
@@ -36,10 +36,18 @@ log = get_logger(__name__)
 ModelLike = nn.Module | torch.export.ExportedProgram
 
 
+def _check_cores(n_cores: int) -> None:
+    if not isinstance(n_cores, int) or n_cores < 1:
+        raise ConfigError(f"cores must be a positive integer, got {n_cores!r}")
+
+
 def core_seeds(seed: int | None, n: int) -> list[int | None]:
     """Independent seeds for ``n`` cores derived from one (None: every core random)."""
+    _check_cores(n)
     if seed is None:
         return [None] * n
+    if not 0 <= int(seed) < SEED_LIMIT:
+        raise ConfigError(f"seed must be None or an integer from 0 to 2**63 - 1, got {seed}")
     children = np.random.SeedSequence(int(seed)).spawn(n)
     return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in children]
 
@@ -54,8 +62,7 @@ def _assemble(
 ) -> tuple[nn.Module, list[HardwareMVM], list[MVMCore], Mapping, Executor]:
     """The cores, then parse → plan → build → rewrite: the deployed model, its hardware modules,
     the cores, the mapping and the executor (the cores closed again if a step fails)."""
-    if not isinstance(n_cores, int) or n_cores < 1:
-        raise ConfigError(f"cores must be a positive integer, got {n_cores!r}")
+    _check_cores(n_cores)
     cores: list[MVMCore] = []
     executor = Executor(n_cores, parallel)
     try:

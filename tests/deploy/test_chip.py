@@ -166,6 +166,16 @@ def test_a_saved_chip_restores_its_inert_options_and_the_caller_gives_the_rest(t
     assert torch.equal(restored(x), chip(x))
 
 
+@pytest.mark.parametrize(
+    ("seed", "cores", "match"),
+    [(0, -3, "cores must be a positive integer, got -3"), (-1, 2, "seed must be None or")],
+)
+def test_cores_and_seed_are_checked_before_seeds_are_derived(seed, cores, match):
+    """Before: numpy's OverflowError or ValueError from deriving the cores' seeds."""
+    with pytest.raises(ConfigError, match=match):
+        deploy(nn.Linear(30, 10), backend="ideal", cores=cores, seed=seed)
+
+
 def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypatch):
     chip = deploy(omniglot, backend="ideal", calibration=images)
     path = tmp_path / "chip.pt"
@@ -177,7 +187,7 @@ def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypat
         raise OSError("disk full")
 
     monkeypatch.setattr(nmhw.io.os, "fsync", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(StateError, match=r"cannot write .*chip.pt \(disk full\)"):
         chip.save(path)
     assert path.read_bytes() == good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["chip.pt"]

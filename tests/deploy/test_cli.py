@@ -253,6 +253,21 @@ def test_save_to_an_unwritable_path_is_refused_before_programming(
     assert len(err.splitlines()) == 1 and str(target) in err, err
 
 
+def test_a_save_path_the_system_refuses_late_is_one_line(capsys, exported):
+    """``/proc/x`` passes ``check_writable`` (root may write ``/proc``) and fails only when
+    written; before: a FileNotFoundError traceback."""
+    assert main(["deploy", str(exported), "--backend", "ideal", "--save", "/proc/x/y"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err  # (a user who may not write /proc is refused before deploying)
+    assert err.strip().splitlines()[-1].startswith("nmhw deploy: error: cannot write /proc/x/y")
+
+
+def test_a_drawn_batch_too_large_for_memory_is_refused_before_drawing(capsys, exported):
+    argv = ["deploy", str(exported), "--backend", "ideal", "--batch", "1000000"]
+    assert main([*argv, "--input-shape", "1,28,28"]) == 1
+    assert "784,000,000 values, over 268,435,456" in capsys.readouterr().err
+
+
 DROPOUT_FACTORY = """
 import torch
 from torch import nn

@@ -185,3 +185,14 @@ def test_train_into_an_out_that_is_a_file_fails_before_any_work(tmp_path, capsys
     (tmp_path / "out").write_text("")
     assert main(["maml", "train", "--out", str(tmp_path / "out"), "--no-progress"]) == 1
     assert "is not a writable directory" in capsys.readouterr().err
+
+
+def test_one_task_prints_standard_json_and_no_nan(run_dir, capsys):
+    """One task has no 95 % interval: before, ``--json`` printed a bare NaN (not JSON)."""
+    argv = ["maml", "evaluate", "--checkpoint", str(run_dir / "checkpoint.pt"), "--tasks", "1"]
+    capsys.readouterr()
+    assert main([*argv, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out, parse_constant=pytest.fail)
+    assert result["ci95"] == [None] * 5 and len(result["accuracy"]) == 5
+    assert main(argv) == 0
+    assert "nan" not in capsys.readouterr().out
