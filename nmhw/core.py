@@ -27,14 +27,11 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from typing_extensions import Self
 
-from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL
+from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL, SEED_LIMIT
 from nmhw.errors import ConfigError, CoreInputError
 
 Region = slice | tuple[int, int] | None
 """A contiguous index range: ``slice(start, stop)``, ``(start, stop)`` or ``None`` (all)."""
-SEED_LIMIT = 1 << 63
-"""Seeds are integers in [0, SEED_LIMIT): torch's generators take them (and the seeds a backend
-derives from them), and a random seed is drawn from that range."""
 OUTPUT_GAIN_RANGE = (1e-6, 1e6)
 """Output gains allowed (``set_output_gain``): calibration picks 0.5 to 16; far beyond, the
 converters' steps underflow or overflow float32 and products become NaN."""

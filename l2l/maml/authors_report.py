@@ -7,8 +7,8 @@ import os
 
 from l2l.maml.evaluate import evaluate_checkpoint
 from l2l.maml.result import EvaluationResult
+from l2l.maml.train import read_maml_checkpoint
 from l2l.reporting import percent_interval
-from nmhw.io import load_state
 
 AUTHORS_BACKENDS = ("pcm", "pcm:preset=pcmlike")
 
@@ -67,7 +67,7 @@ def evaluate_authors(
 
 def imported_from(authors: str | os.PathLike[str]) -> dict:
     """Where the imported weights in ``authors`` came from; refused if it is not an import."""
-    source = load_state(authors)["config"].get("imported_from")
+    source = read_maml_checkpoint(authors)["config"].get("imported_from")
     if source is None:
         raise ValueError(
             f"{authors} is not an import of the authors' weights: write one with `l2l maml "

@@ -22,10 +22,10 @@ from l2l.maml.authors_report import (
 from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_checkpoint
 from l2l.maml.figures import plot_accuracy, plot_histograms, plot_training
 from l2l.maml.result import EvaluationResult
-from l2l.maml.train import model_label
+from l2l.maml.train import model_label, read_maml_checkpoint
 from l2l.reporting import percent_interval, quoted_benchmark
 from l2l.training import command_history, format_command
-from nmhw.io import atomic_write_bytes, load_state
+from nmhw.io import atomic_write_bytes
 from nmhw.registry import BackendSpec, available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
@@ -298,7 +298,7 @@ def write_report(
     }
     states = {}
     for path in checkpoints:
-        state = load_state(path)
+        state = read_maml_checkpoint(path)
         states[model_label(state["config"])] = state | {"path": str(path)}
     variants = _variants(states)
     results = {

@@ -13,9 +13,9 @@ import signal
 
 import torch
 
-from nmhw.cli.options import add_backend_options, backend_config, integer_in, positive_number
+from nmhw.cli.numbers import SEED, integer, positive_number
+from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES
-from nmhw.core import SEED_LIMIT
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, create_core
 from nmhw.remote.hosting import HostedCores
@@ -42,19 +42,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="registered backend to host (see `nmhw backends`): NAME or NAME:KEY=VALUE,...",
     )
     p.add_argument(
-        "--cores", type=int, default=DEFAULT_CORES, help="number of cores (default: %(default)s)"
+        "--cores",
+        type=int,
+        default=DEFAULT_CORES,
+        help="number of cores (default: %(default)s)",
     )
     add_backend_options(p)
     p.add_argument(
         "--seed",
-        type=integer_in(0, SEED_LIMIT - 1),
+        type=SEED,
         default=None,
         help="core i gets seed SEED + i (default: random)",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     p.add_argument(
         "--port",
-        type=integer_in(0, 65535),
+        type=integer(0, 65535),
         default=DEFAULT_PORT,
         help="TCP port; 0 picks a free one",
     )

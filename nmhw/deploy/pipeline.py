@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from nmhw.constants import DEFAULT_CORES
+from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
 from nmhw.core import MVMCore
 from nmhw.deploy.calibration import calibrate
 from nmhw.deploy.chip import STATE_FORMAT, DeployedChip, close_cores
@@ -29,17 +29,25 @@ from nmhw.deploy.runtime import Executor, HardwareMVM
 from nmhw.errors import ConfigError, StateError
 from nmhw.io import load_state
 from nmhw.logs import get_logger
-from nmhw.registry import create_core
+from nmhw.registry import create_core, default_registry
 
 log = get_logger(__name__)
 
 ModelLike = nn.Module | torch.export.ExportedProgram
 
 
+def _check_cores(n_cores: int) -> None:
+    if not isinstance(n_cores, int) or n_cores < 1:
+        raise ConfigError(f"cores must be a positive integer, got {n_cores!r}")
+
+
 def core_seeds(seed: int | None, n: int) -> list[int | None]:
     """Independent seeds for ``n`` cores derived from one (None: every core random)."""
+    _check_cores(n)
     if seed is None:
         return [None] * n
+    if not 0 <= int(seed) < SEED_LIMIT:
+        raise ConfigError(f"seed must be None or an integer from 0 to 2**63 - 1, got {seed}")
     children = np.random.SeedSequence(int(seed)).spawn(n)
     return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in children]
 
@@ -54,8 +62,7 @@ def _assemble(
 ) -> tuple[nn.Module, list[HardwareMVM], list[MVMCore], Mapping, Executor]:
     """The cores, then parse → plan → build → rewrite: the deployed model, its hardware modules,
     the cores, the mapping and the executor (the cores closed again if a step fails)."""
-    if not isinstance(n_cores, int) or n_cores < 1:
-        raise ConfigError(f"cores must be a positive integer, got {n_cores!r}")
+    _check_cores(n_cores)
     cores: list[MVMCore] = []
     executor = Executor(n_cores, parallel)
     try:
@@ -136,15 +143,46 @@ def deploy(
     return chip
 
 
-def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None) -> DeployedChip:
+def _restored_config(
+    path: str | os.PathLike[str], state: dict[str, Any], given: dict[str, Any]
+) -> dict[str, Any]:
+    """The saved backend's options to create the cores with: the file's numbers, booleans and
+    fixed choices (``BackendInfo.restorable_options``), then the caller's ``given``. A file
+    never chooses where its cores connect or which local file they read: a saved option of any
+    other kind (a remote core's ``url`` or ``token_file``, a device) must be given again."""
+    saved = state.get("backend_config")
+    if not isinstance(state.get("backend"), str) or not isinstance(saved, dict):
+        raise StateError(f"{path}: corrupt deployed-chip file (no backend or backend_config)")
+    restorable = default_registry().get(state["backend"]).restorable_options()
+    missing = sorted(set(saved) - restorable - set(given))
+    if missing:
+        fields = ", ".join(f"{k!r}: ..." for k in missing)
+        raise StateError(
+            f"{path}: the chip was saved with {state['backend']!r} options that a file may not "
+            f"choose ({', '.join(missing)}: they could connect elsewhere or read a local file); "
+            f"pass your own: load_chip(path, ..., backend_config={{{fields}}})"
+        )
+    return {**{k: v for k, v in saved.items() if k in restorable}, **given}
+
+
+def load_chip(
+    path: str | os.PathLike[str],
+    model: ModelLike | str | None = None,
+    *,
+    backend_config: dict[str, Any] | None = None,
+) -> DeployedChip:
     """Restore a chip saved with :meth:`DeployedChip.save`.
 
     ``model`` gives the architecture (the software model, or a ``package.module:factory``);
     it may be left out when the chip was deployed from a ``torch.export`` program.
+    ``backend_config`` gives the backend options the file may not set (a remote chip's ``url``
+    and ``token_file``, say) and overrides saved ones; the file restores only options that are
+    numbers, booleans or fixed choices, so a chip file cannot make loading connect somewhere.
     """
     state = load_state(path)
     if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
         raise StateError(f"{path}: not a deployed-chip file (missing or unknown 'format')")
+    config = _restored_config(path, state, dict(backend_config or {}))
     cores: list[MVMCore] = []
     try:
         if model is None:
@@ -162,7 +200,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
         saved = Mapping.model_validate(state["mapping"])
         seeds = [c["seed"] for c in state["cores"]]
         hw_model, layers, cores, mapping, executor = _assemble(
-            model, state["backend"], len(saved.cores), seeds, dict(state["backend_config"]), True
+            model, state["backend"], len(saved.cores), seeds, config, True
         )
         if mapping != saved:
             raise StateError(
@@ -193,7 +231,7 @@ def load_chip(path: str | os.PathLike[str], model: ModelLike | str | None = None
         mapping,
         executor,
         backend=state["backend"],
-        backend_config=dict(state["backend_config"]),
+        backend_config=config,
         seed=state["seed"],
         source=state["source"],
         exported=model if isinstance(model, torch.export.ExportedProgram) else None,

@@ -29,7 +29,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, ValidationError
 from pydantic_core import from_json, to_json
 
-from nmhw.core import SEED_LIMIT
+from nmhw.constants import SEED_LIMIT
 from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError
 from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerBusyError, ServerError
 

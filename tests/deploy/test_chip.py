@@ -136,6 +136,46 @@ def test_bad_chip_files(tmp_path, omniglot):
         load_chip(path, model=omniglot)
 
 
+def test_a_chip_file_cannot_choose_where_loading_connects_or_what_it_reads(tmp_path, monkeypatch):
+    """A file naming a remote backend with its own url and token file would send that file's
+    contents to its host: such options are refused before any core is made."""
+    from nmhw.io import load_state, save_state
+
+    chip = deploy(nn.Linear(30, 10), backend="quantized", cores=1)
+    chip.save(tmp_path / "chip.pt")
+    state = load_state(tmp_path / "chip.pt")
+    hostile = {**state, "backend": "remote"}
+    hostile["backend_config"] = {"url": "127.0.0.1:9", "token_file": "/etc/passwd", "retries": 0}
+    save_state(hostile, tmp_path / "hostile.pt")
+    made = []
+    monkeypatch.setattr("nmhw.deploy.pipeline.create_core", lambda *a, **k: made.append(a))
+    with pytest.raises(StateError, match=r"may not choose \(token_file, url.*backend_config="):
+        load_chip(tmp_path / "hostile.pt", model=nn.Linear(30, 10))
+    assert made == []
+
+
+def test_a_saved_chip_restores_its_inert_options_and_the_caller_gives_the_rest(tmp_path):
+    model, x = nn.Linear(30, 10), torch.rand(4, 30)
+    config = {"weight_bits": 3, "device": "cpu"}
+    chip = deploy(model, backend="quantized", cores=1, backend_config=config)
+    chip.save(tmp_path / "chip.pt")
+    with pytest.raises(StateError, match=r"\(device: .*backend_config=\{'device': ...\}"):
+        load_chip(tmp_path / "chip.pt", model=model)
+    restored = load_chip(tmp_path / "chip.pt", model=model, backend_config={"device": "cpu"})
+    assert restored.backend_config == config and restored.cores[0].config.weight_bits == 3
+    assert torch.equal(restored(x), chip(x))
+
+
+@pytest.mark.parametrize(
+    ("seed", "cores", "match"),
+    [(0, -3, "cores must be a positive integer, got -3"), (-1, 2, "seed must be None or")],
+)
+def test_cores_and_seed_are_checked_before_seeds_are_derived(seed, cores, match):
+    """Before: numpy's OverflowError or ValueError from deriving the cores' seeds."""
+    with pytest.raises(ConfigError, match=match):
+        deploy(nn.Linear(30, 10), backend="ideal", cores=cores, seed=seed)
+
+
 def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypatch):
     chip = deploy(omniglot, backend="ideal", calibration=images)
     path = tmp_path / "chip.pt"
@@ -147,7 +187,7 @@ def test_a_failed_save_leaves_the_old_file(omniglot, images, tmp_path, monkeypat
         raise OSError("disk full")
 
     monkeypatch.setattr(nmhw.io.os, "fsync", broken)
-    with pytest.raises(OSError):
+    with pytest.raises(StateError, match=r"cannot write .*chip.pt \(disk full\)"):
         chip.save(path)
     assert path.read_bytes() == good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["chip.pt"]

@@ -85,11 +85,14 @@ def never_serve(monkeypatch):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--port", "70000"], "argument --port: must be from 0 to 65535, got 70000"),
-        (["--port", "-1"], "argument --port: must be from 0 to 65535, got -1"),
+        (["--port", "70000"], "argument --port: must be an integer from 0 to 65,535, got 70000"),
+        (["--port", "-1"], "argument --port: must be an integer from 0 to 65,535, got -1"),
         (["--port", "x"], "argument --port: 'x' is not an integer"),
-        (["--seed", "99999999999999999999999"], "argument --seed: must be from 0 to 9223372036"),
-        (["--seed", "-1"], "argument --seed: must be from 0 to 9223372036854775807, got -1"),
+        (
+            ["--seed", "99999999999999999999999"],
+            "argument --seed: must be an integer from 0 to 2**63 - 1, got 9999",
+        ),
+        (["--seed", "-1"], "argument --seed: must be an integer from 0 to 2**63 - 1, got -1"),
         (["--max-message-mib", "nan"], "argument --max-message-mib: must be above 0"),
         (["--max-message-mib", "inf"], "argument --max-message-mib: must be above 0"),
         (["--max-message-mib", "0"], "argument --max-message-mib: must be above 0"),
