@@ -3,7 +3,7 @@
 Their files (``shared/authors-checkpoints/``) pickle ``functools.partial(ResourceVariable,
 initial_value=<numpy array>, name=..., ...)`` objects; ``pickle.load`` would import TensorFlow
 and call whatever the file names. :func:`read_authors_weights` resolves only an allow-list:
-numpy's array construction (non-object dtypes, no larger than the file could hold),
+numpy's array construction (non-object dtypes, all arrays together no larger than the file),
 ``functools.partial`` and the two TensorFlow names, each mapped to an inert stand-in that just
 keeps its arguments. Any other global, or a partial of anything but a variable, is refused
 before it is built.
@@ -11,6 +11,7 @@ before it is built.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import pickle
@@ -65,25 +66,40 @@ def _plain_dtype(dtype: Any) -> np.dtype:
     return dtype
 
 
-def _ndarray(shape: Any, dtype: Any = float) -> np.ndarray:
-    """``numpy.ndarray(shape, dtype)`` as a pickle may call it, refusing an array larger than
-    the file could hold: a few bytes naming a huge shape must not allocate it."""
+class _ArrayBudget:
+    """The bytes of array data one file may still build: all its arrays together hold no more
+    than the file itself, so a few bytes naming many large shapes cannot fill the memory."""
+
+    def __init__(self, nbytes: int) -> None:
+        self.left = nbytes
+
+    def take(self, shape: Any, dtype: np.dtype) -> None:
+        nbytes = math.prod(np.atleast_1d(shape).tolist()) * dtype.itemsize
+        if nbytes > self.left:
+            raise pickle.UnpicklingError("arrays larger than the file could hold")
+        self.left -= nbytes
+
+
+def _ndarray(budget: _ArrayBudget, shape: Any, dtype: Any = float) -> np.ndarray:
+    """``numpy.ndarray(shape, dtype)`` as a pickle may call it, within the file's ``budget``."""
     dtype = _plain_dtype(dtype)
-    if math.prod(np.atleast_1d(shape).tolist()) * dtype.itemsize > MAX_FILE_BYTES:
-        raise pickle.UnpicklingError("an array larger than the file could hold")
+    budget.take(shape, dtype)
     return np.ndarray.__new__(np.ndarray, shape, dtype)
 
 
-def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+def _reconstruct(budget: _ArrayBudget, subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
     """numpy's ``_reconstruct`` for plain ndarrays; the pickle's BUILD then fills the data."""
-    if subtype is not _ndarray:
+    if not (isinstance(subtype, functools.partial) and subtype.func is _ndarray):
         raise pickle.UnpicklingError("an array subclass")
-    return _ndarray(shape, dtype)
+    return _ndarray(budget, shape, dtype)
 
 
-def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
+def _frombuffer(
+    budget: _ArrayBudget, buffer: Any, dtype: Any, shape: Any, order: str
+) -> np.ndarray:
     """numpy's ``_frombuffer`` (protocol-5 arrays) for non-object dtypes."""
     array = np.frombuffer(buffer, dtype=_plain_dtype(dtype))
+    budget.take(array.shape, array.dtype)
     return array.reshape(shape, order=order).copy()
 
 
@@ -95,16 +111,23 @@ _ALLOWED: dict[tuple[str, str], Any] = {
     ("functools", "partial"): _Partial,
     ("tensorflow.python.ops.resource_variable_ops", "ResourceVariable"): _Variable,
     ("tensorflow.python.framework.dtypes", "as_dtype"): _DType,
-    ("numpy", "ndarray"): _ndarray,
     ("numpy", "dtype"): _dtype,
 }
+_BUILDS_ARRAYS: dict[tuple[str, str], Any] = {("numpy", "ndarray"): _ndarray}
+"""Allowed names that build arrays: each is given the file's :class:`_ArrayBudget`."""
 for _module in ("numpy.core", "numpy._core"):
-    _ALLOWED[(f"{_module}.multiarray", "_reconstruct")] = _reconstruct
-    _ALLOWED[(f"{_module}.numeric", "_frombuffer")] = _frombuffer
+    _BUILDS_ARRAYS[(f"{_module}.multiarray", "_reconstruct")] = _reconstruct
+    _BUILDS_ARRAYS[(f"{_module}.numeric", "_frombuffer")] = _frombuffer
 
 
 class _AllowListUnpickler(pickle.Unpickler):
+    def __init__(self, file: Any, array_bytes: int) -> None:
+        super().__init__(file)
+        self._budget = _ArrayBudget(array_bytes)
+
     def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _BUILDS_ARRAYS:
+            return functools.partial(_BUILDS_ARRAYS[(module, name)], self._budget)
         try:
             return _ALLOWED[(module, name)]
         except KeyError:
@@ -129,7 +152,7 @@ def read_authors_weights(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         )
     try:
         with path.open("rb") as fh:
-            data = _AllowListUnpickler(fh).load()
+            data = _AllowListUnpickler(fh, path.stat().st_size).load()
     except Exception as exc:  # malformed, truncated or hostile: all are refused alike
         raise StateError(
             f"{path}: refused, not one of the authors' weight pickles ({exc})"

@@ -144,6 +144,16 @@ def check_checkpoint(state: dict[str, Any], schema: type[BaseModel], source: str
     return state
 
 
+def load_weights(module: torch.nn.Module, weights: Any, what: str) -> None:
+    """``module.load_state_dict(weights)``; weights of another shape are one ``StateError`` line
+    (``what`` says whose), not torch's multi-line ``RuntimeError``."""
+    try:
+        module.load_state_dict(weights)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise StateError(f"{what} ({first})") from None
+
+
 def recorded(*keys: str) -> BeforeValidator:
     """For a checkpoint's config: every run wrote these ``keys``, and the config model's
     defaults must not stand in for them when a file lacks them."""

@@ -44,7 +44,11 @@ class CoreConfig(BaseModel):
 
     rows: int = Field(CORE_ROWS, ge=1, le=65536, description="wordlines (inputs)")
     cols: int = Field(CORE_COLS, ge=1, le=65536, description="bitlines (outputs)")
-    device: str = Field("cpu", description="torch device holding the core's state")
+    device: str = Field(
+        "cpu",
+        description="torch device holding the core's state",
+        json_schema_extra={"restorable": True},  # names no place to connect nor a file to read
+    )
 
 
 class CoreDescription(BaseModel):

@@ -104,10 +104,16 @@ class BackendInfo(BaseModel):
 
     def restorable_options(self) -> frozenset[str]:
         """The options a saved file may set: those holding only numbers, booleans or fixed
-        choices. Any other (a url, a file path, a token, a device) could make loading the file
-        connect somewhere or read a local file, so it has to come from the caller."""
+        choices, and those a backend marks ``json_schema_extra={"restorable": True}`` (the torch
+        device). Any other (a url, a file path, a token) could make loading the file connect
+        somewhere or read a local file, so it has to come from the caller."""
         fields = self.core_class.Config.model_fields
-        return frozenset(name for name, f in fields.items() if _inert(f.annotation))
+        return frozenset(
+            name
+            for name, f in fields.items()
+            if _inert(f.annotation)
+            or (isinstance(f.json_schema_extra, dict) and f.json_schema_extra.get("restorable"))
+        )
 
     def public(self) -> dict[str, Any]:
         """JSON-friendly fields."""

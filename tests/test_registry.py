@@ -108,9 +108,10 @@ def test_an_entry_point_that_fails_to_import_is_reported(monkeypatch):
 
 
 def test_a_saved_file_may_restore_only_options_that_cannot_name_a_place():
-    """What ``load_chip`` takes from a chip file: numbers, booleans and fixed choices."""
+    """What ``load_chip`` takes from a chip file: numbers, booleans, fixed choices and the
+    torch device, never a place to connect or a file to read."""
     backends = nmhw.available_backends()
     remote = backends["remote"].restorable_options()
     assert {"timeout_s", "retries", "core", "fresh_session", "rows"} <= remote
-    assert not remote & {"url", "token", "token_file", "server_public_key_file", "device"}
-    assert {"preset", "nu_state_x", "mvm_phases"} <= backends["pcm"].restorable_options()
+    assert not remote & {"url", "token", "token_file", "server_public_key_file"}
+    assert {"preset", "nu_state_x", "mvm_phases", "device"} <= backends["pcm"].restorable_options()

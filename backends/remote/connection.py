@@ -249,7 +249,7 @@ class Connection:
                     todo.append((reply.id, by_id[reply.id]))
                     total, window = total + 1, max(1, len(waiting))
                     if time.monotonic() > deadline:  # busy replies do not extend the deadline
-                        return False
+                        raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     if not waiting:
                         time.sleep(BUSY_PAUSE_S)
                     continue

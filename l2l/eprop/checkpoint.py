@@ -19,7 +19,7 @@ from pydantic import BaseModel, Field
 
 from l2l.eprop.config import TrainConfig
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
-from l2l.training import CHECKPOINT_SCHEMA, check_checkpoint, recorded
+from l2l.training import CHECKPOINT_SCHEMA, check_checkpoint, load_weights, recorded
 from nmhw.errors import StateError
 from nmhw.io import atomic_write_bytes, load_state, save_state
 
@@ -99,12 +99,8 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
 def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerator]:
     """The trainee and LSG a checkpoint holds."""
     trainee, lsg = Trainee(), LearningSignalGenerator()
-    try:
-        trainee.load_state_dict(state["trainee"])
-        lsg.load_state_dict(state["lsg"])
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise StateError(f"the checkpoint's networks are not e-prop's ({first})") from None
+    for network, weights in ((trainee, state["trainee"]), (lsg, state["lsg"])):
+        load_weights(network, weights, "the checkpoint's networks are not e-prop's")
     return trainee, lsg
 
 

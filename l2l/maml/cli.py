@@ -166,9 +166,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--authors-backends",
         nargs="+",
-        default=["pcm", "pcm:preset=pcmlike"],
         help="backend specs for --authors, besides software (which also runs on tasks drawn as "
-        "the authors' evaluation draws them)",
+        "the authors' evaluation draws them); default: pcm pcm:preset=pcmlike",
     )
     r.add_argument(
         "--replot",
@@ -281,6 +280,7 @@ def run_import(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
+    from l2l.maml.authors_report import AUTHORS_BACKENDS
     from l2l.maml.report import replot, write_report
 
     if args.replot:
@@ -300,7 +300,7 @@ def run_report(args: argparse.Namespace) -> int:
         benchmark=args.benchmark,
         authors=args.authors,
         authors_tasks=args.authors_tasks,
-        authors_backends=tuple(args.authors_backends),
+        authors_backends=tuple(args.authors_backends or AUTHORS_BACKENDS),
     )
     print(f"wrote {path}")
     return 0

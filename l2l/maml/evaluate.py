@@ -33,9 +33,10 @@ from l2l.maml.train import TrainConfig, model_label, read_maml_checkpoint
 from l2l.models import OmniglotCNN
 from l2l.omniglot.data import Resize, load_omniglot, split_classes
 from l2l.omniglot.tasks import TaskBatch, TaskSampler
-from nmhw.constants import DEFAULT_CORES
+from l2l.training import load_weights
+from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
 from nmhw.deploy import deploy
-from nmhw.errors import ConfigError, StateError
+from nmhw.errors import ConfigError
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
 
@@ -80,11 +81,7 @@ def load_meta_trained(path: str | os.PathLike[str] | None = None) -> MetaTrained
     state = read_maml_checkpoint(path)
     config = TrainConfig.model_validate(state["config"])
     model = OmniglotCNN.from_config(config.network, ways=config.ways)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise StateError(f"{path}: its weights do not fit its config's network ({first})") from None
+    load_weights(model, state["model"], f"{path}: its weights do not fit its config's network")
     return MetaTrained(model.eval(), config.model_dump(), path, int(state["iteration"]))
 
 
@@ -234,7 +231,8 @@ def evaluate_on_backend(
                     chip,
                     deployed.get_submodule(HEAD),
                     features,
-                    seed + 1,
+                    (seed + 1)
+                    % SEED_LIMIT,  # a seed of its own, a valid one for the largest seed too
                     drift_s,
                     drift_correct,
                     backend,

@@ -13,9 +13,9 @@ import signal
 
 import torch
 
-from nmhw.cli.numbers import SEED, integer, positive_number
+from nmhw.cli.numbers import MAX_CORES, SEED, count, integer, positive_number
 from nmhw.cli.options import add_backend_options, backend_config
-from nmhw.constants import DEFAULT_CORES
+from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, create_core
 from nmhw.remote.hosting import HostedCores
@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--cores",
-        type=int,
+        type=count(MAX_CORES),
         default=DEFAULT_CORES,
         help="number of cores (default: %(default)s)",
     )
@@ -94,8 +94,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.cores < 1:
-        raise ConfigError("--cores must be at least 1")
+    if args.seed is not None and args.seed + args.cores > SEED_LIMIT:
+        raise ConfigError(
+            f"--seed {args.seed} gives core {args.cores - 1} seed {args.seed + args.cores - 1}, "
+            f"past the largest, 2**63 - 1: give a seed below {SEED_LIMIT - args.cores + 1}"
+        )
     if args.threads < 1:
         raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
-from nmhw.core import MVMCore
+from nmhw.constants import DEFAULT_CORES
+from nmhw.core import MVMCore, is_seed
 from nmhw.deploy.calibration import calibrate
 from nmhw.deploy.chip import STATE_FORMAT, DeployedChip, close_cores
 from nmhw.deploy.loading import build_from_factory, exported_from_bytes
@@ -46,7 +46,7 @@ def core_seeds(seed: int | None, n: int) -> list[int | None]:
     _check_cores(n)
     if seed is None:
         return [None] * n
-    if not 0 <= int(seed) < SEED_LIMIT:
+    if not is_seed(seed):
         raise ConfigError(f"seed must be None or an integer from 0 to 2**63 - 1, got {seed}")
     children = np.random.SeedSequence(int(seed)).spawn(n)
     return [int(c.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)) for c in children]
@@ -149,7 +149,7 @@ def _restored_config(
     """The saved backend's options to create the cores with: the file's numbers, booleans and
     fixed choices (``BackendInfo.restorable_options``), then the caller's ``given``. A file
     never chooses where its cores connect or which local file they read: a saved option of any
-    other kind (a remote core's ``url`` or ``token_file``, a device) must be given again."""
+    other kind (a remote core's ``url`` or ``token_file``) must be given again."""
     saved = state.get("backend_config")
     if not isinstance(state.get("backend"), str) or not isinstance(saved, dict):
         raise StateError(f"{path}: corrupt deployed-chip file (no backend or backend_config)")

@@ -138,10 +138,11 @@ class HostedCores:
         holds the core's lock."""
         self._check_index(repr(op), index)
         parsed = validate(OP_ARGS[op], args, f"{op} arguments")
-        core, lock = self.cores[index], self.locks[index]
+        lock = self.locks[index]
         if not lock.acquire(blocking=wait):
             return BUSY
         try:
+            core = self.cores[index]  # under the lock: a new session may have replaced it
             result = self._ops[op](core, parsed, tensors)
             if op in MUTATING_OPS:
                 self._persist(index, undo=lambda: core.load_state_dict(self._saved[index]))

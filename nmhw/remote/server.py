@@ -46,6 +46,7 @@ from nmhw.remote.keys import load_curve_keys, token_matches
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
+    HEADER_ALLOWANCE_BYTES,
     MUTATING_OPS,
     OP_ARGS,
     PROTOCOL_VERSION,
@@ -127,9 +128,12 @@ class CoreServer:
     ) -> None:
         if not token:
             raise ConfigError("the server needs a non-empty bearer token")
-        if workers < 1 or max_message_bytes < 1024 or not 0 <= busy_poll_us <= 1e6:
+        # the smallest limit that still carries one vector of the widest core each way
+        least = HEADER_ALLOWANCE_BYTES + 4 * max(max(c.shape) for c in hosted.cores)
+        if workers < 1 or max_message_bytes < least or not 0 <= busy_poll_us <= 1e6:
             raise ConfigError(
-                "need workers >= 1, max_message_bytes >= 1024, 0 <= busy_poll_us <= 1e6"
+                f"need workers >= 1, max_message_bytes >= {least} (one vector and its reply), "
+                "0 <= busy_poll_us <= 1e6"
             )
         self.busy_poll_s = busy_poll_us * 1e-6
         self.hosted = hosted

@@ -159,11 +159,11 @@ def test_a_saved_chip_restores_its_inert_options_and_the_caller_gives_the_rest(t
     config = {"weight_bits": 3, "device": "cpu"}
     chip = deploy(model, backend="quantized", cores=1, backend_config=config)
     chip.save(tmp_path / "chip.pt")
-    with pytest.raises(StateError, match=r"\(device: .*backend_config=\{'device': ...\}"):
-        load_chip(tmp_path / "chip.pt", model=model)
-    restored = load_chip(tmp_path / "chip.pt", model=model, backend_config={"device": "cpu"})
+    restored = load_chip(tmp_path / "chip.pt", model=model)  # numbers and the torch device
     assert restored.backend_config == config and restored.cores[0].config.weight_bits == 3
     assert torch.equal(restored(x), chip(x))
+    given = load_chip(tmp_path / "chip.pt", model=model, backend_config={"weight_bits": 3})
+    assert torch.equal(given(x), chip(x))
 
 
 @pytest.mark.parametrize(

@@ -58,6 +58,18 @@ def test_truncated_and_missing_files_are_clear_errors(tmp_path):
         read_authors_weights(tmp_path / "cut.pickle")
 
 
+def test_many_arrays_share_the_file_size_as_one_bound(tmp_path):
+    """Before: each array was bounded alone by 64 MiB, so a 631-byte file built 8 of them (the
+    reviewer's); now all of one file's arrays together hold no more than the file's own size
+    (the released files' arrays are all in the file)."""
+    one = _variable_of_shape(64)  # 256 bytes of array from a file of about 200
+    assert 256 > len(one)
+    path = tmp_path / "many.pickle"
+    path.write_bytes(one)
+    with pytest.raises(StateError, match="larger than the file could hold"):
+        read_authors_weights(path)
+
+
 def _variable_of_shape(n: int) -> bytes:
     """A pickle of the released files' form whose array is ``numpy.ndarray((n,), "f4")``,
     called by name: a few hundred bytes asking for ``4 n`` (the auditor's, from 227 bytes)."""

@@ -97,3 +97,22 @@ def test_a_failed_save_undoes_the_change_and_names_the_directory(tmp_path):
     restarted = hosted(1, state_dir)
     assert restarted.restore() == [0]
     assert torch.equal(restarted.cores[0].read(rows=(4, 8), cols=(0, 4)), torch.ones(4, 4))
+
+
+def test_an_operation_waiting_for_a_core_runs_on_the_core_served_when_it_gets_the_lock():
+    """Before: execute read the core before taking its lock, so an operation queued behind a
+    session's start ran on the core the session had just replaced, and was acknowledged."""
+    import threading
+    import time
+
+    hosted = HostedCores([nmhw.create_core("ideal", seed=1)])
+    with hosted.locks[0]:  # as start_session holds it while it replaces the core
+        advance = threading.Thread(
+            target=hosted.execute, args=("advance_time", 0, {"seconds": 5.0}, [])
+        )
+        advance.start()
+        time.sleep(0.1)  # the operation is waiting for the lock
+        replaced = hosted.cores[0]
+        hosted.cores[0] = nmhw.create_core("ideal", seed=7)
+    advance.join()
+    assert hosted.cores[0].time_s == 5.0 and replaced.time_s == 0.0

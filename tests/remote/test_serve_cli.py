@@ -63,7 +63,6 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
             ["--backend", "ideal:g_max_uS=1"],
             "invalid configuration",
         ),  # a spec's options reach the config
-        (["--backend", "ideal", "--cores", "0"], "--cores"),
         (["--backend", "ideal", "--token-file", "/nonexistent/token"], "token file"),
     ],
 )
@@ -96,6 +95,8 @@ def never_serve(monkeypatch):
         (["--max-message-mib", "nan"], "argument --max-message-mib: must be above 0"),
         (["--max-message-mib", "inf"], "argument --max-message-mib: must be above 0"),
         (["--max-message-mib", "0"], "argument --max-message-mib: must be above 0"),
+        (["--cores", "0"], "argument --cores: must be an integer from 1 to 256, got 0"),
+        (["--cores", "100000"], "argument --cores: must be an integer from 1 to 256"),
     ],
 )
 def test_numbers_out_of_range_are_argparse_errors(argv, message, capsys, never_serve):

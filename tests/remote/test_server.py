@@ -22,6 +22,7 @@ from nmhw.remote import (
     HostedCores,
     ProtocolError,
     RemoteTimeoutError,
+    ServerBusyError,
 )
 from nmhw.remote import server as server_module
 from nmhw.remote.backlog import REQUESTS_AT_WORKERS
@@ -300,6 +301,17 @@ def test_a_client_with_more_in_flight_than_the_backlog_resends_what_was_busy(mon
             assert torch.equal(y, x @ w)
         core.close()
     assert any(kw.get("code") == "busy" for kw in refusals)
+
+
+def test_a_request_the_server_stays_busy_for_is_a_busy_error_saying_it_was_not_run(monkeypatch):
+    """Before: a timeout telling the user to read the core to see whether it was applied,
+    though the server had said it was not run."""
+    monkeypatch.setattr(server_module.WorkerBacklog, "has_room", lambda self, peer: False)
+    with thread_server(cores=1) as server:
+        core = remote(server, timeout_s=0.3, retries=0)
+        with pytest.raises(ServerBusyError, match="was not run"):
+            core.program(torch.rand(8, 8))
+        core.close()
 
 
 def test_a_state_that_fails_its_checks_is_neither_loaded_nor_written(tmp_path):
@@ -674,3 +686,12 @@ def test_a_huge_declared_shape_is_a_protocol_error(server, shape):
     reply = raw_request(server.url, [json.dumps(header).encode(), b""])
     assert reply["error"]["code"] == "protocol", reply
     assert_still_serving(server)
+
+
+def test_a_message_limit_that_carries_no_vector_is_refused():
+    """Before: 1,024 bytes and up were accepted, and below 4 KiB plus a vector every matvec was
+    refused ('send at most 0 vectors')."""
+    hosted = HostedCores([nmhw.create_core("ideal", seed=0)])
+    with pytest.raises(ConfigError, match=r"max_message_bytes >= 5120 \(one vector"):
+        CoreServer(hosted, token=TOKEN, max_message_bytes=5119)
+    CoreServer(hosted, token=TOKEN, max_message_bytes=5120)
