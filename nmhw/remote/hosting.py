@@ -20,11 +20,12 @@ from typing import Any
 import torch
 
 from nmhw.core import MVMCore, check_region
-from nmhw.errors import CoreInputError, StateError
+from nmhw.errors import ConfigError, CoreInputError, StateError
 from nmhw.io import check_writable, load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 from nmhw.remote.errors import ProtocolError
 from nmhw.remote.protocol import (
+    HEADER_ALLOWANCE_BYTES,
     MUTATING_OPS,
     OP_ARGS,
     AdvanceTimeArgs,
@@ -46,8 +47,8 @@ BUSY = object()
 class HostedCores:
     """Cores served to clients; ``execute`` is the whole server-side behaviour of the protocol.
 
-    ``max_reply_bytes`` (set by the server to its message limit) bounds a matvec's reply before
-    it is computed: a small request must not make the server build a huge one."""
+    ``max_reply_bytes`` (the server's message limit, :meth:`limit_replies`) bounds a matvec's
+    reply before it is computed: a small request must not make the server build a huge one."""
 
     max_reply_bytes: int | None = None
 
@@ -149,6 +150,17 @@ class HostedCores:
         finally:
             lock.release()
         return result
+
+    def limit_replies(self, max_message_bytes: int) -> None:
+        """Bound matvec replies by the server's message limit, which must carry at least one
+        vector of the widest core each way."""
+        least = HEADER_ALLOWANCE_BYTES + 4 * max(max(c.shape) for c in self.cores)
+        if max_message_bytes < least:
+            raise ConfigError(
+                f"need max_message_bytes >= {least} (one vector and its reply), "
+                f"got {max_message_bytes}"
+            )
+        self.max_reply_bytes = max_message_bytes
 
     def _persist(self, index: int, undo: Callable[[], None]) -> None:
         """Save core ``index``'s state (under its lock); if that fails, ``undo`` the change."""

@@ -46,7 +46,6 @@ from nmhw.remote.keys import load_curve_keys, token_matches
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
-    HEADER_ALLOWANCE_BYTES,
     MUTATING_OPS,
     OP_ARGS,
     PROTOCOL_VERSION,
@@ -128,13 +127,9 @@ class CoreServer:
     ) -> None:
         if not token:
             raise ConfigError("the server needs a non-empty bearer token")
-        # the smallest limit that still carries one vector of the widest core each way
-        least = HEADER_ALLOWANCE_BYTES + 4 * max(max(c.shape) for c in hosted.cores)
-        if workers < 1 or max_message_bytes < least or not 0 <= busy_poll_us <= 1e6:
-            raise ConfigError(
-                f"need workers >= 1, max_message_bytes >= {least} (one vector and its reply), "
-                "0 <= busy_poll_us <= 1e6"
-            )
+        if workers < 1 or not 0 <= busy_poll_us <= 1e6:
+            raise ConfigError("need workers >= 1, 0 <= busy_poll_us <= 1e6")
+        hosted.limit_replies(int(max_message_bytes))  # replies obey the requests' limit
         self.busy_poll_s = busy_poll_us * 1e-6
         self.hosted = hosted
         self.host, self.port = host, int(port)
@@ -149,7 +144,6 @@ class CoreServer:
         self._authenticator = TokenAuthenticator(token, curve=self.curve_keys is not None)
         self._unread = UnreadReplies(self.max_message_bytes)
         self._backlog = WorkerBacklog()
-        hosted.max_reply_bytes = self.max_message_bytes  # replies obey the requests' limit
         self._large_since_trim = False
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
