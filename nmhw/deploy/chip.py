@@ -31,6 +31,7 @@ from nmhw.deploy.verification import VerifyReport, verify
 from nmhw.errors import ConfigError, CoreInputError, StateError
 from nmhw.io import save_state
 from nmhw.logs import get_logger
+from nmhw.registry import default_registry
 
 log = get_logger(__name__)
 
@@ -254,7 +255,7 @@ class DeployedChip:
         return {
             "format": STATE_FORMAT,
             "backend": self.backend,
-            "backend_config": self.backend_config,
+            **_saved_options(self.backend, self.backend_config),
             "seed": self.seed,
             "source": self.source,
             "mapping": self.mapping.model_dump(mode="json"),
@@ -313,3 +314,13 @@ def close_cores(cores: Sequence[MVMCore]) -> None:
     """Close every core (a remote core's connection; others hold nothing)."""
     for core in cores:
         core.close()
+
+
+def _saved_options(backend: str, options: dict[str, Any]) -> dict[str, Any]:
+    """The backend options a chip file keeps: those a file may restore, and only the names of
+    the rest (a url, a token file, a token itself), which whoever loads it must give again."""
+    restorable = default_registry().get(backend).restorable_options()
+    return {
+        "backend_config": {k: v for k, v in options.items() if k in restorable},
+        "backend_options_not_saved": sorted(k for k in options if k not in restorable),
+    }

@@ -148,19 +148,24 @@ def _restored_config(
 ) -> dict[str, Any]:
     """The saved backend's options to create the cores with: the file's numbers, booleans and
     fixed choices (``BackendInfo.restorable_options``), then the caller's ``given``. A file
-    never chooses where its cores connect or which local file they read: a saved option of any
-    other kind (a remote core's ``url`` or ``token_file``) must be given again."""
-    saved = state.get("backend_config")
-    if not isinstance(state.get("backend"), str) or not isinstance(saved, dict):
+    never chooses where its cores connect or which local file they read: an option of any other
+    kind (a remote core's ``url`` or ``token_file``; files since saving keep only its name) must
+    be given again."""
+    saved, unsaved = state.get("backend_config"), state.get("backend_options_not_saved", [])
+    if (
+        not isinstance(state.get("backend"), str)
+        or not isinstance(saved, dict)
+        or not (isinstance(unsaved, list) and all(isinstance(k, str) for k in unsaved))
+    ):
         raise StateError(f"{path}: corrupt deployed-chip file (no backend or backend_config)")
     restorable = default_registry().get(state["backend"]).restorable_options()
-    missing = sorted(set(saved) - restorable - set(given))
+    missing = sorted((set(saved) - restorable | set(unsaved)) - set(given))
     if missing:
         fields = ", ".join(f"{k!r}: ..." for k in missing)
         raise StateError(
             f"{path}: the chip was saved with {state['backend']!r} options that a file may not "
-            f"choose ({', '.join(missing)}: they could connect elsewhere or read a local file); "
-            f"pass your own: load_chip(path, ..., backend_config={{{fields}}})"
+            f"choose ({', '.join(missing)}: they could connect elsewhere, read a local file or "
+            f"hold a secret); pass your own: load_chip(path, ..., backend_config={{{fields}}})"
         )
     return {**{k: v for k, v in saved.items() if k in restorable}, **given}
 

@@ -8,6 +8,7 @@ import torch
 
 from nmhw.deploy import deploy, load_chip
 from nmhw.deploy.pipeline import core_seeds
+from nmhw.errors import StateError
 
 from .conftest import TOKEN, ServeProcess, thread_server
 
@@ -101,3 +102,28 @@ def test_a_fresh_session_makes_runs_against_a_long_lived_server_repeatable(model
         assert [c.seed for c in server.hosted.cores] == core_seeds(3, 2)
     assert not torch.equal(carried_on[0], carried_on[1])
     assert torch.equal(fresh[0], fresh[1]) and torch.equal(fresh[0], expected)
+
+
+def test_a_chip_deployed_with_a_token_saves_neither_it_nor_the_url(tmp_path):
+    """Before: a token given as an option was written in plain text into the saved chip."""
+    from nmhw.io import load_state
+
+    model, x = torch.nn.Linear(30, 10), torch.rand(4, 30)
+    with thread_server(cores=1) as server:
+        config = {"url": server.url, "token": TOKEN, "timeout_s": 10.0}
+        chip = deploy(model, backend="remote", cores=1, backend_config=config)
+        expected = chip(x)
+        chip.save(tmp_path / "chip.pt")
+        saved = load_state(tmp_path / "chip.pt")
+        assert TOKEN.encode() not in (tmp_path / "chip.pt").read_bytes()
+        assert saved["backend_config"] == {"timeout_s": 10.0}
+        assert saved["backend_options_not_saved"] == ["token", "url"]
+        for core in chip.cores:
+            core.close()
+        with pytest.raises(StateError, match=r"may not choose \(token, url"):
+            load_chip(tmp_path / "chip.pt", model=model)
+        given = {"url": server.url, "token": TOKEN}
+        restored = load_chip(tmp_path / "chip.pt", model=model, backend_config=given)
+        assert torch.equal(restored(x), expected)
+        for core in restored.cores:
+            core.close()
