@@ -40,7 +40,7 @@ def test_console_script_runs_with_json_logs():
     "command",
     [
         ["-m", "nmhw", "backends"],  # drawn by rich
-        ["-m", "l2l.cli", "eprop", "info", str(REPO / "l2l/checkpoints/eprop_onehot.pt")],  # print
+        ["-m", "l2l.cli", "eprop", "info", str(REPO / "l2l/checkpoints/eprop_binary.pt")],  # print
     ],
 )
 def test_a_reader_that_leaves_early_ends_the_command_quietly(command, unbuffered):

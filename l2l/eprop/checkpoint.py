@@ -24,7 +24,7 @@ from nmhw.errors import StateError
 from nmhw.io import atomic_write_bytes, load_state, save_state
 
 FORMAT = "l2l.eprop.checkpoint/1"
-BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_onehot.pt"
+BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_binary.pt"
 """The meta-trained checkpoint that ships with the package."""
 
 RECIPE_FIELDS = (

@@ -257,8 +257,13 @@ def _results_section(
         (
             "The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
             f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's "
-            f"iterations (at a batch of {state['config']['batch']} instead of 90), so compare the "
-            "trend, not the endpoint."
+            "iterations"
+            + (
+                f" (at a batch of {state['config']['batch']} instead of 90)"
+                if state["config"]["batch"] != 90
+                else ""
+            )
+            + ", so compare the trend, not the endpoint."
         ),
         "",
     ]
