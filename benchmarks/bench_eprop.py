@@ -5,8 +5,11 @@ Full model: 800-neuron LSG (30 % ALIF), 250-neuron trainee, refractoriness, rate
 the kinematics loss, on the authors' trials (249 steps, binary code); every variant is measured
 side by side in one run, on the same targets.
 
-    python benchmarks/bench_eprop.py --batch 16 90 --repeats 3 --threads 1 --bf16-backward
+    python benchmarks/bench_eprop.py --batch 16 90 --threads 1 --bf16-backward --kept-memory
 
+``--kept-memory`` then times the fast version again with malloc keeping freed memory
+(:func:`nmhw.memory.keep_freed_memory`, which the ``l2l`` command line sets), after every
+other column of every batch has been timed with the C library's defaults.
 ``--bf16-backward`` also times the fast version with the LSG's backward recurrence in bfloat16
 and prints the gradients' agreement with float32 (cosine and relative error per parameter). The
 study's schedule (100,000 iterations) is projected from each batch-90 time. Besides wall-clock
@@ -32,6 +35,7 @@ from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.reference import straightforward_episode
 from l2l.eprop.task import sample_tasks
+from nmhw.memory import keep_freed_memory
 from nmhw.precision import native_bf16
 
 SCHEDULE_ITERATIONS = 100_000
@@ -66,6 +70,11 @@ def main() -> None:
         action="store_true",
         help="also time the fast version with the LSG's backward recurrence in bfloat16",
     )
+    parser.add_argument(
+        "--kept-memory",
+        action="store_true",
+        help="also time the fast version with malloc keeping freed memory (glibc only)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     g = torch.Generator().manual_seed(0)
@@ -82,38 +91,53 @@ def main() -> None:
         + (["fast bf16-bw"] if args.bf16_backward else [])
         + ([] if args.skip_straightforward else ["plain"])
     )
-    print(
-        f"{'batch':>5} "
-        + " ".join(f"{c + ' s/it':>18}" for c in columns)
-        + f" {'speed-up':>9} {'load':>5}"
-    )
     episodes = {
         "fast": run_episode,
         "fast bf16-bw": functools.partial(run_episode, bf16_backward=True),
         "plain": straightforward_episode,
     }
+    tasks = {batch: sample_tasks(batch, g, AUTHORS_TASK) for batch in args.batch}
+    measured: dict[int, dict[str, tuple[float, float]]] = {batch: {} for batch in args.batch}
+    loads: dict[int, float] = {}
     agreements = {}
+    for batch in args.batch:  # every column with the C library's own malloc settings first
+        for c in columns:
+            measured[batch][c] = seconds_per_iteration(
+                episodes[c], trainee, lsg, tasks[batch], args.repeats
+            )
+        loads[batch] = os.getloadavg()[0]
+        if args.bf16_backward:
+            agreements[batch] = gradient_agreement(trainee, lsg, tasks[batch])
+    if args.kept_memory:
+        if not keep_freed_memory():
+            raise SystemExit("--kept-memory: this C library is not glibc; nothing to compare")
+        columns.append("fast kept-mem")
+        for batch in args.batch:
+            measured[batch]["fast kept-mem"] = seconds_per_iteration(
+                run_episode, trainee, lsg, tasks[batch], args.repeats
+            )
+    print(
+        f"{'batch':>5} "
+        + " ".join(f"{c + ' s/it':>18}" for c in columns)
+        + f" {'speed-up':>9} {'load':>5}"
+    )
     for batch in args.batch:
-        tasks = sample_tasks(batch, g, AUTHORS_TASK)
-        measured = {
-            c: seconds_per_iteration(episodes[c], trainee, lsg, tasks, args.repeats)
-            for c in columns
-        }
-        speed_up = (
-            f"{measured['plain'][0] / measured['fast'][0]:>8.1f}×"
-            if "plain" in measured
-            else f"{'-':>9}"
-        )
-        cells = " ".join(f"{f'{w:.2f} ({c:.2f})':>18}" for w, c in measured.values())
-        print(f"{batch:>5} {cells} {speed_up} {os.getloadavg()[0]:>5.2f}", flush=True)
+        row = measured[batch]
+        speed_up = f"{row['plain'][0] / row['fast'][0]:>8.1f}×" if "plain" in row else f"{'-':>9}"
+        cells = " ".join(f"{f'{w:.2f} ({c:.2f})':>18}" for w, c in row.values())
+        print(f"{batch:>5} {cells} {speed_up} {loads[batch]:>5.2f}")
         if batch == 90:
-            for c, (wall, _) in measured.items():
+            for c, (wall, _) in row.items():
                 print(
                     f"      {c}: {SCHEDULE_ITERATIONS:,} iterations "
                     f"≈ {wall * SCHEDULE_ITERATIONS / 3600:.1f} h"
                 )
-        if args.bf16_backward:
-            agreements[batch] = gradient_agreement(trainee, lsg, tasks)
+        if "fast kept-mem" in row:
+            print(
+                f"      batch {batch}: kept memory / defaults = "
+                f"{row['fast kept-mem'][0] / row['fast'][0]:.2f} (wall), "
+                f"{row['fast kept-mem'][1] / row['fast'][1]:.2f} (CPU)"
+            )
     for batch, rows in agreements.items():
         print(
             f"gradients, bf16 backward against float32, batch {batch}: "

@@ -222,8 +222,18 @@ class Connection:
         full_ms = max(1, int(self.timeout_s * 1000))
         deadline = time.monotonic() + self.timeout_s
         # A blocking receive bounded by RCVTIMEO (timeout_s, set when the socket is made) costs
-        # less per call than a poll before each receive; only a stale reply shortens it.
+        # less per call than a poll before each receive; a stale or busy reply, which does not
+        # extend the deadline, shortens it to what is left.
         shortened = False
+
+        def wait_until_deadline() -> bool:
+            nonlocal shortened
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            sock.rcvtimeo, shortened = max(1, int(remaining * 1000)), True
+            return True
+
         try:
             while waiting or sent < total:
                 while sent < total and len(waiting) < window:
@@ -248,10 +258,10 @@ class Connection:
                     waiting.discard(reply.id)
                     todo.append((reply.id, by_id[reply.id]))
                     total, window = total + 1, max(1, len(waiting))
-                    if time.monotonic() > deadline:  # busy replies do not extend the deadline
-                        raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     if not waiting:
                         time.sleep(BUSY_PAUSE_S)
+                    if not wait_until_deadline():
+                        raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     continue
                 if reply.id in waiting or reply.id is None:
                     replies[reply.id] = reply, decode_arrays(reply.arrays, views[1:])
@@ -263,10 +273,8 @@ class Connection:
                         sock.rcvtimeo, shortened = full_ms, False
                     continue
                 log.debug("stale_reply_dropped", url=self.url, id=reply.id)
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                if not wait_until_deadline():
                     return False
-                sock.rcvtimeo, shortened = max(1, int(remaining * 1000)), True
             return True
         finally:
             if shortened:

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 from nmhw.cli import app
 from nmhw.errors import NmhwError
+from nmhw.memory import keep_freed_memory
 
 COMMANDS = ["maml.cli", "eprop.cli", "drift.cli", "cli.demo"]
 """Modules of ``l2l`` whose ``register(subparsers)`` adds a subcommand."""
@@ -22,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # Training and evaluation allocate and free the same large tensors every iteration.
+    keep_freed_memory()
     return app.run(
         build_parser(),
         argv,

@@ -87,8 +87,9 @@ def _speed(benchmark: str | os.PathLike[str] | None) -> list[str]:
         "Speed of meta-training",
         "Seconds per outer iteration (LSG + two trainee runs + update + loss + backward), the fast "
         "implementation against the straightforward time loop (`l2l/eprop/reference.py`) in the "
-        "same run, as printed by `benchmarks/bench_eprop.py` (its first lines give threads, "
-        "repeats and machine load):",
+        "same run, and (`kept-mem`) with malloc keeping freed memory, as the `l2l` command line "
+        "runs it (`nmhw/memory.py`), as printed by `benchmarks/bench_eprop.py` (its first lines "
+        "give threads, repeats and machine load):",
     )
 
 

@@ -438,6 +438,34 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
         thread.join(timeout=10)
 
 
+def test_a_late_busy_reply_does_not_extend_the_deadline(router):
+    """Before: after a ``busy`` near the deadline the resent request waited a whole timeout
+    more (up to about twice ``timeout_s`` for one call)."""
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+
+    def serve() -> None:
+        peer, header = router.recv_multipart()
+        time.sleep(0.7)
+        busy = {"code": "busy", "message": "not run"}
+        rid = json.loads(header)["id"]
+        router.send_multipart(
+            [peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": False, "error": busy})]
+        )
+        router.recv_multipart()  # the resent request, never answered
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
+    try:
+        start = time.monotonic()
+        with pytest.raises(RemoteTimeoutError, match="no reply"):
+            connection.call("status", core=0)
+        assert 0.9 < time.monotonic() - start < 1.5
+    finally:
+        connection.close()
+        thread.join(timeout=10)
+
+
 def test_client_reconnects_after_a_server_restart(tmp_path):
     w = torch.rand(256, 256)
     with thread_server(state_dir=tmp_path) as first:
