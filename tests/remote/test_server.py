@@ -404,6 +404,14 @@ def test_no_server_means_a_bounded_timeout():
     assert time.monotonic() - start < 5
 
 
+def _seconds_until_no_reply(connection: Connection) -> float:
+    """How long a ``status`` call takes to fail for want of a reply."""
+    start = time.monotonic()
+    with pytest.raises(RemoteTimeoutError, match="no reply"):
+        connection.call("status", core=0)
+    return time.monotonic() - start
+
+
 def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
     """A reply to an earlier request is skipped; a peer that sends only such replies cannot keep
     the client waiting past its timeout."""
@@ -429,10 +437,7 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
     connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
     try:
         assert connection.call("status", core=0) == "fresh"
-        start = time.monotonic()
-        with pytest.raises(RemoteTimeoutError, match="no reply"):
-            connection.call("status", core=0)
-        assert 0.9 < time.monotonic() - start < 1.6
+        assert 0.9 < _seconds_until_no_reply(connection) < 1.6
     finally:
         connection.close()
         thread.join(timeout=10)
@@ -457,10 +462,7 @@ def test_a_late_busy_reply_does_not_extend_the_deadline(router):
     thread.start()
     connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
     try:
-        start = time.monotonic()
-        with pytest.raises(RemoteTimeoutError, match="no reply"):
-            connection.call("status", core=0)
-        assert 0.9 < time.monotonic() - start < 1.5
+        assert 0.9 < _seconds_until_no_reply(connection) < 1.5
     finally:
         connection.close()
         thread.join(timeout=10)
