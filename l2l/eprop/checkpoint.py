@@ -93,6 +93,11 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
         "commands": commands_of(state),
         "imported_from": config.get("imported_from"),
     }
+    history = state.get("history", {})
+    if history.get("val_iteration"):
+        facts["last_validation"] = {
+            k.removeprefix("val_"): v[-1] for k, v in history.items() if k.startswith("val_")
+        }
     return facts
 
 

@@ -10,7 +10,7 @@ import torch
 from l2l.drift import add_age_options
 from l2l.eprop.checkpoint import RECIPE_FIELDS
 from l2l.eprop.task import MAX_TRAJECTORIES
-from nmhw.cli.numbers import SEED, THREADS, count
+from nmhw.cli.numbers import SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config
 
 
@@ -67,6 +67,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="the LSG's backward recurrence in bfloat16: faster with AMX, not exact (off)",
     )
     train.add_argument("--checkpoint-every-s", type=float, help="(180)")
+    train.add_argument(
+        "--val-every",
+        type=integer(0, 10**9),
+        help="iterations between validations on fixed targets, in the history (250; 0: never)",
+    )
+    train.add_argument(
+        "--val-trajectories", type=count(MAX_TRAJECTORIES), help="the validation's targets (64)"
+    )
     train.add_argument(
         "--bf16-moments",
         action=flag,
@@ -213,6 +221,8 @@ CONFIG_OPTIONS = (
     "lr_decay_every",
     "seed",
     "checkpoint_every_s",
+    "val_every",
+    "val_trajectories",
     *RECIPE_FIELDS,
 )
 """The train options that map one to one onto TrainConfig fields."""

@@ -49,6 +49,10 @@ class TrainConfig(BaseModel):
         False, description="the LSG's backward recurrence in bfloat16 (faster with AMX; not exact)"
     )
     checkpoint_every_s: float = Field(180.0, gt=0, description="seconds between checkpoints")
+    val_every: int = Field(
+        250, ge=0, description="iterations between validations on fixed targets (0: never)"
+    )
+    val_trajectories: int = Field(64, ge=1, description="the validation's targets")
     imported_from: ImportedWeights | None = Field(
         None, description="the released weights this state started from (l2l eprop import)"
     )

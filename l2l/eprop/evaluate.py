@@ -21,7 +21,7 @@ import torch
 from l2l.eprop.checkpoint import BUNDLED, networks_from, read_checkpoint
 from l2l.eprop.eligibility import weight_change
 from l2l.eprop.natural_eprop import apply_update, presynaptic, run_episode
-from l2l.eprop.networks import Trainee
+from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
 from l2l.robot import ARMS_BY_NAME, Robot, make_robot
@@ -255,6 +255,23 @@ def evaluate(
             **extra,
         },
     )
+
+
+def validation_scores(
+    trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch
+) -> dict[str, float]:
+    """What meta-training monitors: one-shot learning of ``tasks`` in software by the networks as
+    they are — the mean over trajectories of each joint's ω RMSE and of the kinematic arm's
+    end-effector RMSE, as :func:`evaluate` reports them."""
+    with torch.no_grad():
+        omega = run_episode(trainee, lsg, tasks).omega.cpu()
+    velocity = EvaluationResult._rmse_velocity(omega, tasks.omega.cpu()).mean(0)
+    path = make_robot("kinematic").execute(omega).end_effector_m
+    return {
+        "rmse_base": float(velocity[0]),
+        "rmse_shoulder": float(velocity[1]),
+        "rmse_cm": float(EvaluationResult._rmse_cm(path, tasks.position_m.cpu()).mean()),
+    }
 
 
 def format_result(result: EvaluationResult) -> str:

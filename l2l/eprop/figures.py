@@ -103,15 +103,30 @@ def _weights(hw: EvaluationResult, hw_name: str, path: Path) -> None:
 
 def _training(history: dict[str, list[float]], path: Path) -> None:
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     axes[0].plot(history["iteration"], history["loss"])
     axes[0].set_yscale("log")
     axes[0].set_ylabel("meta-loss")
-    axes[1].plot(history["iteration"], history["rmse_base"], label="base")
-    axes[1].plot(history["iteration"], history["rmse_shoulder"], label="shoulder")
+    axes[1].plot(history["iteration"], history["rmse_base"], "C0", label="base")
+    axes[1].plot(history["iteration"], history["rmse_shoulder"], "C1", label="shoulder")
     axes[1].set_ylabel("ω RMSE after update [rad/s]")
-    axes[1].legend()
+    axes[2].plot(history["iteration"], history["rmse_cm"], "C0", label="training batches")
+    axes[2].set_ylabel("end effector RMSE after update [cm]")
+    if history.get("val_iteration"):  # validation on fixed targets (runs from before: none)
+        marks = {"marker": ".", "linestyle": "--", "color": "k"}
+        val = history["val_iteration"]
+        axes[1].plot(val, history["val_rmse_base"], label="base, validation", **marks)
+        marks["color"] = "C3"
+        axes[1].plot(val, history["val_rmse_shoulder"], label="shoulder, validation", **marks)
+        axes[2].plot(val, history["val_rmse_cm"], "k.--", label="validation targets")
+    for ax in axes[1:]:
+        ax.set_yscale("log")
+        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.legend()
     for ax in axes:
         ax.set_xlabel("outer iteration")
     fig.tight_layout()

@@ -291,7 +291,10 @@ def _figures_section(figures: list[str]) -> list[str]:
             "the update (first trajectory), normalised to the largest |w|, in five bins, "
             "cumulatively, and the changes of the re-programmed cells."
         ),
-        "- `eprop_training.png`: meta-loss and ω RMSE after the update during meta-training.",
+        "- `eprop_training.png`: meta-loss, ω and end-effector RMSE after the update during "
+        "meta-training: on its batches (RMS over each batch, averaged over 10 iterations) and, "
+        "dashed, on the fixed validation targets (`--val-every`; mean over the targets, as in "
+        "the tables; runs record them from the first start with it on).",
         "",
     ]
 

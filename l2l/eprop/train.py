@@ -18,9 +18,10 @@ import torch
 
 from l2l.eprop.checkpoint import FORMAT, commands_of, networks_from, read_checkpoint
 from l2l.eprop.config import TrainConfig
+from l2l.eprop.evaluate import validation_scores
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
-from l2l.eprop.task import sample_tasks
+from l2l.eprop.task import TaskBatch, sample_tasks
 from l2l.provenance import ImportedWeights
 from l2l.training import (
     Checkpointer,
@@ -40,6 +41,9 @@ log = get_logger(__name__)
 
 HISTORY_EVERY = 10
 """Iterations averaged into one point of the loss history."""
+VALIDATION_SEED = 10_000
+"""Draws the validation targets: apart from the training stream (seed + 1) and from the targets
+that ``l2l eprop evaluate`` and the report test on (1234)."""
 
 
 def _initial_state(config: TrainConfig) -> dict[str, Any]:
@@ -70,6 +74,22 @@ def _lr_anchor(config: TrainConfig, state: dict[str, Any], iteration: int) -> in
     if previous.get("lr") == config.lr and previous.get("lr_from_iteration") is not None:
         return int(previous["lr_from_iteration"])
     return iteration
+
+
+def _validate(
+    trainee: Trainee,
+    lsg: LearningSignalGenerator,
+    tasks: TaskBatch,
+    iteration: int,
+    history: dict[str, list[float]],
+) -> None:
+    """Score the networks on the fixed validation targets into ``history`` (``val_*``)."""
+    scores = validation_scores(trainee, lsg, tasks)
+    history.setdefault("val_iteration", []).append(float(iteration))
+    for k, v in scores.items():
+        history.setdefault(f"val_{k}", []).append(v)
+    rounded = {k: round(v, 5) for k, v in scores.items()}
+    log.info("validation", iteration=iteration, trajectories=len(tasks), **rounded)
 
 
 def train(
@@ -125,6 +145,10 @@ def train(
     if state["task_rng"] is not None:
         task_rng.set_state(state["task_rng"])
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
+    validation = None
+    if config.val_every:
+        targets = torch.Generator().manual_seed(VALIDATION_SEED)
+        validation = sample_tasks(config.val_trajectories, targets, config.task).to(dev)
     first_iteration, first_wall = iteration, wall
     commands = command_history(commands_of(state), iteration, command)
     log.info(
@@ -201,6 +225,8 @@ def train(
                     **{k: round(history[k][-1], 5) for k in pending},
                 )
                 pending = {}
+            if validation is not None and iteration % config.val_every == 0:
+                _validate(trainee, lsg, validation, iteration, history)
             seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
             progress(
                 iteration,

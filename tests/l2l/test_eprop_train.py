@@ -2,9 +2,10 @@ import pytest
 import torch
 
 from l2l.cli import main
-from l2l.eprop.checkpoint import BUNDLED, bundle, networks_from, read_checkpoint
+from l2l.eprop.checkpoint import BUNDLED, bundle, describe, networks_from, read_checkpoint
+from l2l.eprop.evaluate import evaluate
 from l2l.eprop.task import TaskConfig
-from l2l.eprop.train import TrainConfig, train
+from l2l.eprop.train import VALIDATION_SEED, TrainConfig, train
 from nmhw.errors import StateError
 
 SHORT = TaskConfig(steps=30, hann_length=20)
@@ -25,6 +26,24 @@ def test_resumed_run_continues_exactly(tmp_path):
     assert torch.equal(_params(resumed), _params(straight))
     assert resumed["history"]["iteration"] == [2.0, 3.0]  # each run records its last iterations
     assert set(resumed["history"]) >= {"loss", "rmse_base", "rmse_shoulder", "rmse_cm"}
+
+
+def test_validation_scores_fixed_targets_as_evaluate_does(tmp_path):
+    config = TrainConfig(iterations=4, batch=2, val_every=2, val_trajectories=3, task=SHORT)
+    state = train(config, tmp_path)
+    history = state["history"]
+    assert history["val_iteration"] == [2.0, 4.0]
+    assert history["val_rmse_base"][0] != history["val_rmse_base"][1]  # the networks learnt
+    summary = evaluate(
+        "software", checkpoint=tmp_path / "checkpoint.pt", trajectories=3, seed=VALIDATION_SEED
+    ).summary()
+    assert [history["val_rmse_base"][-1], history["val_rmse_shoulder"][-1]] == pytest.approx(
+        summary["rmse_velocity"], rel=1e-6
+    )
+    assert history["val_rmse_cm"][-1] == pytest.approx(summary["rmse_position_cm"], rel=1e-6)
+    assert describe(state)["last_validation"]["rmse_cm"] == history["val_rmse_cm"][-1]
+    no_validation = train(config.model_copy(update={"val_every": 0}), tmp_path / "none")
+    assert not any(k.startswith("val_") for k in no_validation["history"])
 
 
 def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path):

@@ -43,6 +43,7 @@ if kind == "eprop":
     from l2l.eprop.task import TaskConfig
     from l2l.eprop.train import TrainConfig, train
     config = TrainConfig(iterations=14, batch=1, checkpoint_every_s=1e-9,
+                         val_every=4, val_trajectories=2,
                          task=TaskConfig(steps=30, hann_length=20))
     train(config, run_dir)
 else:
