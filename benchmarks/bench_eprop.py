@@ -112,6 +112,7 @@ def main() -> None:
         if not keep_freed_memory():
             raise SystemExit("--kept-memory: this C library is not glibc; nothing to compare")
         columns.append("fast kept-mem")
+        print(f"kept-mem: timed last, load average {os.getloadavg()[0]:.2f} at its start")
         for batch in args.batch:
             measured[batch]["fast kept-mem"] = seconds_per_iteration(
                 run_episode, trainee, lsg, tasks[batch], args.repeats

@@ -2,6 +2,6 @@
 
 import sys
 
-from l2l.cli import main
+from l2l.cli import console_main
 
-sys.exit(main())
+sys.exit(console_main())

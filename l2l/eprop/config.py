@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import BaseModel, ConfigDict, Field
 
 from l2l.eprop.networks import ReadoutInit
-from l2l.eprop.task import TaskConfig
+from l2l.eprop.task import MAX_TRAJECTORIES, TaskConfig
 from l2l.provenance import ImportedWeights
 
 AUTHORS_TASK = TaskConfig(steps=249, encoding="binary")
@@ -52,7 +52,9 @@ class TrainConfig(BaseModel):
     val_every: int = Field(
         250, ge=0, description="iterations between validations on fixed targets (0: never)"
     )
-    val_trajectories: int = Field(64, ge=1, description="the validation's targets")
+    val_trajectories: int = Field(
+        64, ge=1, le=MAX_TRAJECTORIES, description="the validation's targets"
+    )
     imported_from: ImportedWeights | None = Field(
         None, description="the released weights this state started from (l2l eprop import)"
     )

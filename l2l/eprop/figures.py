@@ -109,18 +109,18 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
     axes[0].plot(history["iteration"], history["loss"])
     axes[0].set_yscale("log")
     axes[0].set_ylabel("meta-loss")
-    axes[1].plot(history["iteration"], history["rmse_base"], "C0", label="base")
-    axes[1].plot(history["iteration"], history["rmse_shoulder"], "C1", label="shoulder")
+    axes[1].plot(history["iteration"], history["rmse_base"], "C0", label="base, training batches")
+    axes[1].plot(
+        history["iteration"], history["rmse_shoulder"], "C1", label="shoulder, training batches"
+    )
     axes[1].set_ylabel("ω RMSE after update [rad/s]")
     axes[2].plot(history["iteration"], history["rmse_cm"], "C0", label="training batches")
     axes[2].set_ylabel("end effector RMSE after update [cm]")
     if history.get("val_iteration"):  # validation on fixed targets (runs from before: none)
-        marks = {"marker": ".", "linestyle": "--", "color": "k"}
         val = history["val_iteration"]
-        axes[1].plot(val, history["val_rmse_base"], label="base, validation", **marks)
-        marks["color"] = "C3"
-        axes[1].plot(val, history["val_rmse_shoulder"], label="shoulder, validation", **marks)
-        axes[2].plot(val, history["val_rmse_cm"], "k.--", label="validation targets")
+        axes[1].plot(val, history["val_rmse_base"], "C0.--", label="base, validation")
+        axes[1].plot(val, history["val_rmse_shoulder"], "C1.--", label="shoulder, validation")
+        axes[2].plot(val, history["val_rmse_cm"], "C0.--", label="validation targets")
     for ax in axes[1:]:
         ax.set_yscale("log")
         ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))

@@ -42,8 +42,9 @@ log = get_logger(__name__)
 HISTORY_EVERY = 10
 """Iterations averaged into one point of the loss history."""
 VALIDATION_SEED = 10_000
-"""Draws the validation targets: apart from the training stream (seed + 1) and from the targets
-that ``l2l eprop evaluate`` and the report test on (1234)."""
+"""Draws the validation targets: apart from the targets that ``l2l eprop evaluate`` and the
+report test on (1234) and from the training stream (the run's seed + 1, unless that seed is
+9,999). Validation time is not counted in the run's wall time."""
 
 
 def _initial_state(config: TrainConfig) -> dict[str, Any]:
@@ -145,8 +146,8 @@ def train(
     if state["task_rng"] is not None:
         task_rng.set_state(state["task_rng"])
     history: dict[str, list[float]] = {k: list(v) for k, v in state["history"].items()}
-    validation = None
-    if config.val_every:
+    validation = None  # only rank 0, which saves the history, validates
+    if config.val_every and ctx.is_main:
         targets = torch.Generator().manual_seed(VALIDATION_SEED)
         validation = sample_tasks(config.val_trajectories, targets, config.task).to(dev)
     first_iteration, first_wall = iteration, wall
@@ -225,7 +226,9 @@ def train(
                     **{k: round(history[k][-1], 5) for k in pending},
                 )
                 pending = {}
-            if validation is not None and iteration % config.val_every == 0:
+            if validation is not None and (
+                iteration % config.val_every == 0 or iteration == config.iterations
+            ):
                 _validate(trainee, lsg, validation, iteration, history)
             seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
             progress(

@@ -4,6 +4,7 @@ import torch
 from l2l.cli import main
 from l2l.eprop.checkpoint import BUNDLED, bundle, describe, networks_from, read_checkpoint
 from l2l.eprop.evaluate import evaluate
+from l2l.eprop.figures import _training
 from l2l.eprop.task import TaskConfig
 from l2l.eprop.train import VALIDATION_SEED, TrainConfig, train
 from nmhw.errors import StateError
@@ -29,10 +30,10 @@ def test_resumed_run_continues_exactly(tmp_path):
 
 
 def test_validation_scores_fixed_targets_as_evaluate_does(tmp_path):
-    config = TrainConfig(iterations=4, batch=2, val_every=2, val_trajectories=3, task=SHORT)
+    config = TrainConfig(iterations=3, batch=2, val_every=2, val_trajectories=3, task=SHORT)
     state = train(config, tmp_path)
     history = state["history"]
-    assert history["val_iteration"] == [2.0, 4.0]
+    assert history["val_iteration"] == [2.0, 3.0]  # and at the end
     assert history["val_rmse_base"][0] != history["val_rmse_base"][1]  # the networks learnt
     summary = evaluate(
         "software", checkpoint=tmp_path / "checkpoint.pt", trajectories=3, seed=VALIDATION_SEED
@@ -44,6 +45,9 @@ def test_validation_scores_fixed_targets_as_evaluate_does(tmp_path):
     assert describe(state)["last_validation"]["rmse_cm"] == history["val_rmse_cm"][-1]
     no_validation = train(config.model_copy(update={"val_every": 0}), tmp_path / "none")
     assert not any(k.startswith("val_") for k in no_validation["history"])
+    for run in (history, no_validation["history"]):  # the training figure draws either
+        _training(run, tmp_path / "training.png")
+        assert (tmp_path / "training.png").stat().st_size > 10_000
 
 
 def test_training_keeps_no_autapses_and_bundle_is_small_and_continuable(tmp_path):
