@@ -61,15 +61,23 @@ def remove_orphans(path: str | os.PathLike[str]) -> list[Path]:
 
 def check_writable(path: str | os.PathLike[str], what: str = "the output file") -> Path:
     """``path`` if :func:`atomic_write_bytes` could write it, checked before any work is done;
-    else a one-line :class:`StateError` (a directory, a parent that is a file, no permission)."""
+    else a one-line :class:`StateError` (a directory, a parent that is a file, no permission, a
+    file system that refuses: a temporary file is made and removed in the nearest existing
+    directory, since permission bits do not bind root)."""
     path = Path(path)
     if path.is_dir():
         raise StateError(f"{path} is a directory; give {what} a file name, e.g. {path / 'chip.pt'}")
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise StateError(f"cannot write {path}: {parent} is not a writable directory")
+    refused = f"cannot write {path}: {parent} is not a writable directory"
+    if not parent.is_dir():
+        raise StateError(refused)
+    try:
+        with tempfile.TemporaryFile(dir=parent, prefix=".nmhw-write-check-"):
+            pass
+    except OSError as exc:
+        raise StateError(f"{refused} ({exc.strerror or exc})") from None
     return path
 
 

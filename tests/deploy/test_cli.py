@@ -1,6 +1,7 @@
 import io
 import json
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -253,13 +254,17 @@ def test_save_to_an_unwritable_path_is_refused_before_programming(
     assert len(err.splitlines()) == 1 and str(target) in err, err
 
 
-def test_a_save_path_the_system_refuses_late_is_one_line(capsys, exported):
-    """``/proc/x`` passes ``check_writable`` (root may write ``/proc``) and fails only when
-    written; before: a FileNotFoundError traceback."""
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+def test_a_save_path_the_file_system_refuses_is_one_line_before_deploying(
+    capsys, exported, monkeypatch
+):
+    """Before: ``/proc/x/y`` passed the permission check as root (``os.access``) and failed only
+    when written, after every core had been programmed."""
+    monkeypatch.setattr(deploy_cli, "deploy", lambda *a, **k: pytest.fail("cores were programmed"))
     assert main(["deploy", str(exported), "--backend", "ideal", "--save", "/proc/x/y"]) == 1
-    err = capsys.readouterr().err
-    assert "Traceback" not in err  # (a user who may not write /proc is refused before deploying)
-    assert err.strip().splitlines()[-1].startswith("nmhw deploy: error: cannot write /proc/x/y")
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("nmhw deploy: error: cannot write /proc/x/y: /proc is not a writable")
 
 
 def test_a_drawn_batch_too_large_for_memory_is_refused_before_drawing(capsys, exported):
