@@ -61,6 +61,7 @@ class EpropCheckpoint(BaseModel):
     task_rng: torch.Tensor | None
     commands: list[dict[str, Any] | str] = []
     history_pending: dict[str, list[float]] = {}
+    best_validation: dict[str, float] | None = None
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -93,6 +94,8 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
         "commands": commands_of(state),
         "imported_from": config.get("imported_from"),
     }
+    if state.get("best_validation"):
+        facts["best_validation"] = state["best_validation"]
     history = state.get("history", {})
     if history.get("val_iteration"):
         facts["last_validation"] = {

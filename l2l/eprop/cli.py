@@ -96,6 +96,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
+    pack.add_argument(
+        "--best",
+        action="store_true",
+        help="the run's weights of lowest validation loss (best.pt) instead of its latest",
+    )
     pack.set_defaults(func=_bundle)
 
     imp = commands.add_parser(
@@ -232,8 +237,15 @@ def _bundle(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from l2l.eprop.checkpoint import BUNDLED, bundle, read_checkpoint
+    from l2l.eprop.train import BEST
 
-    state = read_checkpoint(Path(args.run_dir) / "checkpoint.pt")
+    source = Path(args.run_dir) / (BEST if args.best else "checkpoint.pt")
+    if args.best and not source.is_file():
+        raise FileNotFoundError(
+            f"{source}: no validated weights here (the run validates every --val-every "
+            "iterations; best.pt stays on the machine that wrote it)"
+        )
+    state = read_checkpoint(source)
     path = bundle(state, args.output or BUNDLED)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, iteration {state['iteration']})")
     return 0

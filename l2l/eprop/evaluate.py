@@ -20,7 +20,7 @@ import torch
 
 from l2l.eprop.checkpoint import BUNDLED, networks_from, read_checkpoint
 from l2l.eprop.eligibility import weight_change
-from l2l.eprop.natural_eprop import apply_update, presynaptic, run_episode
+from l2l.eprop.natural_eprop import apply_update, meta_loss, presynaptic, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.recurrent import simulate
 from l2l.eprop.task import TaskBatch, TaskConfig, clock, sample_tasks
@@ -258,16 +258,20 @@ def evaluate(
 
 
 def validation_scores(
-    trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch
+    trainee: Trainee, lsg: LearningSignalGenerator, tasks: TaskBatch, *, clamp_angles: bool
 ) -> dict[str, float]:
     """What meta-training monitors: one-shot learning of ``tasks`` in software by the networks as
-    they are — the mean over trajectories of each joint's ω RMSE and of the kinematic arm's
-    end-effector RMSE, as :func:`evaluate` reports them."""
+    they are — the meta-loss (``clamp_angles`` as in training), and the mean over trajectories of
+    each joint's ω RMSE and of the kinematic arm's end-effector RMSE, as :func:`evaluate`
+    reports them."""
     with torch.no_grad():
-        omega = run_episode(trainee, lsg, tasks).omega.cpu()
+        episode = run_episode(trainee, lsg, tasks)
+        loss, _ = meta_loss(episode, tasks, clamp_angles=clamp_angles)
+    omega = episode.omega.cpu()
     velocity = EvaluationResult._rmse_velocity(omega, tasks.omega.cpu()).mean(0)
     path = make_robot("kinematic").execute(omega).end_effector_m
     return {
+        "loss": float(loss),
         "rmse_base": float(velocity[0]),
         "rmse_shoulder": float(velocity[1]),
         "rmse_cm": float(EvaluationResult._rmse_cm(path, tasks.position_m.cpu()).mean()),

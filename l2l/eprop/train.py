@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from l2l.eprop.checkpoint import FORMAT, commands_of, networks_from, read_checkpoint
+from l2l.eprop.checkpoint import FORMAT, bundle, commands_of, networks_from, read_checkpoint
 from l2l.eprop.config import TrainConfig
 from l2l.eprop.evaluate import validation_scores
 from l2l.eprop.natural_eprop import meta_loss, run_episode
@@ -34,6 +34,7 @@ from l2l.training import (
     progress_reporter,
     shard,
 )
+from nmhw.io import remove_orphans
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
 
@@ -77,20 +78,27 @@ def _lr_anchor(config: TrainConfig, state: dict[str, Any], iteration: int) -> in
     return iteration
 
 
+BEST = "best.pt"
+"""The run directory's bundle of the weights with the lowest validation loss so far."""
+
+
 def _validate(
     trainee: Trainee,
     lsg: LearningSignalGenerator,
     tasks: TaskBatch,
     iteration: int,
     history: dict[str, list[float]],
-) -> None:
-    """Score the networks on the fixed validation targets into ``history`` (``val_*``)."""
-    scores = validation_scores(trainee, lsg, tasks)
+    clamp_angles: bool,
+) -> float:
+    """Score the networks on the fixed validation targets into ``history`` (``val_*``); returns
+    the validation loss."""
+    scores = validation_scores(trainee, lsg, tasks, clamp_angles=clamp_angles)
     history.setdefault("val_iteration", []).append(float(iteration))
     for k, v in scores.items():
         history.setdefault(f"val_{k}", []).append(v)
     rounded = {k: round(v, 5) for k, v in scores.items()}
     log.info("validation", iteration=iteration, trajectories=len(tasks), **rounded)
+    return scores["loss"]
 
 
 def train(
@@ -190,10 +198,14 @@ def train(
             "task_rng": task_rng.get_state(),
             "world_size": ctx.world_size,
             "history_pending": pending,
+            "best_validation": best,
         }
 
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
     pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
+    best = state.get("best_validation")
+    if ctx.is_main and (orphans := remove_orphans(Path(run_dir) / BEST)):
+        log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
     last_save = time.monotonic()
     progress = progress_reporter(on_progress, ctx)
     with GracefulStop(ctx) as stop:
@@ -229,7 +241,12 @@ def train(
             if validation is not None and (
                 iteration % config.val_every == 0 or iteration == config.iterations
             ):
-                _validate(trainee, lsg, validation, iteration, history)
+                loss = _validate(
+                    trainee, lsg, validation, iteration, history, config.clamp_angles_in_loss
+                )
+                if best is None or loss < best["loss"]:  # selection on validation, not on test
+                    best = {"iteration": float(iteration), "loss": loss}
+                    bundle(snapshot(), Path(run_dir) / BEST)
             seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
             progress(
                 iteration,

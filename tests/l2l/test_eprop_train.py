@@ -6,7 +6,7 @@ from l2l.eprop.checkpoint import BUNDLED, bundle, describe, networks_from, read_
 from l2l.eprop.evaluate import evaluate
 from l2l.eprop.figures import _training
 from l2l.eprop.task import TaskConfig
-from l2l.eprop.train import VALIDATION_SEED, TrainConfig, train
+from l2l.eprop.train import BEST, VALIDATION_SEED, TrainConfig, train
 from nmhw.errors import StateError
 
 SHORT = TaskConfig(steps=30, hann_length=20)
@@ -45,6 +45,13 @@ def test_validation_scores_fixed_targets_as_evaluate_does(tmp_path):
     assert describe(state)["last_validation"]["rmse_cm"] == history["val_rmse_cm"][-1]
     no_validation = train(config.model_copy(update={"val_every": 0}), tmp_path / "none")
     assert not any(k.startswith("val_") for k in no_validation["history"])
+    best = min(range(2), key=lambda i: history["val_loss"][i])
+    assert state["best_validation"] == {
+        "iteration": history["val_iteration"][best],
+        "loss": history["val_loss"][best],
+    }
+    assert read_checkpoint(tmp_path / BEST)["iteration"] == history["val_iteration"][best]
+    assert not (tmp_path / "none" / BEST).exists()
     for run in (history, no_validation["history"]):  # the training figure draws either
         _training(run, tmp_path / "training.png")
         assert (tmp_path / "training.png").stat().st_size > 10_000
@@ -99,6 +106,12 @@ def test_cli_train_writes_checkpoint_and_bundle(tmp_path):
         == 0
     )
     assert read_checkpoint(tmp_path / "c.pt")["iteration"] == 1
+    best = ["eprop", "bundle", "--run-dir", str(tmp_path), "--best", "--output"]
+    assert main([*best, str(tmp_path / "d.pt")]) == 0  # validated at the run's last iteration
+    assert read_checkpoint(tmp_path / "d.pt")["best_validation"]["iteration"] == 1
+    (tmp_path / BEST).unlink()
+    assert main([*best, str(tmp_path / "e.pt")]) == 1
+    assert not (tmp_path / "e.pt").exists()
 
 
 def test_foreign_file_is_refused(tmp_path):
