@@ -103,7 +103,7 @@ def _weights(hw: EvaluationResult, hw_name: str, path: Path) -> None:
 
 def _training(history: dict[str, list[float]], path: Path) -> None:
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
+    from matplotlib.ticker import EngFormatter, LogLocator, NullFormatter, StrMethodFormatter
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
     axes[0].plot(history["iteration"], history["loss"])
@@ -129,6 +129,7 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
         ax.legend()
     for ax in axes:
         ax.set_xlabel("outer iteration")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 10k, not 10000 run into 12000
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -81,6 +81,18 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
     return rows
 
 
+def _chosen_by_validation(state: dict) -> str:
+    """How the bundle was chosen, when it is a run's best-validated weights."""
+    best = state.get("best_validation")
+    if not best or best["iteration"] != state["iteration"]:
+        return ""
+    targets = state["config"].get("val_trajectories", 64)
+    return (
+        f"; the run's weights of lowest validation loss so far ({best['loss']:.5f} on {targets} "
+        "validation targets, `l2l eprop bundle --best`)"
+    )
+
+
 def _speed(benchmark: str | os.PathLike[str] | None) -> list[str]:
     return quoted_benchmark(
         benchmark,
@@ -172,8 +184,10 @@ def _study_section(
             f"`{study}`: **{done:,} of the study's 100,000 iterations** ({done / 100_000:.1%}) at "
             f"batch {config['batch']}, {state['wall_time_s'] / 3600:.1f} h of training wall time, "
             f"{config['task']['encoding']} code; trained by {_trained_by(state)}. On the same "
-            f"{trajectories} held-out targets as the bundle above; it becomes the bundle "
-            "(`l2l eprop bundle`) once it beats it there."
+            f"{trajectories} held-out targets as the bundle above. The run's weights of lowest "
+            "validation loss so far (`best.pt`, other targets) become the bundle "
+            "(`l2l eprop bundle --best`) when they beat it here; the latest weights swing "
+            "between validations (the training figure)."
         ),
         "",
         *_table(_evaluate_all(study, backends, trajectories, seed, device)),
@@ -218,7 +232,7 @@ def _checkpoint_section(state: dict, source: Path, encoding: str) -> list[str]:
             f"- seed {config['seed']}, **{state['iteration']:,} outer iterations** at batch "
             f"{config['batch']} ({state['iteration'] * config['batch']:,} trajectories), "
             f"{state['wall_time_s'] / 3600:.2f} h of training wall time (2-core CPU dev machine "
-            "shared with other jobs, 1 torch thread)"
+            "shared with other jobs, 1 torch thread)" + _chosen_by_validation(state)
         ),
         f"- position code of the LSG's input: **{encoding}**"
         + (
