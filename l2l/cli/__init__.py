@@ -6,12 +6,11 @@ library tells progress through callbacks and returns data."""
 from __future__ import annotations
 
 import argparse
-import os
 from collections.abc import Sequence
 
 from nmhw.cli import app
 from nmhw.errors import NmhwError
-from nmhw.memory import keep_freed_memory
+from nmhw.memory import keep_freed_memory, set_by_environment
 
 COMMANDS = ["maml.cli", "eprop.cli", "drift.cli", "cli.demo"]
 """Modules of ``l2l`` whose ``register(subparsers)`` adds a subcommand."""
@@ -32,16 +31,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
 
 
-MALLOC_SETTINGS = ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "GLIBC_TUNABLES")
-"""Environment variables through which a user sets glibc's malloc; the command leaves it then."""
-
-
 def console_main() -> int:
     """The installed ``l2l`` command (and ``python -m l2l.cli``): :func:`main` in a process of
     its own, so it may keep freed memory for reuse (:func:`~nmhw.memory.keep_freed_memory`;
     meta-training and evaluation allocate and free the same large tensors every iteration,
     ``benchmarks/bench_eprop.py --kept-memory``). A program calling :func:`main` keeps its own
     malloc settings."""
-    if not any(name in os.environ for name in MALLOC_SETTINGS):
+    if not set_by_environment():
         keep_freed_memory()
     return main()

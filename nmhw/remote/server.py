@@ -22,8 +22,6 @@ dropped; replies a peer does not read are capped per connection
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import ipaddress
 import itertools
 import math
@@ -31,7 +29,6 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import zmq
@@ -39,6 +36,7 @@ from typing_extensions import Self
 
 from nmhw.errors import ConfigError
 from nmhw.logs import get_logger
+from nmhw.memory import trim_freed_memory
 from nmhw.remote.backlog import WorkerBacklog
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
@@ -97,17 +95,11 @@ are dropped); a client's own I/O thread reads replies as they come, so a live cl
 reaches it. Replies smaller than ``COPY_BELOW_BYTES`` are bounded by this count alone."""
 
 
-def _glibc_malloc_trim() -> Callable[[int], int] | None:
-    libc = ctypes.util.find_library("c")
-    return getattr(ctypes.CDLL(libc), "malloc_trim", None) if libc else None
-
-
-_MALLOC_TRIM = _glibc_malloc_trim()
-"""glibc's ``malloc_trim``, or None elsewhere. Freed large blocks stay in glibc's heaps (it
-raises its mmap threshold as they are freed), so after a burst of large messages the server
-would stay hundreds of MB larger for good; the socket's thread trims when it next goes idle."""
 TRIM_AFTER_BYTES = 1 << 20
-"""A message at least this large (a request or a reply) makes the next idle moment trim."""
+"""A message at least this large (a request or a reply) makes the next idle moment trim:
+freed large blocks stay in glibc's heaps (it raises its mmap threshold as they are freed), so
+after a burst of large messages the server would stay hundreds of MB larger for good
+(:func:`~nmhw.memory.trim_freed_memory`)."""
 
 
 class CoreServer:
@@ -258,8 +250,8 @@ class CoreServer:
         try:
             while True:
                 spinning = time.perf_counter() - last < self.busy_poll_s
-                if not spinning and self._large_since_trim and _MALLOC_TRIM is not None:
-                    _MALLOC_TRIM(0)  # idle: give back what large messages left in the heaps
+                if not spinning and self._large_since_trim:
+                    trim_freed_memory()  # idle: give back what large messages left in the heaps
                     self._large_since_trim = False
                 ready = dict(poller.poll(0 if spinning else None))
                 if not ready:
