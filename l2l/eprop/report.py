@@ -86,7 +86,7 @@ def _chosen_by_validation(state: dict) -> str:
     best = state.get("best_validation")
     if not best or best["iteration"] != state["iteration"]:
         return ""
-    targets = state["config"].get("val_trajectories", 64)
+    targets = state["config"]["val_trajectories"]  # recorded with best_validation
     return (
         f"; the run's weights of lowest validation loss so far ({best['loss']:.5f} on {targets} "
         "validation targets, `l2l eprop bundle --best`)"
