@@ -116,8 +116,13 @@ def test_replies_a_client_does_not_read_are_capped(serve):
             time.sleep(0.2)
         assert probe.stats["mvms"] == count * batch
         probe.close()
-        grown = rss_bytes(server.proc.pid) - before
-        assert grown < 100 * MB, f"the server grew by {grown / MB:.0f} MB"
+        # the last reply is freed, and the heaps trimmed, a moment after its matvec is counted
+        settle = time.monotonic() + 5
+        while (grown := rss_bytes(server.proc.pid) - before) >= 100 * MB:
+            if time.monotonic() > settle:
+                break
+            time.sleep(0.1)
+        assert grown < 100 * MB, f"the server grew by {grown / MB:.0f} MB and stayed so for 5 s"
         assert_still_serving(server.url)
     finally:
         hog.close()
