@@ -1,10 +1,10 @@
 """Saving and loading e-prop meta-training state (atomic, never unpickling code).
 
 A training checkpoint holds everything a resumed run needs (networks, Adam, the task RNG,
-history, wall time). A *bundle* is the shippable form (< 5 MB): the networks in float32 and the
-metadata (command, seed, iterations, wall time), without Adam's moments — it can be evaluated, or
-continued with ``l2l eprop train --init-from`` (Adam starts afresh; resume a run directory to
-keep its moments).
+the weight average, history, wall time). A *bundle* is the shippable form (< 5 MB): the networks
+in float32 and the metadata (command, seed, iterations, wall time), without Adam's moments or the
+weight average — it can be evaluated, or continued with ``l2l eprop train --init-from`` (Adam
+starts afresh; resume a run directory to keep its moments).
 """
 
 from __future__ import annotations
@@ -61,7 +61,16 @@ class EpropCheckpoint(BaseModel):
     task_rng: torch.Tensor | None
     commands: list[dict[str, Any] | str] = []
     history_pending: dict[str, list[float]] = {}
-    best_validation: dict[str, float] | None = None
+    best_validation: dict[str, float | str] | None = None
+    average: dict[str, Any] | None = None
+
+
+def stored(state: dict[str, Any]) -> dict[str, Any]:
+    """``state`` as its file holds it: the history as float32 tensors, under half the size of
+    pickled floats (at 100,000 iterations, 0.34 MB against 0.75; the study run's checkpoint
+    stays under 10 MB). :func:`read_checkpoint` gives lists again."""
+    history = {k: torch.tensor(v, dtype=torch.float32) for k, v in state["history"].items()}
+    return {**state, "history": history}
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
@@ -69,6 +78,11 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     state = load_state(path)
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise StateError(f"{path}: not an e-prop checkpoint (expected format {FORMAT})")
+    if isinstance(history := state.get("history"), dict):  # files from before: lists already
+        state["history"] = {
+            k: v.tolist() if isinstance(v, torch.Tensor) and v.dim() == 1 else v
+            for k, v in history.items()
+        }
     return check_checkpoint(state, EpropCheckpoint, str(path))
 
 
@@ -96,6 +110,11 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
     }
     if state.get("best_validation"):
         facts["best_validation"] = state["best_validation"]
+    if state.get("average"):
+        facts["weight_average"] = {
+            "iterations": state["average"]["iterations"],
+            "decay": config.get("weight_average_decay"),
+        }
     history = state.get("history", {})
     if history.get("val_iteration"):
         facts["last_validation"] = {
@@ -114,7 +133,7 @@ def networks_from(state: dict[str, Any]) -> tuple[Trainee, LearningSignalGenerat
 
 def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """Write the shippable form of a training checkpoint, and its metadata beside it as JSON."""
-    path = save_state({**state, "optimizer": None}, path)
+    path = save_state(stored({**state, "optimizer": None, "average": None}), path)
     meta = {
         k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")
     }

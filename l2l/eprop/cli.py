@@ -81,6 +81,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="save Adam's moments in bfloat16: a checkpoint under 10 MB to commit (off)",
     )
     train.add_argument(
+        "--weight-average-decay",
+        type=float,
+        help="a running average of the weights over about 1/(1 - decay) iterations, validated "
+        "beside them; --best ships whichever validates better (0.9995; 0: none)",
+    )
+    train.add_argument(
         "--init-from", help="start from this checkpoint or bundle (when run-dir has none)"
     )
     train.add_argument("--bundle", help="also write the shippable bundle here at the end")
@@ -96,10 +102,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     pack.add_argument("--run-dir", default="runs/eprop")
     pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
-    pack.add_argument(
+    which = pack.add_mutually_exclusive_group()
+    which.add_argument(
         "--best",
         action="store_true",
         help="the run's weights of lowest validation loss (best.pt) instead of its latest",
+    )
+    which.add_argument(
+        "--average",
+        action="store_true",
+        help="the running average of its weights at its latest checkpoint",
     )
     pack.set_defaults(func=_bundle)
 
@@ -228,6 +240,7 @@ CONFIG_OPTIONS = (
     "checkpoint_every_s",
     "val_every",
     "val_trajectories",
+    "weight_average_decay",
     *RECIPE_FIELDS,
 )
 """The train options that map one to one onto TrainConfig fields."""
@@ -236,6 +249,7 @@ CONFIG_OPTIONS = (
 def _bundle(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from l2l.eprop.averaging import averaged
     from l2l.eprop.checkpoint import BUNDLED, bundle, read_checkpoint
     from l2l.eprop.train import BEST
 
@@ -246,6 +260,8 @@ def _bundle(args: argparse.Namespace) -> int:
             "iterations; best.pt stays on the machine that wrote it)"
         )
     state = read_checkpoint(source)
+    if args.average:
+        state = averaged(state, source)
     path = bundle(state, args.output or BUNDLED)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, iteration {state['iteration']})")
     return 0

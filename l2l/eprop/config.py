@@ -55,13 +55,20 @@ class TrainConfig(BaseModel):
     val_trajectories: int = Field(
         64, ge=1, le=MAX_TRAJECTORIES, description="the validation's targets"
     )
+    weight_average_decay: float = Field(
+        0.9995,
+        ge=0,
+        lt=1,
+        description="per iteration: a running average of the weights over about "
+        "1/(1 - decay) iterations, validated beside them (0: none; l2l/eprop/averaging.py)",
+    )
     imported_from: ImportedWeights | None = Field(
         None, description="the released weights this state started from (l2l eprop import)"
     )
     bf16_moments: bool = Field(
         False,
-        description="save Adam's moments in bfloat16 (a checkpoint under 10 MB; a resume is then "
-        "not bitwise exact)",
+        description="save Adam's moments, and the weight average's offset from the weights, in "
+        "bfloat16 (a checkpoint under 10 MB; a resume is then not bitwise exact)",
     )
 
     def lr_at(self, iteration: int) -> float:

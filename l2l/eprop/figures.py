@@ -121,6 +121,13 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
         axes[1].plot(val, history["val_rmse_base"], "C0.--", label="base, validation")
         axes[1].plot(val, history["val_rmse_shoulder"], "C1.--", label="shoulder, validation")
         axes[2].plot(val, history["val_rmse_cm"], "C0.--", label="validation targets")
+    if history.get("val_average_iteration"):  # the running average of the weights, validated
+        val = history["val_average_iteration"]
+        axes[1].plot(val, history["val_average_rmse_base"], "C2:", label="base, average weights")
+        axes[1].plot(
+            val, history["val_average_rmse_shoulder"], "C3:", label="shoulder, average weights"
+        )
+        axes[2].plot(val, history["val_average_rmse_cm"], "C2:", label="validation, average")
     for ax in axes[1:]:
         ax.set_yscale("log")
         ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))

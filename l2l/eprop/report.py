@@ -87,9 +87,10 @@ def _chosen_by_validation(state: dict) -> str:
     if not best or best["iteration"] != state["iteration"]:
         return ""
     targets = state["config"]["val_trajectories"]  # recorded with best_validation
+    weights = "running average of the weights" if best.get("weights") == "average" else "weights"
     return (
-        f"; the run's weights of lowest validation loss so far ({best['loss']:.5f} on {targets} "
-        "validation targets, `l2l eprop bundle --best`)"
+        f"; the run's {weights} of lowest validation loss so far ({best['loss']:.5f} on "
+        f"{targets} validation targets, `l2l eprop bundle --best`)"
     )
 
 
@@ -308,7 +309,8 @@ def _figures_section(figures: list[str]) -> list[str]:
         "- `eprop_training.png`: meta-loss, ω and end-effector RMSE after the update during "
         "meta-training: on its batches (RMS over each batch, averaged over 10 iterations) and, "
         "dashed, on the fixed validation targets (`--val-every`; mean over the targets, as in "
-        "the tables; runs record them from the first start with it on).",
+        "the tables; runs record them from the first start with it on), dotted, the running "
+        "average of the weights on the same targets (`--weight-average-decay`).",
         "",
     ]
 

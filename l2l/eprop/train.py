@@ -3,7 +3,8 @@ every 500 iterations, mini-batches of trajectories). A rate given on a resume is
 that iteration on, decaying from there; the checkpoint and the history record the rate in use.
 
 Runs resume exactly from the last atomic checkpoint in the run directory (networks, Adam, the
-task RNG); ``torchrun`` splits each mini-batch over processes and averages gradients.
+task RNG, the weight average); ``torchrun`` splits each mini-batch over processes and
+averages gradients.
 """
 
 from __future__ import annotations
@@ -16,7 +17,15 @@ from typing import Any
 
 import torch
 
-from l2l.eprop.checkpoint import FORMAT, bundle, commands_of, networks_from, read_checkpoint
+from l2l.eprop.averaging import WeightAverage
+from l2l.eprop.checkpoint import (
+    FORMAT,
+    bundle,
+    commands_of,
+    networks_from,
+    read_checkpoint,
+    stored,
+)
 from l2l.eprop.config import TrainConfig
 from l2l.eprop.evaluate import validation_scores
 from l2l.eprop.natural_eprop import meta_loss, run_episode
@@ -82,23 +91,33 @@ BEST = "best.pt"
 """The run directory's bundle of the weights with the lowest validation loss so far."""
 
 
+VALIDATED = {"iterate": "val_", "average": "val_average_"}
+"""The weights each validation scores, and their keys' prefix in the history: the run's own,
+and their running average (:mod:`l2l.eprop.averaging`) when it keeps one."""
+
+
 def _validate(
-    trainee: Trainee,
-    lsg: LearningSignalGenerator,
+    networks: dict[str, tuple[Trainee, LearningSignalGenerator]],
     tasks: TaskBatch,
     iteration: int,
     history: dict[str, list[float]],
     clamp_angles: bool,
-) -> float:
-    """Score the networks on the fixed validation targets into ``history`` (``val_*``); returns
-    the validation loss."""
-    scores = validation_scores(trainee, lsg, tasks, clamp_angles=clamp_angles)
-    history.setdefault("val_iteration", []).append(float(iteration))
-    for k, v in scores.items():
-        history.setdefault(f"val_{k}", []).append(v)
-    rounded = {k: round(v, 5) for k, v in scores.items()}
-    log.info("validation", iteration=iteration, trajectories=len(tasks), **rounded)
-    return scores["loss"]
+) -> dict[str, float]:
+    """Score each of ``networks`` on the fixed validation targets into ``history`` (``val_*``,
+    ``val_average_*``); returns their validation losses."""
+    losses = {}
+    for weights, (trainee, lsg) in networks.items():
+        scores = validation_scores(trainee, lsg, tasks, clamp_angles=clamp_angles)
+        prefix = VALIDATED[weights]
+        history.setdefault(f"{prefix}iteration", []).append(float(iteration))
+        for k, v in scores.items():
+            history.setdefault(f"{prefix}{k}", []).append(v)
+        rounded = {k: round(v, 5) for k, v in scores.items()}
+        log.info(
+            "validation", iteration=iteration, weights=weights, trajectories=len(tasks), **rounded
+        )
+        losses[weights] = scores["loss"]
+    return losses
 
 
 def train(
@@ -182,14 +201,16 @@ def train(
             }
         return saved
 
-    def snapshot() -> dict[str, Any]:
+    def snapshot(weights: str = "iterate") -> dict[str, Any]:
+        """The checkpoint; ``weights="average"``: with the average as its networks."""
+        nets = average.networks if weights == "average" else (trainee, lsg)
         return {
             "format": FORMAT,
             "config": config.model_dump(),
             "command": commands[0]["command"] if commands else "",
             "commands": commands,
-            "trainee": trainee.state_dict(),
-            "lsg": lsg.state_dict(),
+            "trainee": nets[0].state_dict(),
+            "lsg": nets[1].state_dict(),
             "optimizer": optimizer_state(),
             "iteration": iteration,
             "wall_time_s": wall,
@@ -199,11 +220,15 @@ def train(
             "world_size": ctx.world_size,
             "history_pending": pending,
             "best_validation": best,
+            "average": average.state_dict(relative_bf16=config.bf16_moments) if average else None,
         }
 
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
     pending = {k: list(v) for k, v in state.get("history_pending", {}).items()}
     best = state.get("best_validation")
+    average = None  # only rank 0, which saves it, averages
+    if config.weight_average_decay and ctx.is_main:
+        average = WeightAverage(trainee, lsg, config.weight_average_decay, state.get("average"))
     if ctx.is_main and (orphans := remove_orphans(Path(run_dir) / BEST)):
         log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
     last_save = time.monotonic()
@@ -224,6 +249,8 @@ def train(
             loss.backward()
             average_gradients(params, ctx)
             optimizer.step()
+            if average is not None:
+                average.update()
             iteration += 1
             wall += time.perf_counter() - start
             for k, v in metrics.items():
@@ -241,12 +268,17 @@ def train(
             if validation is not None and (
                 iteration % config.val_every == 0 or iteration == config.iterations
             ):
-                loss = _validate(
-                    trainee, lsg, validation, iteration, history, config.clamp_angles_in_loss
+                networks = {"iterate": (trainee, lsg)}
+                if average is not None:
+                    networks["average"] = average.networks
+                losses = _validate(
+                    networks, validation, iteration, history, config.clamp_angles_in_loss
                 )
-                if best is None or loss < best["loss"]:  # selection on validation, not on test
-                    best = {"iteration": float(iteration), "loss": loss}
-                    bundle(snapshot(), Path(run_dir) / BEST)
+                weights = min(losses, key=losses.__getitem__)
+                if best is None or losses[weights] < best["loss"]:  # chosen on validation
+                    best = {"iteration": float(iteration), "loss": losses[weights]}
+                    best["weights"] = weights
+                    bundle(snapshot(weights), Path(run_dir) / BEST)
             seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
             progress(
                 iteration,
@@ -256,7 +288,7 @@ def train(
                 f"{metrics['rmse_cm']:.1f} cm  {seconds_per_iteration:.2f} s/it",
             )
             if time.monotonic() - last_save > config.checkpoint_every_s:
-                checkpointer.save(snapshot())
+                checkpointer.save(stored(snapshot()))
                 last_save = time.monotonic()
             if stop.requested():
                 log.warning(
@@ -267,5 +299,5 @@ def train(
                 )
                 break
     final = snapshot()
-    checkpointer.save(final)
+    checkpointer.save(stored(final))
     return final

@@ -45,12 +45,17 @@ def test_validation_scores_fixed_targets_as_evaluate_does(tmp_path):
     assert describe(state)["last_validation"]["rmse_cm"] == history["val_rmse_cm"][-1]
     no_validation = train(config.model_copy(update={"val_every": 0}), tmp_path / "none")
     assert not any(k.startswith("val_") for k in no_validation["history"])
-    best = min(range(2), key=lambda i: history["val_loss"][i])
-    assert state["best_validation"] == {
-        "iteration": history["val_iteration"][best],
-        "loss": history["val_loss"][best],
-    }
-    assert read_checkpoint(tmp_path / BEST)["iteration"] == history["val_iteration"][best]
+    assert history["val_average_iteration"] == history["val_iteration"]
+    assert history["val_average_loss"][-1] != history["val_loss"][-1]  # the mean of 3 iterates
+    candidates = [
+        (history[f"{prefix}loss"][i], history["val_iteration"][i], weights)
+        for prefix, weights in (("val_", "iterate"), ("val_average_", "average"))
+        for i in range(2)
+    ]
+    loss, iteration, weights = min(candidates)  # either weights, whichever validates better
+    assert state["best_validation"] == {"iteration": iteration, "loss": loss, "weights": weights}
+    best = read_checkpoint(tmp_path / BEST)
+    assert best["iteration"] == iteration and best["average"] is None
     assert not (tmp_path / "none" / BEST).exists()
     for run in (history, no_validation["history"]):  # the training figure draws either
         _training(run, tmp_path / "training.png")
