@@ -95,4 +95,5 @@ def averaged(state: dict[str, Any], source: str) -> dict[str, Any]:
     trainee, lsg = networks_from(state)
     average = WeightAverage(trainee, lsg, 0.0, state["average"])
     nets = dict(zip(PARTS, average.networks, strict=True))
-    return {**state, **{part: nets[part].state_dict() for part in PARTS}}
+    networks = {part: nets[part].state_dict() for part in PARTS}
+    return {**state, **networks, "weights": "average", "best_validation": None}

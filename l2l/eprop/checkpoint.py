@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import torch
 from pydantic import BaseModel, Field
@@ -44,6 +44,22 @@ LEGACY_RECIPE = {
     "lsg_readout_init": "normal",
 }
 """What a checkpoint from before these recipe fields trained with; a resume keeps it."""
+VALIDATED = ("iteration", "loss", "rmse_base", "rmse_shoulder", "rmse_cm")
+"""What a validation records into the history, after the prefix of the weights it scored."""
+VALIDATION_PREFIX = {"iterate": "val_", "average": "val_average_"}
+"""The weights each validation scores — the run's own, and their running average
+(:mod:`l2l.eprop.averaging`) when it keeps one — and their keys' prefix in the history."""
+
+
+class SavedAverage(BaseModel):
+    """A checkpoint's running average of the weights (:mod:`l2l.eprop.averaging`)."""
+
+    model_config = CHECKPOINT_SCHEMA
+
+    iterations: int = Field(ge=0)
+    relative: bool = Field(description="held as its bfloat16 offset from the weights")
+    trainee: dict[str, torch.Tensor]
+    lsg: dict[str, torch.Tensor]
 
 
 class EpropCheckpoint(BaseModel):
@@ -62,7 +78,10 @@ class EpropCheckpoint(BaseModel):
     commands: list[dict[str, Any] | str] = []
     history_pending: dict[str, list[float]] = {}
     best_validation: dict[str, float | str] | None = None
-    average: dict[str, Any] | None = None
+    average: SavedAverage | None = None
+    weights: Literal["iterate", "average"] = Field(
+        "iterate", description="what the networks are: the run's weights or their average"
+    )
 
 
 def stored(state: dict[str, Any]) -> dict[str, Any]:
@@ -116,10 +135,10 @@ def describe(state: dict[str, Any]) -> dict[str, Any]:
             "decay": config.get("weight_average_decay"),
         }
     history = state.get("history", {})
-    if history.get("val_iteration"):
-        facts["last_validation"] = {
-            k.removeprefix("val_"): v[-1] for k, v in history.items() if k.startswith("val_")
-        }
+    for weights, prefix in VALIDATION_PREFIX.items():
+        if history.get(f"{prefix}iteration"):
+            fact = "last_validation" + ("_average" if weights == "average" else "")
+            facts[fact] = {k: history[prefix + k][-1] for k in VALIDATED if prefix + k in history}
     return facts
 
 
@@ -137,7 +156,7 @@ def bundle(state: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     meta = {
         k: state.get(k) for k in ("command", "commands", "iteration", "wall_time_s", "world_size")
     }
-    meta |= {k: state[k] for k in ("lr",) if k in state}
+    meta |= {k: state[k] for k in ("lr", "weights") if k in state}
     meta["imported_from"] = state["config"].get("imported_from")
     meta |= {
         "seed": state["config"]["seed"],

@@ -83,8 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--weight-average-decay",
         type=float,
-        help="a running average of the weights over about 1/(1 - decay) iterations, validated "
-        "beside them; --best ships whichever validates better (0.9995; 0: none)",
+        help="a running average of the weights (the mean since it started, up to about "
+        "1/(1 - decay) iterations), validated beside them; `l2l eprop bundle --best` ships "
+        "whichever validates better (0.9995; 0: none)",
     )
     train.add_argument(
         "--init-from", help="start from this checkpoint or bundle (when run-dir has none)"

@@ -82,12 +82,12 @@ def _table(results: dict[str, EvaluationResult]) -> list[str]:
 
 
 def _chosen_by_validation(state: dict) -> str:
-    """How the bundle was chosen, when it is a run's best-validated weights."""
-    best = state.get("best_validation")
+    """How the bundle was chosen, when it is a run's best-validated weights or their average."""
+    best, average = state.get("best_validation"), state.get("weights") == "average"
+    weights = "running average of the weights" if average else "weights"
     if not best or best["iteration"] != state["iteration"]:
-        return ""
+        return f"; the run's {weights} (`l2l eprop bundle --average`)" if average else ""
     targets = state["config"]["val_trajectories"]  # recorded with best_validation
-    weights = "running average of the weights" if best.get("weights") == "average" else "weights"
     return (
         f"; the run's {weights} of lowest validation loss so far ({best['loss']:.5f} on "
         f"{targets} validation targets, `l2l eprop bundle --best`)"

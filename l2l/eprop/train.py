@@ -3,8 +3,8 @@ every 500 iterations, mini-batches of trajectories). A rate given on a resume is
 that iteration on, decaying from there; the checkpoint and the history record the rate in use.
 
 Runs resume exactly from the last atomic checkpoint in the run directory (networks, Adam, the
-task RNG, the weight average); ``torchrun`` splits each mini-batch over processes and
-averages gradients.
+task RNG, the weight average; bitwise unless Adam's moments are saved in bf16); ``torchrun``
+splits each mini-batch over processes and averages gradients.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import torch
 from l2l.eprop.averaging import WeightAverage
 from l2l.eprop.checkpoint import (
     FORMAT,
+    VALIDATION_PREFIX,
     bundle,
     commands_of,
     networks_from,
@@ -91,11 +92,6 @@ BEST = "best.pt"
 """The run directory's bundle of the weights with the lowest validation loss so far."""
 
 
-VALIDATED = {"iterate": "val_", "average": "val_average_"}
-"""The weights each validation scores, and their keys' prefix in the history: the run's own,
-and their running average (:mod:`l2l.eprop.averaging`) when it keeps one."""
-
-
 def _validate(
     networks: dict[str, tuple[Trainee, LearningSignalGenerator]],
     tasks: TaskBatch,
@@ -108,7 +104,7 @@ def _validate(
     losses = {}
     for weights, (trainee, lsg) in networks.items():
         scores = validation_scores(trainee, lsg, tasks, clamp_angles=clamp_angles)
-        prefix = VALIDATED[weights]
+        prefix = VALIDATION_PREFIX[weights]
         history.setdefault(f"{prefix}iteration", []).append(float(iteration))
         for k, v in scores.items():
             history.setdefault(f"{prefix}{k}", []).append(v)
@@ -209,6 +205,7 @@ def train(
             "config": config.model_dump(),
             "command": commands[0]["command"] if commands else "",
             "commands": commands,
+            "weights": weights,
             "trainee": nets[0].state_dict(),
             "lsg": nets[1].state_dict(),
             "optimizer": optimizer_state(),

@@ -1,13 +1,16 @@
+import json
+
 import pytest
 import torch
 
 from l2l.cli import main
 from l2l.eprop.averaging import WeightAverage, averaged
-from l2l.eprop.checkpoint import describe, networks_from, read_checkpoint
+from l2l.eprop.checkpoint import describe, networks_from, read_checkpoint, stored
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
 from l2l.eprop.task import TaskConfig
 from l2l.eprop.train import TrainConfig, train
 from nmhw.errors import StateError
+from nmhw.io import save_state
 
 
 def _set(networks, value):
@@ -87,5 +90,33 @@ def test_bundle_average_ships_the_averaged_weights(tmp_path):
     shipped = _flat(networks_from(read_checkpoint(out)))
     assert torch.equal(shipped, _flat(networks_from(averaged(state, "checkpoint"))))
     assert not torch.equal(shipped, _flat(networks_from(state)))  # the mean of 2, not the last
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["weights"] == read_checkpoint(out)["weights"] == "average"
     with pytest.raises(StateError, match="no weight average"):
         averaged({**state, "average": None}, "checkpoint")
+
+
+def test_best_pt_holds_the_weights_that_validated_better(tmp_path):
+    config = TrainConfig(iterations=3, batch=2, val_every=3, val_trajectories=3, task=SHORT)
+    state = train(config, tmp_path)
+    history = state["history"]
+    better = "average" if history["val_average_loss"][0] < history["val_loss"][0] else "iterate"
+    best = read_checkpoint(tmp_path / "best.pt")
+    assert best["weights"] == state["best_validation"]["weights"] == better
+    expected = averaged(state, "run") if better == "average" else state
+    assert torch.equal(_flat(networks_from(best)), _flat(networks_from(expected)))
+    facts = describe(state)
+    assert facts["last_validation"] == {
+        k: history[f"val_{k}"][-1]
+        for k in ("iteration", "loss", "rmse_base", "rmse_shoulder", "rmse_cm")
+    }
+    assert facts["last_validation_average"]["loss"] == history["val_average_loss"][-1]
+
+
+def test_a_damaged_average_is_one_line(tmp_path):
+    config = TrainConfig(iterations=1, batch=1, val_every=0, task=SHORT)
+    state = train(config, tmp_path)
+    damaged = {**state, "average": {**state["average"], "iterations": -1}}
+    save_state(stored(damaged), tmp_path / "damaged.pt")
+    with pytest.raises(StateError, match="damaged checkpoint.*average"):
+        read_checkpoint(tmp_path / "damaged.pt")
