@@ -1,14 +1,17 @@
 """A running average of the weights a meta-training run visits, validated beside them.
 
-At the study's rates Adam leaves the weights wandering about a basin: on 512 validation targets
-the study run's snapshots at 15,000, 15,750 and 17,236 iterations had validation losses of
-0.00233, 0.00221 and 0.00217, and their plain mean 0.00184 (2.04 cm against 2.45–2.49). The
-average is the mean of every iterate since it started until it holds ``1 / (1 - decay)`` of
-them, then an exponential average over about that many (``torch.optim.swa_utils``).
+At the study's rates Adam leaves the weights wandering about a basin: the study run's
+validations 250 iterations apart swing between 2.3 and 3.4 cm. The mean of its iterates
+validates far better: resumed at 17,661 with the average on, at 17,750 the mean of the last 89
+iterates had a validation loss of 0.00191 (1.98 cm) against the weights' 0.00239 (2.93 cm), at
+18,000 0.00199 (1.96 cm) against 0.00228 (2.38 cm) (the history's ``val_average_*`` and
+``val_*``). The average is the mean of every iterate since it started until it holds
+``1 / (1 - decay)`` of them, then an exponential average over about that many
+(``torch.optim.swa_utils``).
 
-Checkpoints keep it exactly, or, when the run saves Adam's moments in bfloat16 to stay small,
-as its bfloat16 offset from the weights: the offset is a few per cent of the weights, so its
-rounding is that much smaller than rounding the average itself (which cost 0.00184 → 0.00191).
+Checkpoints keep it exactly, or, when the run saves Adam's moments in bfloat16 to stay small, as
+its bfloat16 offset from the weights: the offset is a few per cent of the weights, so its
+rounding is that much smaller than rounding the average itself.
 """
 
 from __future__ import annotations
