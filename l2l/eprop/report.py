@@ -185,10 +185,10 @@ def _study_section(
             f"`{study}`: **{done:,} of the study's 100,000 iterations** ({done / 100_000:.1%}) at "
             f"batch {config['batch']}, {state['wall_time_s'] / 3600:.1f} h of training wall time, "
             f"{config['task']['encoding']} code; trained by {_trained_by(state)}. On the same "
-            f"{trajectories} held-out targets as the bundle above. The run's weights of lowest "
-            "validation loss so far (`best.pt`, other targets) become the bundle "
-            "(`l2l eprop bundle --best`) when they beat it here; the latest weights swing "
-            "between validations (the training figure)."
+            f"{trajectories} held-out targets as the bundle above: its latest weights, which "
+            "swing between validations (the training figure). The weights or running average "
+            "of lowest validation loss so far (`best.pt`, other targets) become the bundle "
+            "(`l2l eprop bundle --best`) when they beat it here."
         ),
         "",
         *_table(_evaluate_all(study, backends, trajectories, seed, device)),
