@@ -106,7 +106,7 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
     from matplotlib.ticker import EngFormatter, LogLocator, NullFormatter, StrMethodFormatter
 
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    axes[0].plot(history["iteration"], history["loss"])
+    axes[0].plot(history["iteration"], history["loss"], label="training batches")
     axes[0].set_yscale("log")
     axes[0].set_ylabel("meta-loss")
     axes[1].plot(history["iteration"], history["rmse_base"], "C0", label="base, training batches")
@@ -121,6 +121,8 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
         axes[1].plot(val, history["val_rmse_base"], "C0.--", label="base, validation")
         axes[1].plot(val, history["val_rmse_shoulder"], "C1.--", label="shoulder, validation")
         axes[2].plot(val, history["val_rmse_cm"], "C0.--", label="validation targets")
+        losses = history.get("val_loss", [])  # recorded from a later start than the RMSEs
+        axes[0].plot(val[len(val) - len(losses) :], losses, "C0.--", label="validation targets")
     if history.get("val_average_iteration"):  # the running average of the weights, validated
         val = history["val_average_iteration"]
         axes[1].plot(val, history["val_average_rmse_base"], "C2:", label="base, average weights")
@@ -128,6 +130,8 @@ def _training(history: dict[str, list[float]], path: Path) -> None:
             val, history["val_average_rmse_shoulder"], "C3:", label="shoulder, average weights"
         )
         axes[2].plot(val, history["val_average_rmse_cm"], "C2:", label="validation, average")
+        axes[0].plot(val, history["val_average_loss"], "C2:", label="validation, average")
+    axes[0].legend()
     for ax in axes[1:]:
         ax.set_yscale("log")
         ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
