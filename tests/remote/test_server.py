@@ -305,10 +305,11 @@ def test_a_client_with_more_in_flight_than_the_backlog_resends_what_was_busy(mon
 
 def test_a_request_the_server_stays_busy_for_is_a_busy_error_saying_it_was_not_run(monkeypatch):
     """Before: a timeout telling the user to read the core to see whether it was applied,
-    though the server had said it was not run."""
+    though the server had said it was not run. (1.5 s: with 0.3 s no reply at all came in time
+    once, in a full fresh-clone run.)"""
     monkeypatch.setattr(server_module.WorkerBacklog, "has_room", lambda self, peer: False)
     with thread_server(cores=1) as server:
-        core = remote(server, timeout_s=0.3, retries=0)
+        core = remote(server, timeout_s=1.5, retries=0)
         with pytest.raises(ServerBusyError, match="was not run"):
             core.program(torch.rand(8, 8))
         core.close()
