@@ -96,7 +96,6 @@ def averaged(state: dict[str, Any], source: str) -> dict[str, Any]:
             f"{source}: no weight average here (runs keep one with --weight-average-decay > 0)"
         )
     trainee, lsg = networks_from(state)
-    average = WeightAverage(trainee, lsg, 0.0, state["average"])
-    nets = dict(zip(PARTS, average.networks, strict=True))
-    networks = {part: nets[part].state_dict() for part in PARTS}
+    average = WeightAverage(trainee, lsg, 0.0, state["average"])  # the decay: no updates here
+    networks = {part: n.state_dict() for part, n in zip(PARTS, average.networks, strict=True)}
     return {**state, **networks, "weights": "average", "best_validation": None}

@@ -59,8 +59,9 @@ class TrainConfig(BaseModel):
         0.9995,
         ge=0,
         lt=1,
-        description="per iteration: a running average of the weights over about "
-        "1/(1 - decay) iterations, validated beside them (0: none; l2l/eprop/averaging.py)",
+        description="per iteration: a running average of the weights, the mean of the iterates "
+        "since it started up to about 1/(1 - decay) of them, validated beside them (0: none; "
+        "l2l/eprop/averaging.py)",
     )
     imported_from: ImportedWeights | None = Field(
         None, description="the released weights this state started from (l2l eprop import)"

@@ -197,8 +197,9 @@ def train(
             }
         return saved
 
-    def snapshot(weights: str = "iterate") -> dict[str, Any]:
-        """The checkpoint; ``weights="average"``: with the average as its networks."""
+    def snapshot(weights: str = "iterate", *, resumable: bool = True) -> dict[str, Any]:
+        """The checkpoint; ``weights="average"``: with the average as its networks;
+        ``resumable=False``: without Adam's moments and the average (for a bundle)."""
         nets = average.networks if weights == "average" else (trainee, lsg)
         return {
             "format": FORMAT,
@@ -208,7 +209,7 @@ def train(
             "weights": weights,
             "trainee": nets[0].state_dict(),
             "lsg": nets[1].state_dict(),
-            "optimizer": optimizer_state(),
+            "optimizer": optimizer_state() if resumable else None,
             "iteration": iteration,
             "wall_time_s": wall,
             "lr": optimizer.param_groups[0]["lr"],
@@ -217,7 +218,11 @@ def train(
             "world_size": ctx.world_size,
             "history_pending": pending,
             "best_validation": best,
-            "average": average.state_dict(relative_bf16=config.bf16_moments) if average else None,
+            "average": (
+                average.state_dict(relative_bf16=config.bf16_moments)
+                if average and resumable
+                else None
+            ),
         }
 
     # Metrics not yet averaged into the history travel with the checkpoint: a resume is exact.
@@ -275,7 +280,7 @@ def train(
                 if best is None or losses[weights] < best["loss"]:  # chosen on validation
                     best = {"iteration": float(iteration), "loss": losses[weights]}
                     best["weights"] = weights
-                    bundle(snapshot(weights), Path(run_dir) / BEST)
+                    bundle(snapshot(weights, resumable=False), Path(run_dir) / BEST)
             seconds_per_iteration = (wall - first_wall) / (iteration - first_iteration)
             progress(
                 iteration,
