@@ -50,6 +50,11 @@ log = get_logger(__name__)
 BUSY_PAUSE_S = 0.01
 """Wait before resending a request answered ``busy`` when no other of ours is on its way."""
 
+BUSY_RESEND_RESERVE = 0.25
+"""A request answered ``busy`` is resent only while this share of ``timeout_s`` is left for its
+reply; past it the client raises ``ServerBusyError`` at once. Resent with only milliseconds left,
+its reply could miss the deadline, and a timeout cannot say whether it ran."""
+
 
 class Connection:
     """Requests to one server; thread-safe (one caller's requests in flight at a time)."""
@@ -226,10 +231,10 @@ class Connection:
         # extend the deadline, shortens it to what is left.
         shortened = False
 
-        def wait_until_deadline() -> bool:
+        def wait_until_deadline(reserve_s: float = 0.0) -> bool:
             nonlocal shortened
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if remaining <= reserve_s:
                 return False
             sock.rcvtimeo, shortened = max(1, int(remaining * 1000)), True
             return True
@@ -260,7 +265,7 @@ class Connection:
                     total, window = total + 1, max(1, len(waiting))
                     if not waiting:
                         time.sleep(BUSY_PAUSE_S)
-                    if not wait_until_deadline():
+                    if not wait_until_deadline(BUSY_RESEND_RESERVE * self.timeout_s):
                         raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     continue
                 if reply.id in waiting or reply.id is None:

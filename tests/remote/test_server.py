@@ -305,11 +305,18 @@ def test_a_client_with_more_in_flight_than_the_backlog_resends_what_was_busy(mon
 
 def test_a_request_the_server_stays_busy_for_is_a_busy_error_saying_it_was_not_run(monkeypatch):
     """Before: a timeout telling the user to read the core to see whether it was applied,
-    though the server had said it was not run. (1.5 s: with 0.3 s no reply at all came in time
-    once, in a full fresh-clone run.)"""
+    though the server had said it was not run; and, when a busy reply took a while, a timeout
+    all the same: the last resend went out with less time left than its reply took."""
     monkeypatch.setattr(server_module.WorkerBacklog, "has_room", lambda self, peer: False)
+    refuse = server_module.WorkerBacklog.defer
+
+    def slow_refusal(self, room):
+        time.sleep(0.07)
+        return refuse(self, room)
+
+    monkeypatch.setattr(server_module.WorkerBacklog, "defer", slow_refusal)
     with thread_server(cores=1) as server:
-        core = remote(server, timeout_s=1.5, retries=0)
+        core = remote(server, timeout_s=1.0, retries=0)
         with pytest.raises(ServerBusyError, match="was not run"):
             core.program(torch.rand(8, 8))
         core.close()
