@@ -22,7 +22,8 @@ torch.set_num_threads(1)
 from l2l.training import Checkpointer
 from nmhw import io
 
-kind, run_dir, hang_at_save = sys.argv[1], sys.argv[2], int(sys.argv[3])
+kind, run_dir = sys.argv[1], sys.argv[2]
+kill_after_save, hang_at_save = int(sys.argv[3]), int(sys.argv[4])
 saves = 0
 original_fsync, original_save = io.os.fsync, Checkpointer.save
 
@@ -37,6 +38,8 @@ def save(self, state):
     original_save(self, state)
     saves += 1
     print("saved", state["iteration"], flush=True)
+    if saves == kill_after_save:  # wait for the kill: the next checkpoint must not land first
+        time.sleep(120)
 
 io.os.fsync, Checkpointer.save = fsync, save
 if kind == "eprop":
@@ -65,9 +68,10 @@ VARIES = {"wall_time_s", "elapsed_s", "command", "commands"}
 
 def run(kind: str, run_dir, *, kill_after_save: int = 0, hang_at_save: int = 0) -> None:
     """Run to the end, or SIGKILL the process once its ``kill_after_save``-th checkpoint is
-    written (it is then in its next iteration) or while it writes its ``hang_at_save``-th."""
+    written (its next iteration's metrics not yet saved) or while it writes its
+    ``hang_at_save``-th."""
     proc = subprocess.Popen(
-        [sys.executable, "-c", RUN, kind, str(run_dir), str(hang_at_save)],
+        [sys.executable, "-c", RUN, kind, str(run_dir), str(kill_after_save), str(hang_at_save)],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -109,7 +113,7 @@ def test_a_sigkilled_run_resumes_bitwise_like_an_uninterrupted_one(kind, tmp_pat
     history differed (networks, Adam and RNG were already equal)."""
     run(kind, tmp_path / "straight")
     reference = load_state(tmp_path / "straight" / "checkpoint.pt")
-    # e-prop: killed in iteration 13, its window holding iterations 11-12; MAML: in iteration 4.
+    # e-prop: killed once iteration 12 is saved, its window holding 11-12; MAML: once 3 is.
     killed = {"eprop": 12, "maml": 3}[kind]
     run(kind, tmp_path / "between", kill_after_save=killed)
     assert load_state(tmp_path / "between" / "checkpoint.pt")["iteration"] == killed

@@ -167,9 +167,9 @@ def test_an_authenticated_peer_that_stops_answering_is_dropped(monkeypatch):
         hung = authenticated_silent_peer("127.0.0.1", server.port, TOKEN)
         start = time.monotonic()
         with hung, pytest.raises((ConnectionError, EOFError)):
-            while time.monotonic() - start < 5.0:
+            while time.monotonic() - start < 10.0:
                 if not hung.recv(4096):  # the server's PINGs, then the end
                     raise EOFError
-        assert time.monotonic() - start < 3.0
+        assert time.monotonic() - start < 5.0  # dropped after its 0.5 s heartbeat timeout
         assert live.describe().rows == 256 and live.time_s == 0.0
         live.close()

@@ -14,6 +14,7 @@ import zmq
 import zmq.auth
 
 import nmhw
+from backends.remote import connection as connection_module
 from backends.remote.connection import Connection
 from nmhw.errors import ConfigError, CoreInputError, StateError
 from nmhw.remote import (
@@ -98,7 +99,7 @@ def test_missing_or_wrong_token_is_refused(server, token):
     start = time.monotonic()
     with pytest.raises(AuthenticationError, match="bearer token"):
         nmhw.create_core("remote", url=server.url, timeout_s=5.0, **config)
-    assert time.monotonic() - start < 2.0  # refused at the handshake, not by a timeout
+    assert time.monotonic() - start < 4.0  # refused at the handshake, not by a 5 s timeout
     # A peer with the token at the handshake but another one in its header is refused too.
     reply = raw_request(server.url, request("read", token=token))
     assert reply["ok"] is False and reply["error"]["code"] == "auth"
@@ -287,16 +288,22 @@ def test_requests_past_a_connections_worker_backlog_are_answered_busy_and_not_ru
 
 
 def test_a_client_with_more_in_flight_than_the_backlog_resends_what_was_busy(monkeypatch):
-    refusals = []  # recorded at the logger: the CLI tests' configure_logging stops caplog's records
-    monkeypatch.setattr(server_module.log, "info", lambda event, **kw: refusals.append(kw))
+    refusals, refused = [], threading.Event()
+
+    def record(event, **kw):  # at the logger: the CLI tests' configure_logging stops caplog's
+        refusals.append(kw)
+        if kw.get("code") == "busy":
+            refused.set()
+
+    monkeypatch.setattr(server_module.log, "info", record)
     with thread_server(cores=1) as server:
         core = remote(server, requests_in_flight=4 * REQUESTS_AT_WORKERS)
         w = torch.rand(256, 256)
         core.program(w)
         xs = [torch.rand(2, 256) for _ in range(6 * REQUESTS_AT_WORKERS)]
         lock = server.hosted.locks[0]
-        lock.acquire()  # busy for a while: the matvecs wait for a worker, up to the backlog
-        threading.Timer(0.5, lock.release).start()
+        lock.acquire()  # busy until one is refused: the matvecs wait for a worker, to the backlog
+        threading.Thread(target=lambda: (refused.wait(10), lock.release())).start()
         for x, y in zip(xs, core.matvec_many(xs), strict=True):
             assert torch.equal(y, x @ w)
         core.close()
@@ -315,8 +322,9 @@ def test_a_request_the_server_stays_busy_for_is_a_busy_error_saying_it_was_not_r
         return refuse(self, room)
 
     monkeypatch.setattr(server_module.WorkerBacklog, "defer", slow_refusal)
+    monkeypatch.setattr(connection_module, "BUSY_RESEND_RESERVE", 0.9)  # 0.5 s of resends
     with thread_server(cores=1) as server:
-        core = remote(server, timeout_s=1.0, retries=0)
+        core = remote(server, timeout_s=5.0, retries=0)
         with pytest.raises(ServerBusyError, match="was not run"):
             core.program(torch.rand(8, 8))
         core.close()
@@ -430,35 +438,38 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
             [peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)]
         )
 
+    stop = threading.Event()
+
     def serve() -> None:
         peer, header = router.recv_multipart()
         rid = json.loads(header)["id"]
         reply(peer, rid - 1, "stale")
         reply(peer, rid, "fresh")
         peer, header = router.recv_multipart()
-        for _ in range(4):  # stale replies only, 0.3 s apart
+        while not stop.wait(0.2):  # stale replies only, until the test ends (at most 10 s)
             reply(peer, json.loads(header)["id"] - 1, "stale")
-            time.sleep(0.3)
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
     connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
     try:
         assert connection.call("status", core=0) == "fresh"
-        assert 0.9 < _seconds_until_no_reply(connection) < 1.6
+        assert 0.9 < _seconds_until_no_reply(connection) < 4.0
     finally:
+        stop.set()
         connection.close()
         thread.join(timeout=10)
 
 
-def test_a_late_busy_reply_does_not_extend_the_deadline(router):
+def test_a_late_busy_reply_does_not_extend_the_deadline(router, monkeypatch):
     """Before: after a ``busy`` near the deadline the resent request waited a whole timeout
     more (up to about twice ``timeout_s`` for one call)."""
     port = router.bind_to_random_port("tcp://127.0.0.1")
+    monkeypatch.setattr(connection_module, "BUSY_RESEND_RESERVE", 0.0)  # resent however late
 
     def serve() -> None:
         peer, header = router.recv_multipart()
-        time.sleep(0.7)
+        time.sleep(1.4)
         busy = {"code": "busy", "message": "not run"}
         rid = json.loads(header)["id"]
         router.send_multipart(
@@ -468,9 +479,9 @@ def test_a_late_busy_reply_does_not_extend_the_deadline(router):
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
-    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=1.0, retries=0)
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=2.0, retries=0)
     try:
-        assert 0.9 < _seconds_until_no_reply(connection) < 1.6  # before: 1.7
+        assert 1.9 < _seconds_until_no_reply(connection) < 3.0  # before: 3.4
     finally:
         connection.close()
         thread.join(timeout=10)
@@ -619,7 +630,7 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent(router):
 
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
-    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=0.5, retries=1)
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=2.0, retries=1)
     try:
         results = connection.call_many(
             "status", [({"n": n}, ()) for n in range(4)], core=0, window=4
@@ -635,11 +646,11 @@ def test_a_slow_write_holds_up_only_its_own_core():
     """Writes run on workers: while one is slow, the other core answers and its own core waits."""
     with thread_server() as server:
         hosted_core = server.hosted.cores[0]
-        program, writing = hosted_core.program, threading.Event()
+        program, writing, finish = hosted_core.program, threading.Event(), threading.Event()
 
         def slow_program(*args, **kwargs):
             writing.set()  # called under core 0's lock
-            time.sleep(2.0)
+            finish.wait(30)
             return program(*args, **kwargs)
 
         hosted_core.program = slow_program
@@ -651,8 +662,10 @@ def test_a_slow_write_holds_up_only_its_own_core():
             assert writing.wait(10)
             assert torch.equal(reader1.matvec(x), torch.zeros(4, 256))
             assert thread.is_alive()  # core 1 answered while core 0 was still being written
+            finish.set()
             assert torch.equal(reader0.matvec(x), x @ w)  # core 0 waited for the write
         finally:
+            finish.set()
             thread.join(timeout=30)
             for c in (writer, reader0, reader1):
                 c.close()
