@@ -188,7 +188,9 @@ def _study_section(
             f"{trajectories} held-out targets as the bundle above: its latest weights, which "
             "swing between validations (the training figure). The weights or running average "
             "of lowest validation loss so far (`best.pt`, other targets) become the bundle "
-            "(`l2l eprop bundle --best`) when they beat it here."
+            "(`l2l eprop bundle --best`) when they beat it on 256 held-out targets "
+            "(`l2l eprop evaluate --trajectories 256`: 16 leave a standard error of 0.002–0.004 "
+            "rad/s)."
         ),
         "",
         *_table(_evaluate_all(study, backends, trajectories, seed, device)),
