@@ -53,7 +53,8 @@ BUSY_PAUSE_S = 0.01
 BUSY_RESEND_RESERVE = 0.25
 """A request answered ``busy`` is resent only while this share of ``timeout_s`` is left for its
 reply; past it the client raises ``ServerBusyError`` at once. Resent with only milliseconds left,
-its reply could miss the deadline, and a timeout cannot say whether it ran."""
+its reply could miss the deadline, and a timeout cannot say whether it ran. (A resent request
+that takes longer than what is left to run still times out.)"""
 
 
 class Connection:
@@ -263,9 +264,12 @@ class Connection:
                     waiting.discard(reply.id)
                     todo.append((reply.id, by_id[reply.id]))
                     total, window = total + 1, max(1, len(waiting))
+                    # Resent now only when none of ours is on its way; otherwise after the next
+                    # reply, which renews the deadline.
+                    reserve_s = 0.0 if waiting else BUSY_RESEND_RESERVE * self.timeout_s
                     if not waiting:
                         time.sleep(BUSY_PAUSE_S)
-                    if not wait_until_deadline(BUSY_RESEND_RESERVE * self.timeout_s):
+                    if not wait_until_deadline(reserve_s):
                         raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     continue
                 if reply.id in waiting or reply.id is None:

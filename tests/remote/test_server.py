@@ -446,7 +446,8 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
         reply(peer, rid - 1, "stale")
         reply(peer, rid, "fresh")
         peer, header = router.recv_multipart()
-        while not stop.wait(0.2):  # stale replies only, until the test ends (at most 10 s)
+        end = time.monotonic() + 6.0  # a client they kept waiting returns after ~7 s: > 4 s
+        while time.monotonic() < end and not stop.wait(0.2):  # stale replies only
             reply(peer, json.loads(header)["id"] - 1, "stale")
 
     thread = threading.Thread(target=serve, daemon=True)
@@ -662,8 +663,14 @@ def test_a_slow_write_holds_up_only_its_own_core():
             assert writing.wait(10)
             assert torch.equal(reader1.matvec(x), torch.zeros(4, 256))
             assert thread.is_alive()  # core 1 answered while core 0 was still being written
+            read = []
+            reading = threading.Thread(target=lambda: read.append(reader0.matvec(x)))
+            reading.start()
+            reading.join(0.3)
+            assert reading.is_alive()  # core 0 waits for the write
             finish.set()
-            assert torch.equal(reader0.matvec(x), x @ w)  # core 0 waited for the write
+            reading.join(30)
+            assert torch.equal(read[0], x @ w)
         finally:
             finish.set()
             thread.join(timeout=30)
