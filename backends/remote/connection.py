@@ -264,11 +264,10 @@ class Connection:
                     waiting.discard(reply.id)
                     todo.append((reply.id, by_id[reply.id]))
                     total, window = total + 1, max(1, len(waiting))
-                    # Resent now only when none of ours is on its way; otherwise after the next
-                    # reply, which renews the deadline.
-                    reserve_s = 0.0 if waiting else BUSY_RESEND_RESERVE * self.timeout_s
-                    if not waiting:
+                    reserve_s = 0.0  # with others on their way: resent after the next reply,
+                    if not waiting:  # which renews the deadline; else now, leaving time for it
                         time.sleep(BUSY_PAUSE_S)
+                        reserve_s = BUSY_RESEND_RESERVE * self.timeout_s
                     if not wait_until_deadline(reserve_s):
                         raise error_from_wire(reply.error)  # ServerBusyError: it was not run
                     continue

@@ -189,8 +189,8 @@ def _study_section(
             "swing between validations (the training figure). The weights or running average "
             "of lowest validation loss so far (`best.pt`, other targets) become the bundle "
             "(`l2l eprop bundle --best`) when they beat it on 256 held-out targets "
-            "(`l2l eprop evaluate --trajectories 256`: 16 leave a standard error of 0.002–0.004 "
-            "rad/s)."
+            "(`l2l eprop evaluate --trajectories 256`; on 16 the standard error, std / √16 from "
+            "the table, is as large as the differences between candidates)."
         ),
         "",
         *_table(_evaluate_all(study, backends, trajectories, seed, device)),
