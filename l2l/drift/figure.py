@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from l2l.drift.runs import ABLATIONS
-from l2l.eprop.report import STUDY
+from l2l.eprop.tables import STUDY
 
 FIGURE = "drift_learning_vs_age.png"
 

@@ -25,7 +25,7 @@ from l2l.drift import AGES_S
 from l2l.drift.figure import FIGURE, draw_figure
 from l2l.drift.runs import ABLATIONS, Results, checkpoint_digest, plan, run_missing, shown
 from l2l.eprop.checkpoint import BUNDLED
-from l2l.eprop.report import STUDY
+from l2l.eprop.tables import STUDY
 from l2l.maml.evaluate import bundled_checkpoint
 from l2l.reporting import quoted_benchmark
 from nmhw.io import atomic_write_bytes

@@ -8,7 +8,7 @@ import json
 import torch
 
 from l2l.drift import add_age_options
-from l2l.eprop.checkpoint import RECIPE_FIELDS
+from l2l.eprop.checkpoint import GATE_TRAJECTORIES, RECIPE_FIELDS
 from l2l.eprop.task import MAX_TRAJECTORIES
 from nmhw.cli.numbers import SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config
@@ -163,7 +163,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="backends to compare, NAME or NAME:KEY=VALUE,... (default: all registered)",
     )
-    report.add_argument("--trajectories", type=count(MAX_TRAJECTORIES), default=16)
+    report.add_argument(
+        "--trajectories",
+        type=count(MAX_TRAJECTORIES),
+        default=GATE_TRAJECTORIES,
+        help=f"held-out targets ({GATE_TRAJECTORIES}, those a new bundle must win on)",
+    )
     report.add_argument("--seed", type=SEED, default=1234)
     report.add_argument("--output", default="docs/results-eprop.md")
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")

@@ -14,71 +14,15 @@ from pathlib import Path
 
 import torch
 
-from l2l.eprop.checkpoint import BUNDLED, commands_of, read_checkpoint
+from l2l.eprop.checkpoint import BUNDLED, GATE_TRAJECTORIES, commands_of, read_checkpoint
 from l2l.eprop.evaluate import SOFTWARE, EvaluationResult, evaluate
 from l2l.eprop.figures import write_figures
+from l2l.eprop.tables import goal_lines, results_table
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
 from nmhw import available_backends
 
 DEFAULT_BACKENDS = ("ideal", "quantized", "pcm")
-STUDY = {  # SPEC §4, 4 test trajectories
-    "software (32 bit)": ("0.0381 ± 0.0070", "0.0363 ± 0.0057", "2.21 ± 1.10", "—"),
-    "PCM hardware": (
-        "0.1274 ± 0.0811",
-        "0.0668 ± 0.0079",
-        "6.69 ± 3.40",
-        "7.82 ± 2.50 (real robot)",
-    ),
-}
-
-
-def _pm(t: torch.Tensor, digits: int) -> str:
-    std = float(t.std(unbiased=len(t) > 1))
-    return f"{float(t.mean()):.{digits}f} ± {std:.{digits}f}"
-
-
-def _table(results: dict[str, EvaluationResult]) -> list[str]:
-    rows = [
-        (
-            "| run | ω RMSE base [rad/s] | ω RMSE shoulder [rad/s] "
-            "| end effector, kinematic arm [cm] | end effector, simulated robot [cm] "
-            "| devices re-programmed per update |"
-        ),
-        "|---|---|---|---|---|---|",
-    ]
-    for name, r in results.items():
-        for before in (True, False):
-            vel = r.rmse_velocity(before=before)
-            label = f"{name}, {'before' if before else 'after'} the update"
-            devices = (
-                "—"
-                if before or name == SOFTWARE
-                else f"{float(r.devices_reprogrammed.float().mean()):,.0f}"
-            )
-            rows.append(
-                f"| {label} | {_pm(vel[:, 0], 4)} | {_pm(vel[:, 1], 4)} | "
-                f"{_pm(r.rmse_position_cm('kinematic', before), 2)} | "
-                f"{_pm(r.rmse_position_cm('physical', before), 2)} | {devices} |"
-            )
-    for name, (b, s, cm, robot) in STUDY.items():
-        rows.append(f"| study: {name} | {b} | {s} | {cm} | {robot} | — |")
-    soft = results[SOFTWARE]
-    moved, target = soft.omega_rms(before=True).mean(0), soft.target_omega_rms().mean(0)
-    before = soft.rmse_velocity(before=True).mean(0)
-    rows += [
-        "",
-        (
-            f"Before the update (no prior for the target; in the study the arm barely moves and "
-            f"its RMSE is ≈ 0.6 rad/s): the software trainee's RMSE is {before[0]:.3f} / "
-            f"{before[1]:.3f} rad/s (base / shoulder), against {target[0]:.3f} / {target[1]:.3f} "
-            f"rad/s for an arm that does not move at all (the targets' RMS); it commands an ω RMS "
-            f"of {moved[0]:.3f} / {moved[1]:.3f} rad/s, {moved[0] / target[0]:.0%} / "
-            f"{moved[1] / target[1]:.0%} of the targets' motion, the same for every target "
-            "(the trainee sees only the clock)."
-        ),
-    ]
-    return rows
 
 
 def _chosen_by_validation(state: dict) -> str:
@@ -153,7 +97,7 @@ def _authors_section(
             )
         ),
         "",
-        *_table(results),
+        *results_table(results),
         "",
         *quoted_benchmark(
             authors_code,
@@ -188,12 +132,12 @@ def _study_section(
             f"{trajectories} held-out targets as the bundle above: its latest weights, which "
             "swing between validations (the training figure). The weights or running average "
             "of lowest validation loss so far (`best.pt`, other targets) become the bundle "
-            "(`l2l eprop bundle --best`) when they beat it on 256 held-out targets "
-            "(`l2l eprop evaluate --trajectories 256`; on 16 the standard error, std / √16 from "
-            "the table, is as large as the differences between candidates)."
+            "(`l2l eprop bundle --best`) when they beat it in software on ω base, ω shoulder and "
+            f"end effector alike on {GATE_TRAJECTORIES} held-out targets (`l2l eprop evaluate "
+            f"--trajectories {GATE_TRAJECTORIES} --seed 1234`, this report's defaults)."
         ),
         "",
-        *_table(_evaluate_all(study, backends, trajectories, seed, device)),
+        *results_table(_evaluate_all(study, backends, trajectories, seed, device)),
         "",
     ]
 
@@ -270,18 +214,18 @@ def _results_section(
             "re-programmed for the update."
         ),
         "",
-        *_table(results),
+        *results_table(results),
         "",
+        *goal_lines(results),
         (
-            "The study's goal for software after the update is ≤ 0.06 rad/s per joint and ≤ 3 cm; "
-            f"this checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's "
+            f"This checkpoint has seen {state['iteration'] / 100_000:.1%} of the study's "
             "iterations"
             + (
                 f" (at a batch of {state['config']['batch']} instead of 90)"
                 if state["config"]["batch"] != 90
                 else ""
             )
-            + ", so compare the trend, not the endpoint."
+            + "."
         ),
         "",
     ]
@@ -352,7 +296,7 @@ def write_report(
     *,
     checkpoint: str | os.PathLike[str] | None = None,
     backends: list[str] | None = None,
-    trajectories: int = 16,
+    trajectories: int = GATE_TRAJECTORIES,
     seed: int = 1234,
     device: str = "cpu",
     benchmark: str | os.PathLike[str] | None = None,

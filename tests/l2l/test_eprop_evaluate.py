@@ -129,6 +129,23 @@ def test_report_writes_page_and_figures(checkpoint, tmp_path):
         assert (tmp_path / "docs" / "figures" / name).stat().st_size > 1000
 
 
+def test_goal_is_judged_figure_by_figure_from_the_table_means(checkpoint, monkeypatch):
+    from l2l.eprop import tables
+
+    results = {"software": evaluate("software", checkpoint=checkpoint, trajectories=2)}
+    after = results["software"].rmse_velocity().mean(0)
+    cm = float(results["software"].rmse_position_cm().mean())
+    monkeypatch.setitem(tables.GOAL, "software", (float(after[0]) + 1e-3, 1e-6, cm + 1.0))
+    (line,) = [row for row in tables.goal_lines(results) if row.startswith("- software")]
+    assert f"base {float(after[0]):.4f} ≤" in line and f"shoulder {float(after[1]):.4f} >" in line
+    assert line.endswith("**not met**")
+    monkeypatch.setitem(tables.GOAL, "software", (10.0, 10.0, cm + 1.0))
+    (line,) = [row for row in tables.goal_lines(results) if row.startswith("- software")]
+    assert line.endswith("**met**") and not any(
+        r.startswith("- pcm") for r in tables.goal_lines(results)
+    )
+
+
 def test_report_evaluates_the_authors_weights_on_their_own_count_and_quotes_their_code(
     checkpoint, tmp_path
 ):
