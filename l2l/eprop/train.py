@@ -290,7 +290,8 @@ def train(
                 f"{metrics['rmse_cm']:.1f} cm  {seconds_per_iteration:.2f} s/it",
             )
             if time.monotonic() - last_save > config.checkpoint_every_s:
-                checkpointer.save(stored(snapshot()))
+                if ctx.is_main:  # the only rank that writes: the others skip the copy
+                    checkpointer.save(stored(snapshot()))
                 last_save = time.monotonic()
             if stop.requested():
                 log.warning(
@@ -301,5 +302,6 @@ def train(
                 )
                 break
     final = snapshot()
-    checkpointer.save(stored(final))
+    if ctx.is_main:
+        checkpointer.save(stored(final))
     return final
