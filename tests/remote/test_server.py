@@ -488,6 +488,49 @@ def test_a_late_busy_reply_does_not_extend_the_deadline(router, monkeypatch):
         thread.join(timeout=10)
 
 
+def test_a_busy_reply_with_others_in_flight_is_resent_after_the_next_reply(router, monkeypatch):
+    """With others of the call on their way, a request answered ``busy`` waits for the next
+    reply, which renews the deadline, so ``BUSY_RESEND_RESERVE`` does not apply: set to the
+    whole timeout, a client that applied it here would raise ``ServerBusyError`` at once."""
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    monkeypatch.setattr(connection_module, "BUSY_RESEND_RESERVE", 1.0)
+    seen: list[int] = []
+
+    def receive() -> dict | None:
+        if not router.poll(5000):
+            return None
+        peer, header = router.recv_multipart()
+        request = json.loads(header) | {"peer": peer}
+        seen.append(request["args"]["n"])
+        return request
+
+    def answer(request: dict, **fields) -> None:
+        header = {"v": PROTOCOL_VERSION, "id": request["id"], "ok": "error" not in fields}
+        router.send_multipart([request["peer"], *pack(header | fields)])
+
+    def serve() -> None:
+        first, second, third = [receive() for _ in range(3)]  # the whole window on its way
+        answer(first, error={"code": "busy", "message": "not run"})
+        answer(second, result=1)  # the next reply: only then is the refused one resent
+        resent = receive()
+        answer(third, result=2)
+        if resent is not None:
+            answer(resent, result=0)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=5.0, retries=0)
+    try:
+        results = connection.call_many(
+            "status", [({"n": n}, ()) for n in range(3)], core=0, window=3
+        )
+        assert results == [0, 1, 2]
+        assert seen == [0, 1, 2, 0]
+    finally:
+        connection.close()
+        thread.join(timeout=10)
+
+
 def test_client_reconnects_after_a_server_restart(tmp_path):
     w = torch.rand(256, 256)
     with thread_server(state_dir=tmp_path) as first:
