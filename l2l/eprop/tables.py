@@ -80,7 +80,8 @@ def goal_lines(results: dict[str, EvaluationResult]) -> list[str]:
         r = results[name]
         means = (*r.rmse_velocity(before=False).mean(0), r.rmse_position_cm("kinematic").mean())
         marks = [
-            f"{float(m):.4f} {'≤' if m <= g else '>'} {g}" for m, g in zip(means, goal, strict=True)
+            f"{float(m):.{d}f} {'≤' if m <= g else '>'} {g}"
+            for m, g, d in zip(means, goal, (4, 4, 2), strict=True)
         ]
         met = all(m <= g for m, g in zip(means, goal, strict=True))
         lines.append(
