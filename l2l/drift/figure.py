@@ -60,7 +60,7 @@ def draw_figure(
         plot(
             axes[1, 0], "eprop", eprop, "none", lambda r, j=j: r["rmse_velocity"][j], f"C{j}", joint
         )
-        axes[1, 0].axhline(float(study[j].split(" ")[0]), color=f"C{j}", lw=0.8, alpha=0.6)
+        axes[1, 0].axhline(study[j][0], color=f"C{j}", lw=0.8, alpha=0.6)
     plot(
         axes[1, 0],
         "eprop",
@@ -82,7 +82,7 @@ def draw_figure(
         "C2",
         ABLATIONS["software-first-run"].label,
     )
-    axes[1, 1].axhline(float(study[2].split(" ")[0]), color="k", lw=0.8, alpha=0.6)
+    axes[1, 1].axhline(study[2][0], color="k", lw=0.8, alpha=0.6)
     axes[1, 1].set_ylabel("end-effector RMSE after the update [cm]")
     axes[1, 1].set_title("e-prop, end effector (thin line: study, fresh PCM)")
     for ax in axes.flat:

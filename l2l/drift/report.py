@@ -25,7 +25,7 @@ from l2l.drift import AGES_S
 from l2l.drift.figure import FIGURE, draw_figure
 from l2l.drift.runs import ABLATIONS, Results, checkpoint_digest, plan, run_missing, shown
 from l2l.eprop.checkpoint import BUNDLED
-from l2l.eprop.tables import STUDY
+from l2l.eprop.tables import study_cells
 from l2l.maml.evaluate import bundled_checkpoint
 from l2l.reporting import quoted_benchmark
 from nmhw.io import atomic_write_bytes
@@ -177,7 +177,7 @@ def _maml_section(results: Results, labels: dict[Path, str]) -> list[str]:
 
 def _eprop_section(results: Results, eprop: Path) -> list[str]:
     """e-prop over the ages, its ablations, and the study's fresh hardware."""
-    b, s, cm = STUDY["PCM hardware"][:3]
+    b, s, cm, _ = study_cells("PCM hardware")
     trajectories, seed = results.trajectories, results.eprop_seed
     return [
         f"## e-prop: one-shot learning of {trajectories} held-out targets (seed {seed})",

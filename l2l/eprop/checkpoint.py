@@ -26,9 +26,6 @@ from nmhw.io import atomic_write_bytes, load_state, save_state
 FORMAT = "l2l.eprop.checkpoint/1"
 BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_binary.pt"
 """The meta-trained checkpoint that ships with the package."""
-GATE_TRAJECTORIES = 256
-"""Held-out targets on which a run's best weights must beat the bundle to replace it: on 16 the
-standard error of a mean is as large as the differences between candidates."""
 
 RECIPE_FIELDS = (
     "alif_threshold_gradient",

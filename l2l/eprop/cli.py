@@ -8,7 +8,8 @@ import json
 import torch
 
 from l2l.drift import add_age_options
-from l2l.eprop.checkpoint import GATE_TRAJECTORIES, RECIPE_FIELDS
+from l2l.eprop.checkpoint import RECIPE_FIELDS
+from l2l.eprop.evaluate import GATE_TRAJECTORIES
 from l2l.eprop.task import MAX_TRAJECTORIES
 from nmhw.cli.numbers import SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config
@@ -210,6 +211,7 @@ def _train(args: argparse.Namespace) -> int:
     from l2l.cli.progress import progress_bar
     from l2l.eprop.checkpoint import LEGACY_RECIPE, bundle, read_checkpoint
     from l2l.eprop.train import TrainConfig, train
+    from l2l.training import init_distributed
 
     _threads(args)
     resume = Path(args.run_dir) / "checkpoint.pt"
@@ -232,7 +234,12 @@ def _train(args: argparse.Namespace) -> int:
             on_progress=on_progress,
             command=args.command_line,
         )
-    if args.bundle and state["iteration"] >= config.iterations:
+    # only rank 0 validates and averages, so only its state is the whole run's
+    if (
+        args.bundle
+        and state["iteration"] >= config.iterations
+        and init_distributed(args.device).is_main
+    ):
         bundle(state, args.bundle)
     return 0
 

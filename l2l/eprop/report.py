@@ -14,8 +14,8 @@ from pathlib import Path
 
 import torch
 
-from l2l.eprop.checkpoint import BUNDLED, GATE_TRAJECTORIES, commands_of, read_checkpoint
-from l2l.eprop.evaluate import SOFTWARE, EvaluationResult, evaluate
+from l2l.eprop.checkpoint import BUNDLED, commands_of, read_checkpoint
+from l2l.eprop.evaluate import GATE_TRAJECTORIES, SOFTWARE, EvaluationResult, evaluate
 from l2l.eprop.figures import write_figures
 from l2l.eprop.tables import goal_lines, results_table
 from l2l.reporting import quoted_benchmark

@@ -5,21 +5,27 @@ from __future__ import annotations
 import torch
 
 from l2l.eprop.evaluate import SOFTWARE, EvaluationResult
+from nmhw.registry import BackendSpec
 
-STUDY = {  # SPEC §4, 4 test trajectories
-    "software (32 bit)": ("0.0381 ± 0.0070", "0.0363 ± 0.0057", "2.21 ± 1.10", "—"),
-    "PCM hardware": (
-        "0.1274 ± 0.0811",
-        "0.0668 ± 0.0079",
-        "6.69 ± 3.40",
-        "7.82 ± 2.50 (real robot)",
-    ),
+STUDY = {  # SPEC §4, 4 test trajectories: (mean, std) of ω base, ω shoulder, end effector, robot
+    "software (32 bit)": ((0.0381, 0.0070), (0.0363, 0.0057), (2.21, 1.10), None),
+    "PCM hardware": ((0.1274, 0.0811), (0.0668, 0.0079), (6.69, 3.40), (7.82, 2.50)),
 }
+DIGITS = (4, 4, 2)
+"""Decimals of ω base, ω shoulder [rad/s] and the end effector [cm] in every table."""
 GOAL = {
     SOFTWARE: (0.045, 0.045, 2.5),
-    "pcm": tuple(float(v.split(" ±")[0]) for v in STUDY["PCM hardware"][:3]),
+    "pcm": tuple(mean for mean, _ in STUDY["PCM hardware"][:3]),
 }
-"""Issue 16's goal for our weights after the update: ω base, shoulder [rad/s], end effector [cm]."""
+"""Issue 16's goal for meta-trained weights after the update: ω base, shoulder [rad/s], end
+effector on the kinematic arm [cm]; pcm at or below the study's hardware."""
+
+
+def study_cells(name: str) -> tuple[str, str, str, str]:
+    """The study's row ``name`` as table cells: ω base, ω shoulder, end effector, real robot."""
+    *figures, robot = STUDY[name]
+    b, s, cm = (f"{m:.{d}f} ± {sd:.{d}f}" for (m, sd), d in zip(figures, DIGITS, strict=True))
+    return b, s, cm, "—" if robot is None else f"{robot[0]:.2f} ± {robot[1]:.2f} (real robot)"
 
 
 def _pm(t: torch.Tensor, digits: int) -> str:
@@ -51,7 +57,8 @@ def results_table(results: dict[str, EvaluationResult]) -> list[str]:
                 f"{_pm(r.rmse_position_cm('kinematic', before), 2)} | "
                 f"{_pm(r.rmse_position_cm('physical', before), 2)} | {devices} |"
             )
-    for name, (b, s, cm, robot) in STUDY.items():
+    for name in STUDY:
+        b, s, cm, robot = study_cells(name)
         rows.append(f"| study: {name} | {b} | {s} | {cm} | {robot} | — |")
     soft = results[SOFTWARE]
     moved, target = soft.omega_rms(before=True).mean(0), soft.target_omega_rms().mean(0)
@@ -72,26 +79,28 @@ def results_table(results: dict[str, EvaluationResult]) -> list[str]:
 
 
 def goal_lines(results: dict[str, EvaluationResult]) -> list[str]:
-    """Whether the table's means meet the goal set for our own weights, figure by figure."""
+    """Whether the table's means, as it prints them, meet :data:`GOAL`, figure by figure."""
     lines = []
-    for name, goal in GOAL.items():
-        if name not in results:
+    for label, r in results.items():
+        goal = GOAL.get(BackendSpec.parse(label).name)
+        if goal is None:
             continue
-        r = results[name]
         means = (*r.rmse_velocity(before=False).mean(0), r.rmse_position_cm("kinematic").mean())
+        shown = [round(float(m), d) for m, d in zip(means, DIGITS, strict=True)]
         marks = [
-            f"{float(m):.{d}f} {'≤' if m <= g else '>'} {g}"
-            for m, g, d in zip(means, goal, (4, 4, 2), strict=True)
+            f"{m:.{d}f} {'≤' if m <= g else '>'} {g:.{d}f}"
+            for m, g, d in zip(shown, goal, DIGITS, strict=True)
         ]
-        met = all(m <= g for m, g in zip(means, goal, strict=True))
+        met = all(m <= g for m, g in zip(shown, goal, strict=True))
         lines.append(
-            f"- {name}: base {marks[0]} rad/s, shoulder {marks[1]} rad/s, end effector "
+            f"- {label}: base {marks[0]} rad/s, shoulder {marks[1]} rad/s, end effector "
             f"{marks[2]} cm: **{'met' if met else 'not met'}**"
         )
     return (
         [
-            "The goal for our own weights (issue 16: software better than the authors' weights in "
-            "our hands, `pcm` at or below the study's hardware), means after the update:",
+            "The goal for meta-trained weights (issue 16): in software ≤ 0.045 rad/s per joint "
+            "and ≤ 2.5 cm; on `pcm` at or below the study's hardware (its 4 trajectories). "
+            "Means after the update, the end effector on the kinematic arm:",
             "",
             *lines,
             "",

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from l2l.robot import INTEGRATION_STEP, JOINT_LIMITS_RAD, forward_kinematics, workspace_bounds
 
@@ -47,6 +47,16 @@ class TaskConfig(BaseModel):
         "binary code (least significant bit first)",
     )
     resample_unsafe: bool = Field(True, description="redraw targets that leave the joint limits")
+
+    @model_validator(mode="after")
+    def _window_fits_the_run(self) -> TaskConfig:
+        if self.hann_length > self.steps:
+            raise ValueError(
+                f"the smoothing window (hann_length {self.hann_length} steps) is longer than a "
+                f"run ({self.steps} steps): give at least {self.hann_length} steps or a shorter "
+                "window"
+            )
+        return self
 
 
 @dataclass(frozen=True)

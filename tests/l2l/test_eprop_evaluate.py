@@ -119,7 +119,7 @@ def test_report_writes_page_and_figures(checkpoint, tmp_path):
     )
     text = page.read_text()
     assert "| ideal, after the update |" in text and "study: PCM hardware" in text
-    assert "0.50" in text and "onehot" in text
+    assert "0.50" in text and "onehot" in text and "\n- software: base " in text
     for name in (
         "eprop_velocities.png",
         "eprop_trajectories.png",
@@ -129,21 +129,28 @@ def test_report_writes_page_and_figures(checkpoint, tmp_path):
         assert (tmp_path / "docs" / "figures" / name).stat().st_size > 1000
 
 
-def test_goal_is_judged_figure_by_figure_from_the_table_means(checkpoint, monkeypatch):
+def test_goal_is_judged_figure_by_figure_on_the_means_the_table_prints(checkpoint, monkeypatch):
     from l2l.eprop import tables
 
-    results = {"software": evaluate("software", checkpoint=checkpoint, trajectories=2)}
-    after = results["software"].rmse_velocity().mean(0)
-    cm = float(results["software"].rmse_position_cm().mean())
-    monkeypatch.setitem(tables.GOAL, "software", (float(after[0]) + 1e-3, 1e-6, cm + 1.0))
-    (line,) = [row for row in tables.goal_lines(results) if row.startswith("- software")]
-    assert f"base {float(after[0]):.4f} ≤" in line and f"shoulder {float(after[1]):.4f} >" in line
-    assert line.endswith("**not met**")
-    monkeypatch.setitem(tables.GOAL, "software", (10.0, 10.0, cm + 1.0))
-    (line,) = [row for row in tables.goal_lines(results) if row.startswith("- software")]
-    assert line.endswith("**met**") and not any(
-        r.startswith("- pcm") for r in tables.goal_lines(results)
-    )
+    result = evaluate("software", checkpoint=checkpoint, trajectories=2)
+    base, shoulder = (round(float(m), 4) for m in result.rmse_velocity().mean(0))
+    cm = round(float(result.rmse_position_cm().mean()), 2)
+
+    def line(label: str) -> str:
+        (found,) = [r for r in tables.goal_lines({label: result}) if r.startswith(f"- {label}")]
+        return found
+
+    # a goal equal to the printed mean is met; one place lower is not
+    monkeypatch.setitem(tables.GOAL, "software", (base, shoulder - 1e-4, cm))
+    assert f"base {base:.4f} ≤ {base:.4f}" in line("software")
+    assert f"shoulder {shoulder:.4f} > {shoulder - 1e-4:.4f}" in line("software")
+    assert line("software").endswith("**not met**")
+    monkeypatch.setitem(tables.GOAL, "software", (base, shoulder, cm))
+    assert line("software").endswith("**met**")
+    # a backend given with options is judged by its name; one without a goal is not
+    monkeypatch.setitem(tables.GOAL, "pcm", (base, shoulder, cm - 0.01))
+    assert f"end effector {cm:.2f} > {cm - 0.01:.2f} cm" in line("pcm:nu_state_x=0.5")
+    assert tables.goal_lines({"ideal": result}) == []
 
 
 def test_report_evaluates_the_authors_weights_on_their_own_count_and_quotes_their_code(

@@ -1,7 +1,9 @@
 import math
 
+import pytest
 import torch
 
+from l2l.cli import main
 from l2l.eprop.task import TaskConfig, clock, hann_smooth, position_code, sample_tasks
 from l2l.robot import JOINT_LIMITS_RAD, forward_kinematics, within_limits, workspace_bounds
 
@@ -25,6 +27,15 @@ def test_hann_smoothing_preserves_constants_away_from_the_start_and_starts_from_
     assert out.shape == raw.shape
     torch.testing.assert_close(out[0, 100:], torch.ones(150, dtype=torch.float64))
     assert out[0, 0] < 0.6  # half the window still sees the zero padding
+
+
+def test_a_window_longer_than_the_run_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(ValueError, match="hann_length 120 steps.*longer than a run"):
+        TaskConfig(steps=30)
+    args = ["eprop", "train", "--run-dir", str(tmp_path), "--steps", "30", "--no-progress"]
+    assert main(args) != 0
+    assert "give at least 120 steps" in capsys.readouterr().err
+    assert not (tmp_path / "checkpoint.pt").exists()
 
 
 def test_targets_are_safe_smooth_and_have_the_published_scale():

@@ -169,6 +169,47 @@ def test_two_processes_train_like_one(tmp_path):
     assert (a - b).abs().gt(1e-6).float().mean() < 0.02
 
 
+def _rank_cli(rank: int, world: int, port: int, run_dir: str) -> None:
+    import os
+
+    import torch.distributed as dist
+
+    import l2l.eprop.checkpoint
+
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
+    )
+    write = l2l.eprop.checkpoint.bundle
+
+    def logged(state, path):
+        with open(os.path.join(run_dir, "bundled-by"), "a") as log:
+            log.write(f"{rank}\n")
+        return write(state, path)
+
+    l2l.eprop.checkpoint.bundle = logged
+    args = ["eprop", "train", "--run-dir", run_dir, "--iterations", "1", "--batch", "4"]
+    args += ["--steps", "120", "--threads", "1", "--no-progress"]
+    assert main([*args, "--bundle", os.path.join(run_dir, "bundle.pt")]) == 0
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_under_torchrun_only_rank_0_writes_the_bundle(tmp_path):
+    """The other ranks neither validate nor average: their state is not the run's."""
+    import torch.multiprocessing as mp
+
+    mp.start_processes(
+        _rank_cli,
+        args=(2, _free_port(), str(tmp_path)),
+        nprocs=2,
+        join=True,
+        start_method="spawn",
+    )
+    assert (tmp_path / "bundled-by").read_text() == "0\n"
+    assert read_checkpoint(tmp_path / "bundle.pt")["iteration"] == 1
+
+
 def test_sigterm_stops_after_the_iteration_with_a_checkpoint(tmp_path):
     import os
     import signal

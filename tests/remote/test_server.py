@@ -488,9 +488,9 @@ def test_a_late_busy_reply_does_not_extend_the_deadline(router, monkeypatch):
         thread.join(timeout=10)
 
 
-def test_a_busy_reply_with_others_in_flight_is_resent_after_the_next_reply(router, monkeypatch):
-    """With others of the call on their way, a request answered ``busy`` waits for the next
-    reply, which renews the deadline, so ``BUSY_RESEND_RESERVE`` does not apply: set to the
+def test_a_busy_reply_with_others_in_flight_is_resent_not_refused(router, monkeypatch):
+    """With others of the call on their way, a request answered ``busy`` is resent (once the
+    next reply renews the deadline), so ``BUSY_RESEND_RESERVE`` does not apply: set to the
     whole timeout, a client that applied it here would raise ``ServerBusyError`` at once."""
     port = router.bind_to_random_port("tcp://127.0.0.1")
     monkeypatch.setattr(connection_module, "BUSY_RESEND_RESERVE", 1.0)
