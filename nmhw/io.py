@@ -59,14 +59,16 @@ def remove_orphans(path: str | os.PathLike[str]) -> list[Path]:
     return orphans
 
 
-def check_writable(path: str | os.PathLike[str], what: str = "the output file") -> Path:
+def check_writable(
+    path: str | os.PathLike[str], what: str = "the output file", example: str = "chip.pt"
+) -> Path:
     """``path`` if :func:`atomic_write_bytes` could write it, checked before any work is done;
     else a one-line :class:`StateError` (a directory, a parent that is a file, no permission, a
     file system that refuses: a temporary file is made and removed in the nearest existing
     directory, since permission bits do not bind root)."""
     path = Path(path)
     if path.is_dir():
-        raise StateError(f"{path} is a directory; give {what} a file name, e.g. {path / 'chip.pt'}")
+        raise StateError(f"{path} is a directory; give {what} a file name, e.g. {path / example}")
     parent = path.parent
     while not parent.exists():
         parent = parent.parent

@@ -10,6 +10,7 @@ import torch
 from l2l.drift import AGES_S
 from l2l.eprop.task import MAX_TRAJECTORIES
 from l2l.omniglot.tasks import MAX_TASKS
+from nmhw.cli.arguments import output_file
 from nmhw.cli.numbers import SEED, THREADS, count
 
 
@@ -19,7 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = cmds.add_parser(
         "report", help="write docs/results-drift.md: learning against the chip's age"
     )
-    r.add_argument("--out", type=Path, default=Path("docs/results-drift.md"))
+    r.add_argument(
+        "--out",
+        type=output_file("the report", "results-drift.md"),
+        default=Path("docs/results-drift.md"),
+    )
     r.add_argument(
         "--maml-checkpoints",
         type=Path,

@@ -11,6 +11,7 @@ from l2l.drift import add_age_options
 from l2l.eprop.checkpoint import RECIPE_FIELDS
 from l2l.eprop.evaluate import GATE_TRAJECTORIES
 from l2l.eprop.task import MAX_TRAJECTORIES
+from nmhw.cli.arguments import DEVICE, output_file
 from nmhw.cli.numbers import SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config
 
@@ -91,7 +92,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--init-from", help="start from this checkpoint or bundle (when run-dir has none)"
     )
-    train.add_argument("--bundle", help="also write the shippable bundle here at the end")
+    train.add_argument(
+        "--bundle",
+        type=output_file("the bundle", "eprop.pt"),
+        help="also write the shippable bundle here at the end",
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     _common(train)
     train.set_defaults(func=_train)
@@ -103,7 +108,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     pack.add_argument("--run-dir", default="runs/eprop")
-    pack.add_argument("--output", default=None, help="default: the package's bundled checkpoint")
+    pack.add_argument(
+        "--output",
+        type=output_file("the bundle", "eprop.pt"),
+        help="default: the package's bundled checkpoint",
+    )
     which = pack.add_mutually_exclusive_group()
     which.add_argument(
         "--best",
@@ -124,7 +133,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "file", help="the authors' pretrained-weights.pickle (read without unpickling code)"
     )
     imp.add_argument(
-        "--out", required=True, help="where to write the bundle (.pt, with .json beside it)"
+        "--out",
+        type=output_file("the bundle", "eprop.pt"),
+        required=True,
+        help="where to write the bundle (.pt, with .json beside it)",
     )
     imp.set_defaults(func=_import)
 
@@ -171,7 +183,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"held-out targets ({GATE_TRAJECTORIES}, those a new bundle must win on)",
     )
     report.add_argument("--seed", type=SEED, default=1234)
-    report.add_argument("--output", default="docs/results-eprop.md")
+    report.add_argument(
+        "--output",
+        type=output_file("the report", "results-eprop.md"),
+        default="docs/results-eprop.md",
+    )
     report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
     report.add_argument(
         "--study",
@@ -196,7 +212,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--device", default="cpu", help="torch device for the software networks")
+    parser.add_argument(
+        "--device", type=DEVICE, default="cpu", help="torch device for the software networks"
+    )
     parser.add_argument("--threads", type=THREADS, default=None, help="torch CPU threads")
 
 

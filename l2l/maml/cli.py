@@ -13,6 +13,7 @@ from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS, MAX_TASKS
 from nmhw.cli.app import json_text
+from nmhw.cli.arguments import DEVICE, output_file
 from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.logs import get_logger
@@ -67,7 +68,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--val-every", type=int, help="iterations between validations (250; 0 = never)")
     t.add_argument("--val-tasks", type=int)
     t.add_argument("--checkpoint-every-s", type=float, default=180.0)
-    t.add_argument("--device", default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)")
+    t.add_argument(
+        "--device", type=DEVICE, default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)"
+    )
     t.add_argument("--threads", type=THREADS, help="torch CPU threads per process")
     t.add_argument(
         "--task-chunk",
@@ -124,11 +127,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "file", type=Path, help="their pickle (shared/authors-checkpoints/omniglot-maml.pickle)"
     )
-    m.add_argument("--out", type=Path, required=True, help="the checkpoint to write (.pt)")
+    m.add_argument(
+        "--out",
+        type=output_file("the checkpoint", "maml.pt"),
+        required=True,
+        help="the checkpoint to write (.pt)",
+    )
     m.set_defaults(func=run_import)
 
     r = cmds.add_parser("report", help="write docs/results-maml.md and its figures")
-    r.add_argument("--out", type=Path, default=Path("docs/results-maml.md"))
+    r.add_argument(
+        "--out",
+        type=output_file("the report", "results-maml.md"),
+        default=Path("docs/results-maml.md"),
+    )
     r.add_argument("--checkpoints", type=Path, nargs="+", help="default: the bundled ones")
     r.add_argument(
         "--backends",

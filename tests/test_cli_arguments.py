@@ -1,0 +1,44 @@
+"""The device and output-file option types: refused at parse time, before any work."""
+
+import argparse
+
+import pytest
+import torch
+
+from l2l.cli import main
+from l2l.eprop.checkpoint import BUNDLED
+from nmhw.cli.arguments import DEVICE, output_file
+
+
+def test_a_device_this_machine_lacks_is_refused(monkeypatch):
+    assert DEVICE("cpu") == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for text, reason in [
+        ("cuda", "no usable CUDA GPU"),
+        ("cuda:1", "no usable CUDA GPU"),
+        ("gpu", "not a torch device"),
+        ("meta", "needs cpu, cuda or mps"),
+    ]:
+        with pytest.raises(argparse.ArgumentTypeError, match=reason):
+            DEVICE(text)
+
+
+def test_an_output_file_must_be_a_writable_file_name(tmp_path):
+    parse = output_file("the report", "results.md")
+    assert parse(str(tmp_path / "new" / "page.md")) == tmp_path / "new" / "page.md"
+    (tmp_path / "a-file").write_text("")
+    for text, reason in [
+        ("", "is empty; give the report a file name"),
+        (str(tmp_path), f"give the report a file name, e.g. {tmp_path / 'results.md'}"),
+        (str(tmp_path / "a-file" / "page.md"), "not a writable directory"),
+    ]:
+        with pytest.raises(argparse.ArgumentTypeError, match=reason):
+            parse(text)
+
+
+def test_an_empty_bundle_output_leaves_the_package_bundle_alone(tmp_path, capsys):
+    before = BUNDLED.stat().st_mtime_ns
+    with pytest.raises(SystemExit) as exit_:
+        main(["eprop", "bundle", "--run-dir", str(tmp_path), "--output", ""])
+    assert exit_.value.code == 2 and "--output: is empty" in capsys.readouterr().err
+    assert BUNDLED.stat().st_mtime_ns == before
