@@ -24,10 +24,11 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from typing_extensions import Self
 
 from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL, SEED_LIMIT
+from nmhw.devices import usable_device
 from nmhw.errors import ConfigError, CoreInputError
 
 Region = slice | tuple[int, int] | None
@@ -40,7 +41,7 @@ converters' steps underflow or overflow float32 and products become NaN."""
 class CoreConfig(BaseModel):
     """Settings every core has; each backend subclasses it with its own fields (units in names)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     rows: int = Field(CORE_ROWS, ge=1, le=65536, description="wordlines (inputs)")
     cols: int = Field(CORE_COLS, ge=1, le=65536, description="bitlines (outputs)")
@@ -49,6 +50,11 @@ class CoreConfig(BaseModel):
         description="torch device holding the core's state",
         json_schema_extra={"restorable": True},  # names no place to connect nor a file to read
     )
+
+    @field_validator("device")
+    @classmethod
+    def _a_device_this_machine_has(cls, device: str) -> str:
+        return usable_device(device)
 
 
 class CoreDescription(BaseModel):

@@ -42,3 +42,24 @@ def test_an_empty_bundle_output_leaves_the_package_bundle_alone(tmp_path, capsys
         main(["eprop", "bundle", "--run-dir", str(tmp_path), "--output", ""])
     assert exit_.value.code == 2 and "--output: is empty" in capsys.readouterr().err
     assert BUNDLED.stat().st_mtime_ns == before
+
+
+def test_a_core_on_a_device_this_machine_lacks_or_with_an_infinite_setting_is_refused(
+    monkeypatch,
+):
+    from nmhw.registry import create_core
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="no usable CUDA GPU"):
+        create_core("ideal", device="cuda")
+    with pytest.raises(ValueError, match="finite number"):
+        create_core("pcm", drift_scale=float("inf"))
+
+
+@pytest.mark.parametrize("option", [["--workers", "1000000000"], ["--threads", "0"]])
+def test_serve_refuses_thread_counts_it_cannot_start(option, capsys):
+    from nmhw.cli import main as nmhw_main
+
+    with pytest.raises(SystemExit) as exit_:
+        nmhw_main(["serve", "--backend", "ideal", *option])
+    assert exit_.value.code == 2 and option[0] in capsys.readouterr().err

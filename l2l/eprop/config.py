@@ -16,7 +16,7 @@ class TrainConfig(BaseModel):
     """The meta-training recipe. Defaults follow the authors' code (SPEC §4a), which produced
     their released weights; each difference from the study's text is a field."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     iterations: int = Field(100_000, ge=1, description="outer iterations in total")
     batch: int = Field(90, ge=1, description="trajectories per outer iteration")

@@ -20,6 +20,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from l2l.robot import INTEGRATION_STEP, JOINT_LIMITS_RAD, forward_kinematics, workspace_bounds
+from nmhw.errors import ConfigError
 
 CLOCK_NEURONS = 5
 CLOCK_PERIOD_STEPS = 10
@@ -36,9 +37,9 @@ MAX_TRAJECTORIES = 1024
 class TaskConfig(BaseModel):
     """How targets are drawn and shown to the learning-signal generator."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    steps: int = Field(250, ge=CLOCK_NEURONS, description="1 ms steps per run")
+    steps: int = Field(250, ge=CLOCK_NEURONS, le=1000, description="1 ms steps per run")
     increment_std: float = Field(0.65 * math.sqrt(0.01), gt=0, description="Wiener step std, rad/s")
     hann_length: int = Field(120, ge=2, description="smoothing window length M, steps")
     encoding: Literal["onehot", "binary"] = Field(
@@ -133,8 +134,9 @@ def _joint_targets(
         have += kept[-1].shape[0]
         if have == n:
             return torch.cat(kept)
-    raise RuntimeError(
-        "could not draw safe targets; the task settings leave almost no safe trajectory"
+    raise ConfigError(
+        "could not draw safe targets; the task settings leave almost no safe trajectory "
+        f"(steps {config.steps}: the study's runs have 250)"
     )
 
 

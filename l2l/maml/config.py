@@ -14,7 +14,7 @@ from l2l.provenance import ImportedWeights
 class TrainConfig(BaseModel):
     """One meta-training run (defaults: SPEC §3, except where the CLI scales them down)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     bits: Literal[32, 4] = Field(32, description="32: float weights; 4: stochastic 4-bit forward")
     weight_noise: float = Field(
@@ -29,7 +29,7 @@ class TrainConfig(BaseModel):
     ways: int = Field(5, ge=2)
     shots: int = Field(5, ge=1)
     queries: int = Field(5, ge=1)
-    inner_steps: int = Field(4, ge=0)
+    inner_steps: int = Field(4, ge=0, le=1000)
     inner_lr: float = Field(0.1, gt=0)
     meta_lr: float = Field(1e-3, gt=0)
     first_order: bool = False

@@ -263,7 +263,13 @@ def preprocess(sources: dict[str, Path], resize: Resize = "pil-bilinear") -> Omn
                 raise StateError(
                     f"{name}/{alphabet}/{character}: {len(files)} images, expected {DRAWERS}"
                 )
-            images.append(np.stack([_png_to_array(b, resize) for _, b in sorted(files)]))
+            try:
+                images.append(np.stack([_png_to_array(b, resize) for _, b in sorted(files)]))
+            except OSError as exc:  # PIL's UnidentifiedImageError among them
+                raise StateError(
+                    f"{name}/{alphabet}/{character}: an image does not decode ({exc}); "
+                    "extract the dataset again from its zips"
+                ) from None
             alphabets.append(alphabet)
             characters.append(character)
             background.append(name == "images_background")

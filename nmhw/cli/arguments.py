@@ -14,33 +14,17 @@ import argparse
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
-
+from nmhw.devices import usable_device
 from nmhw.errors import StateError
 from nmhw.io import check_writable
 
 
 def DEVICE(text: str) -> str:  # noqa: N802 (a constant-like argparse type, as SEED and THREADS)
-    """A torch device this machine has: ``cpu``, ``cuda``/``cuda:N`` with CUDA, ``mps``."""
+    """A torch device this machine has (:func:`nmhw.devices.usable_device`)."""
     try:
-        device = torch.device(text)
-    except (RuntimeError, ValueError):
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a torch device; give cpu, cuda or cuda:N"
-        ) from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise argparse.ArgumentTypeError(
-            f"{text}: this machine has no usable CUDA GPU (torch {torch.__version__}); give cpu"
-        )
-    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
-        raise argparse.ArgumentTypeError(
-            f"{text}: this machine has {torch.cuda.device_count()} CUDA device(s)"
-        )
-    if device.type == "mps" and not torch.backends.mps.is_available():
-        raise argparse.ArgumentTypeError(f"{text}: this machine has no usable MPS device")
-    if device.type not in ("cpu", "cuda", "mps"):
-        raise argparse.ArgumentTypeError(f"{text}: computing needs cpu, cuda or mps")
-    return text
+        return usable_device(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def output_file(what: str, example: str) -> Callable[[str], Path]:

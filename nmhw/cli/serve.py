@@ -13,7 +13,7 @@ import signal
 
 import torch
 
-from nmhw.cli.numbers import MAX_CORES, SEED, count, integer, positive_number
+from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer, positive_number
 from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
 from nmhw.errors import ConfigError
@@ -22,6 +22,9 @@ from nmhw.remote.hosting import HostedCores
 from nmhw.remote.keys import new_token, read_token_file
 from nmhw.remote.protocol import DEFAULT_MAX_MESSAGE_BYTES
 from nmhw.remote.server import DEFAULT_BUSY_POLL_US, CoreServer, is_loopback
+
+MAX_WORKERS = 256
+"""The most request-handling threads a server starts (each holds a socket and a stack)."""
 
 DEFAULT_PORT = 5555
 MAX_MESSAGE_MIB = float(1 << 20)
@@ -68,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)",
     )
-    p.add_argument("--workers", type=int, default=4, help="request-handling threads")
+    p.add_argument("--workers", type=count(MAX_WORKERS), default=4, help="request-handling threads")
     p.add_argument(
         "--busy-poll-us",
         type=float,
@@ -80,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--threads",
-        type=int,
+        type=THREADS,
         default=1,
         help="torch threads per operation (default 1: concurrent requests already use the cores)",
     )
@@ -99,8 +102,6 @@ def run(args: argparse.Namespace) -> int:
             f"--seed {args.seed} gives core {args.cores - 1} seed {args.seed + args.cores - 1}, "
             f"past the largest, 2**63 - 1: give a seed below {SEED_LIMIT - args.cores + 1}"
         )
-    if args.threads < 1:
-        raise ConfigError("--threads must be at least 1")
     torch.set_num_threads(args.threads)
     backend, options = BackendSpec.parse(args.backend)
     config = backend_config(args, options)

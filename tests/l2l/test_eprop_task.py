@@ -32,6 +32,8 @@ def test_hann_smoothing_preserves_constants_away_from_the_start_and_starts_from_
 def test_a_window_longer_than_the_run_is_a_clear_error(tmp_path, capsys):
     with pytest.raises(ValueError, match="hann_length 120 steps.*longer than a run"):
         TaskConfig(steps=30)
+    with pytest.raises(ValueError, match="less than or equal to 1000"):  # no safe targets
+        TaskConfig(steps=1001)
     args = ["eprop", "train", "--run-dir", str(tmp_path), "--steps", "30", "--no-progress"]
     assert main(args) != 0
     assert "give at least 120 steps" in capsys.readouterr().err
