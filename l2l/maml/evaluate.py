@@ -43,6 +43,8 @@ from nmhw.registry import BackendSpec
 log = get_logger(__name__)
 
 HEAD = "head"
+TEST_WAYS = 5
+"""Classes per test task (SPEC §3), whatever a checkpoint was trained on."""
 CALIBRATION_SEED = 20_000
 
 
@@ -285,11 +287,11 @@ def omniglot_test_tasks(
     resize: Resize = "pil-bilinear",
     draw: str = "distinct",
 ) -> tuple[TaskBatch, torch.Tensor]:
-    """``tasks`` unrotated 5-way 5-shot tasks of the test alphabets, drawn by ``draw``
-    (``omniglot.tasks.DRAWS``), and a calibration batch of training-split images
+    """``tasks`` unrotated ``TEST_WAYS``-way 5-shot tasks of the test alphabets, drawn by
+    ``draw`` (``omniglot.tasks.DRAWS``), and a calibration batch of training-split images
     (100, 1, 28, 28)."""
     train, test = split_classes(load_omniglot(data_dir, resize=resize), split)
-    batch = TaskSampler(test, seed=seed, draw=draw).sample(tasks)
+    batch = TaskSampler(test, ways=TEST_WAYS, seed=seed, draw=draw).sample(tasks)
     calibration = TaskSampler(train, seed=CALIBRATION_SEED).sample(4).support_x.flatten(0, 1)
     return batch, calibration
 
@@ -318,6 +320,11 @@ def evaluate_checkpoint(
     backend, options = BackendSpec.parse(backend)
     backend_config = {**options, **(backend_config or {})}
     meta = load_meta_trained(checkpoint)
+    if meta.config["ways"] != TEST_WAYS:
+        raise ConfigError(
+            f"{meta.path} was meta-trained on {meta.config['ways']}-way tasks; the test draws "
+            f"{TEST_WAYS}-way ones (SPEC §3): evaluate a checkpoint trained with --ways {TEST_WAYS}"
+        )
     batch, calibration = omniglot_test_tasks(
         tasks,
         seed=seed,

@@ -242,3 +242,14 @@ def test_initializing_from_another_network_says_what_differs():
         MetaTrainer(_tiny(iterations=0), _images()).initialize_from(source.state_dict(), "x.pt")
     with pytest.raises(StateError, match="not a MAML checkpoint"):
         MetaTrainer(_tiny(iterations=0), _images()).initialize_from({"format": "other"}, "x.pt")
+
+
+def test_a_checkpoint_of_other_ways_is_refused_before_the_test_tasks_are_drawn(tmp_path):
+    from l2l.maml.evaluate import evaluate_checkpoint
+    from nmhw.io import save_state
+
+    path = save_state(
+        MetaTrainer(_tiny(iterations=0, ways=3), _images()).state_dict(), tmp_path / "c.pt"
+    )
+    with pytest.raises(ConfigError, match="meta-trained on 3-way tasks.*--ways 5"):
+        evaluate_checkpoint(path, data_dir=tmp_path / "no-omniglot-here")
