@@ -27,7 +27,8 @@ from l2l.drift.runs import ABLATIONS, Results, checkpoint_digest, plan, run_miss
 from l2l.eprop.checkpoint import BUNDLED
 from l2l.eprop.tables import study_cells
 from l2l.maml.evaluate import bundled_checkpoint
-from l2l.reporting import quoted_benchmark
+from l2l.reporting import quoted_benchmark, saved_numbers
+from nmhw.errors import StateError
 from nmhw.io import atomic_write_bytes
 from nmhw.registry import BackendSpec
 
@@ -271,7 +272,15 @@ def write_report(
     maml = [Path(p) for p in (maml_checkpoints or map(bundled_checkpoint, DEFAULT_MAML_MODELS))]
     eprop = Path(eprop_checkpoint or BUNDLED)
     digests = {p: checkpoint_digest(p) for p in [*maml, eprop]}
-    saved = json.loads(results_path.read_text())["runs"] if reuse and results_path.is_file() else {}
+    saved = (
+        saved_numbers(results_path, dict, "delete it or drop --reuse").get("runs", {})
+        if reuse and results_path.is_file()
+        else {}
+    )
+    if not isinstance(saved, dict) or not all(isinstance(r, dict) for r in saved.values()):
+        raise StateError(
+            f"{results_path}: its runs are not the saved runs; delete it or drop --reuse"
+        )
     results = Results(ages, backend, tasks, trajectories, maml_seed, eprop_seed, digests)
     runs = plan(maml, eprop, ages, BackendSpec.parse(backend)[0])
     run_missing(runs, results, saved, results_path, data_dir)

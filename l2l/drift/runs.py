@@ -14,6 +14,7 @@ from typing import Any
 
 from l2l.drift import AGES_S
 from l2l.maml.evaluate import evaluate_checkpoint
+from nmhw.errors import StateError
 from nmhw.io import atomic_write_bytes
 from nmhw.logs import get_logger
 
@@ -97,6 +98,8 @@ def shown(path: Path) -> Path:
 
 def checkpoint_digest(path: Path) -> str:
     """What a run knows its checkpoint by: a replaced checkpoint is run again."""
+    if not path.is_file():
+        raise StateError(f"{path}: no such checkpoint file")
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 

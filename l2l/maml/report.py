@@ -23,7 +23,7 @@ from l2l.maml.evaluate import BUNDLED_MODELS, bundled_checkpoint, evaluate_check
 from l2l.maml.figures import plot_accuracy, plot_histograms, plot_training
 from l2l.maml.result import EvaluationResult
 from l2l.maml.train import model_label, read_maml_checkpoint
-from l2l.reporting import percent_interval, quoted_benchmark
+from l2l.reporting import percent_interval, quoted_benchmark, saved_numbers
 from l2l.training import command_history, format_command
 from nmhw.io import atomic_write_bytes
 from nmhw.registry import BackendSpec, available_backends
@@ -98,7 +98,7 @@ def replot(out: str | os.PathLike[str] = "docs/results-maml.md") -> list[Path]:
     """Redraw the figures drawn from the report's saved numbers (accuracy, head histograms)
     from ``out``'s JSON, without evaluating anything."""
     out = Path(out)
-    raw = json.loads(out.with_suffix(".json").read_text())
+    raw = saved_numbers(out.with_suffix(".json"), list, "rerun the report without --replot")
     results = {label: rows for label, rows in raw.items() if label not in ("more_tasks", "authors")}
     figures = out.parent / "figures"
     figures.mkdir(parents=True, exist_ok=True)
