@@ -44,6 +44,7 @@ from l2l.training import (
     progress_reporter,
     shard,
 )
+from nmhw.errors import ConfigError
 from nmhw.io import remove_orphans
 from nmhw.logs import get_logger
 from nmhw.precision import native_bf16
@@ -137,6 +138,11 @@ def train(
         state, source = read_checkpoint(checkpointer.path), str(checkpointer.path)
     elif init_from is not None:
         state, source = read_checkpoint(init_from), str(init_from)
+        if state["iteration"] >= config.iterations:
+            raise ConfigError(
+                f"{init_from} is at iteration {state['iteration']:,} already: give --iterations "
+                f"above it to train from there"
+            )
     else:
         state, source = _initial_state(config), None
     if source and state.get("config", {}).get("task") != config.task.model_dump():

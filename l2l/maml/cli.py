@@ -206,6 +206,13 @@ def run_train(args: argparse.Namespace) -> int:
     out = args.out or Path(f"runs/maml-{given.get('bits', 32)}bit")
     ctx = init_distributed(args.device)
     checkpointer = Checkpointer(out / "checkpoint.pt", ctx)  # OUT writable, before any work
+    if args.resume is not None and not args.resume.is_file():
+        raise FileNotFoundError(
+            f"--resume {args.resume}: no such checkpoint file (without --resume a run resumes "
+            f"{checkpointer.path} when it exists)"
+        )
+    if args.resume is not None and args.init_from is not None:
+        raise ValueError("--resume continues a run, --init-from starts one: give one of them")
     resume = args.resume or checkpointer.path
     state = read_maml_checkpoint(resume) if resume.is_file() else None
     source = None

@@ -350,3 +350,16 @@ def test_train_into_a_run_dir_that_is_a_file_fails_before_any_work(tmp_path, cap
     args = ["eprop", "train", "--run-dir", str(tmp_path / "run"), "--iterations", "100000"]
     assert main([*args, "--no-progress"]) == 1
     assert "is not a writable directory" in capsys.readouterr().err
+
+
+def test_starting_from_a_checkpoint_past_the_iterations_asked_is_a_clear_error(tmp_path):
+    from nmhw.errors import ConfigError
+
+    train(TrainConfig(iterations=1, batch=2, task=SHORT), tmp_path / "a")
+    with pytest.raises(ConfigError, match="at iteration 1 already: give --iterations above it"):
+        train(
+            TrainConfig(iterations=1, batch=2, task=SHORT),
+            tmp_path / "b",
+            init_from=tmp_path / "a" / "checkpoint.pt",
+        )
+    assert not (tmp_path / "b" / "checkpoint.pt").exists()
