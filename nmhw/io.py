@@ -11,6 +11,7 @@ from __future__ import annotations
 import glob
 import io
 import os
+import pickle
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,13 @@ def load_state(path: str | os.PathLike[str]) -> Any:
         raise StateError(f"{path}: the file is empty")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:  # torch's advice, weights_only=False, would run code
+        detail = str(exc).split("WeightsUnpickler error:")[-1].strip().splitlines()[0]
+        raise StateError(
+            f"{path}: not a readable nmhw state file ({detail}); nmhw reads only tensors and "
+            "plain values and never unpickles code (the authors' released pickles are read by "
+            "`l2l eprop import` and `l2l maml import`)"
+        ) from None
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise StateError(f"{path}: not a readable nmhw state file ({first})") from None

@@ -71,3 +71,14 @@ def test_a_write_killed_midway_leaves_a_temp_file_that_the_owner_removes_at_star
     (state_dir / ".core-0.pt.keep").write_text("")  # not a temp file of ours: left alone
     assert HostedCores([nmhw.create_core("ideal")], state_dir=state_dir).restore() == []
     assert [p.name for p in state_dir.iterdir()] == [".core-0.pt.keep"]
+
+
+def test_a_file_torch_would_need_to_unpickle_is_refused_without_torchs_advice(tmp_path):
+    import pickle
+
+    (tmp_path / "bytes.pt").write_bytes(bytes(range(256)) * 4)
+    (tmp_path / "code.pkl").write_bytes(pickle.dumps(os.getcwd))  # a global: would run code
+    for name in ("bytes.pt", "code.pkl"):
+        with pytest.raises(nmhw.errors.StateError, match="never unpickles code") as refused:
+            io.load_state(tmp_path / name)
+        assert "weights_only" not in str(refused.value)
