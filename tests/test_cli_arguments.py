@@ -7,7 +7,7 @@ import torch
 
 from l2l.cli import main
 from l2l.eprop.checkpoint import BUNDLED
-from nmhw.cli.arguments import DEVICE, output_file
+from nmhw.cli.arguments import DEVICE, INPUT_FILE, output_file
 
 
 def test_a_device_this_machine_lacks_is_refused(monkeypatch):
@@ -63,3 +63,14 @@ def test_serve_refuses_thread_counts_it_cannot_start(option, capsys):
     with pytest.raises(SystemExit) as exit_:
         nmhw_main(["serve", "--backend", "ideal", *option])
     assert exit_.value.code == 2 and option[0] in capsys.readouterr().err
+
+
+def test_an_input_file_must_exist_and_be_a_file(tmp_path):
+    (tmp_path / "bench.txt").write_text("batch 90: 1.6 s/it")
+    assert INPUT_FILE(str(tmp_path / "bench.txt")) == tmp_path / "bench.txt"
+    for text, reason in [
+        (str(tmp_path / "none.txt"), "no such file"),
+        (str(tmp_path), "a directory"),
+    ]:
+        with pytest.raises(argparse.ArgumentTypeError, match=reason):
+            INPUT_FILE(text)

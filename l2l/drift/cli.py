@@ -10,7 +10,7 @@ import torch
 from l2l.drift import AGES_S
 from l2l.eprop.task import MAX_TRAJECTORIES
 from l2l.omniglot.tasks import MAX_TASKS
-from nmhw.cli.arguments import output_file
+from nmhw.cli.arguments import INPUT_FILE, output_file
 from nmhw.cli.numbers import SEED, THREADS, count
 
 
@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="keep the runs already in the page's JSON (same settings and checkpoint)",
     )
     r.add_argument(
-        "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_drift.py"
+        "--benchmark", type=INPUT_FILE, help="quote this saved output of benchmarks/bench_drift.py"
     )
     r.add_argument("--threads", type=THREADS)
     r.set_defaults(func=run_report)

@@ -11,7 +11,7 @@ from l2l.drift import add_age_options
 from l2l.eprop.checkpoint import RECIPE_FIELDS
 from l2l.eprop.evaluate import GATE_TRAJECTORIES
 from l2l.eprop.task import MAX_TRAJECTORIES
-from nmhw.cli.arguments import DEVICE, output_file
+from nmhw.cli.arguments import DEVICE, INPUT_FILE, output_file
 from nmhw.cli.numbers import SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config
 
@@ -188,7 +188,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=output_file("the report", "results-eprop.md"),
         default="docs/results-eprop.md",
     )
-    report.add_argument("--benchmark", help="quote this saved output of benchmarks/bench_eprop.py")
+    report.add_argument(
+        "--benchmark", type=INPUT_FILE, help="quote this saved output of benchmarks/bench_eprop.py"
+    )
     report.add_argument(
         "--study",
         help="also evaluate the study-schedule run's checkpoint (runs/eprop-study/checkpoint.pt)",
@@ -204,9 +206,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     report.add_argument(
         "--authors-code",
+        type=INPUT_FILE,
         help="quote this saved output of benchmarks/eprop_authors_code.py compare",
     )
-    report.add_argument("--recipes", help="quote this saved output of benchmarks/eprop_recipes.py")
+    report.add_argument(
+        "--recipes", type=INPUT_FILE, help="quote this saved output of benchmarks/eprop_recipes.py"
+    )
     _common(report)
     report.set_defaults(func=_report)
 
@@ -322,9 +327,16 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from l2l.eprop.evaluate import evaluate, format_result
+    from l2l.eprop.evaluate import SOFTWARE, evaluate, format_result
 
     _threads(args)
+    if args.backend == SOFTWARE and (
+        args.drift_s or not args.drift_correct or backend_config(args, {})
+    ):
+        raise ValueError(
+            "--backend software runs no chip: drop the chip's options (--drift-s, "
+            "--no-drift-correct, --backend-option), or name a backend such as pcm"
+        )
     result = evaluate(
         args.backend,
         checkpoint=args.checkpoint,

@@ -13,7 +13,7 @@ from l2l.maml.quantize import ROUNDINGS
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS, MAX_TASKS
 from nmhw.cli.app import json_text
-from nmhw.cli.arguments import DEVICE, output_file
+from nmhw.cli.arguments import DEVICE, INPUT_FILE, output_file
 from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.logs import get_logger
@@ -165,7 +165,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--data-dir", type=Path, help=DATA_DIR_HELP)
     r.add_argument("--threads", type=THREADS)
     r.add_argument(
-        "--benchmark", type=Path, help="quote this saved output of benchmarks/bench_maml.py"
+        "--benchmark", type=INPUT_FILE, help="quote this saved output of benchmarks/bench_maml.py"
     )
     r.add_argument(
         "--authors",

@@ -1,8 +1,8 @@
-"""Argparse types for a torch device and an output file, checked before any work is done.
+"""Argparse types for a torch device, an output file and an input file, checked before any work.
 
-A ``--device cuda`` on a machine without CUDA, or an ``--output`` that is empty, a directory or
-unwritable, is then the option's one-line usage error, not a traceback after minutes of work
-(nor, for an empty path, a silent write to some default)::
+A ``--device cuda`` on a machine without CUDA, an ``--output`` that is empty, a directory or
+unwritable, or an input file that is missing, is then the option's one-line usage error, not a
+traceback after minutes of work (nor, for an empty path, a silent write to some default)::
 
     p.add_argument("--device", type=DEVICE, default="cpu")
     p.add_argument("--output", type=output_file("the report", "results.md"))
@@ -41,3 +41,13 @@ def output_file(what: str, example: str) -> Callable[[str], Path]:
 
     parse.__name__ = "output file"
     return parse
+
+
+def INPUT_FILE(text: str) -> Path:  # noqa: N802 (a constant-like argparse type, as DEVICE)
+    """An existing file to read (a saved benchmark output, say), checked before any work."""
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(
+            f"{text}: {'a directory' if path.is_dir() else 'no such file'}; give a file"
+        )
+    return path

@@ -118,6 +118,11 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
                 f"--calibration {args.calibration}: "
                 "expected a floating-point tensor of model inputs"
             )
+        if data.shape[0] == 0:
+            raise ConfigError(
+                f"--calibration {args.calibration}: holds no inputs (shape "
+                f"{tuple(data.shape)}); save at least one sample along the first dimension"
+            )
         if not bool(torch.isfinite(data).all()):
             raise ConfigError(
                 f"--calibration {args.calibration}: the inputs contain NaN or infinite values"

@@ -100,6 +100,13 @@ def test_calibration_file_and_more_cores(capsys, tmp_path):
     assert report["cores_available"] == 4 and report["devices_total"] == 342_720
 
 
+def test_an_empty_calibration_file_is_refused_rather_than_verified_as_perfect(capsys, tmp_path):
+    data = tmp_path / "inputs.pt"
+    torch.save(torch.rand(0, 1, 28, 28), data)
+    error = run_error(capsys, "--model", FACTORY, "--calibration", str(data), "--backend", "ideal")
+    assert "holds no inputs (shape (0, 1, 28, 28))" in error
+
+
 @pytest.mark.parametrize("flag", [(), ("--no-output-calibration",)], ids=["calibrated", "fixed"])
 def test_output_gains_are_calibrated_unless_asked_not_to(capsys, tmp_path, flag):
     from nmhw.io import load_state

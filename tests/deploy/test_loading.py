@@ -144,14 +144,18 @@ def test_a_decompression_bomb_is_refused_unread(exported, tmp_path, monkeypatch)
         load_model(bomb)
 
 
+# The peak is VmHWM, which exec resets: ru_maxrss survives exec and would count the forked
+# pytest process (over 1 GB late in a full run).
 REFUSE_IN_A_PROCESS = """
-import resource, sys, time
+import re, sys, time
 from nmhw.deploy import ModelLoadError, load_model
 start = time.monotonic()
 try:
     load_model(sys.argv[1])
 except ModelLoadError as exc:
-    print(time.monotonic() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, exc)
+    status = open("/proc/self/status").read()
+    peak_kib = re.search(r"VmHWM:\\s+(\\d+) kB", status).group(1)
+    print(time.monotonic() - start, peak_kib, exc)
 """
 
 

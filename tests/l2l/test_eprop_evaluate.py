@@ -100,6 +100,15 @@ def test_backend_spec_carries_options(checkpoint):
     torch.testing.assert_close(same.omega_after, spec.omega_after)
 
 
+@pytest.mark.parametrize(
+    "option", [["--drift-s", "60"], ["--no-drift-correct"], ["--backend-option", "seed=3"]]
+)
+def test_chip_options_without_a_chip_are_refused(checkpoint, option, capsys):
+    args = ["eprop", "evaluate", "--backend", "software", "--checkpoint", str(checkpoint)]
+    assert main([*args, *option]) == 1
+    assert "--backend software runs no chip" in capsys.readouterr().err
+
+
 def test_unknown_backend_is_a_clear_error(checkpoint):
     with pytest.raises(NmhwError, match="nope"):
         evaluate("nope", checkpoint=checkpoint, trajectories=1)
