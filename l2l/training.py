@@ -25,7 +25,7 @@ import torch
 import torch.distributed as dist
 from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
 
-from nmhw.errors import StateError, validation_summary
+from nmhw.errors import PickleRefused, StateError, validation_summary
 from nmhw.io import check_writable, load_state, remove_orphans, save_state
 from nmhw.logs import get_logger
 
@@ -165,6 +165,15 @@ def recorded(*keys: str) -> BeforeValidator:
         return config
 
     return BeforeValidator(check)
+
+
+def load_checkpoint_file(path: str | os.PathLike[str], importer: str) -> Any:
+    """:func:`nmhw.io.load_state`, naming ``importer`` (the command that reads the authors'
+    released pickles) when the file is a pickle nmhw refuses."""
+    try:
+        return load_state(path)
+    except PickleRefused as exc:
+        raise StateError(f"{exc}; the authors' released pickles are read by `{importer}`") from None
 
 
 class Checkpointer:

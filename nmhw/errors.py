@@ -28,6 +28,11 @@ class StateError(NmhwError):
     """A saved state is unreadable, corrupt or belongs to another kind of core."""
 
 
+class PickleRefused(StateError):
+    """A file that only unpickling code could read: nmhw never does (callers may add which
+    command reads such a file safely)."""
+
+
 class ConfigError(NmhwError, ValueError):
     """A configuration value is invalid; the message lists which and why."""
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from nmhw.errors import StateError
+from nmhw.errors import PickleRefused, StateError
 
 # The umask is read once, at import: reading it means setting it, which would race with other
 # threads creating files (the remote server saves core states from several worker threads).
@@ -102,10 +102,9 @@ def load_state(path: str | os.PathLike[str]) -> Any:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:  # torch's advice, weights_only=False, would run code
         detail = str(exc).split("WeightsUnpickler error:")[-1].strip().splitlines()[0]
-        raise StateError(
+        raise PickleRefused(
             f"{path}: not a readable nmhw state file ({detail}); nmhw reads only tensors and "
-            "plain values and never unpickles code (the authors' released pickles are read by "
-            "`l2l eprop import` and `l2l maml import`)"
+            "plain values and never unpickles code"
         ) from None
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -277,7 +277,7 @@ def write_report(
         if reuse and results_path.is_file()
         else {}
     )
-    if not isinstance(saved, dict) or not all(isinstance(r, dict) for r in saved.values()):
+    if not all(isinstance(r, dict) for r in saved.values()):
         raise StateError(
             f"{results_path}: its runs are not the saved runs; delete it or drop --reuse"
         )

@@ -19,9 +19,15 @@ from pydantic import BaseModel, Field
 
 from l2l.eprop.config import TrainConfig
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
-from l2l.training import CHECKPOINT_SCHEMA, check_checkpoint, load_weights, recorded
+from l2l.training import (
+    CHECKPOINT_SCHEMA,
+    check_checkpoint,
+    load_checkpoint_file,
+    load_weights,
+    recorded,
+)
 from nmhw.errors import StateError
-from nmhw.io import atomic_write_bytes, load_state, save_state
+from nmhw.io import atomic_write_bytes, save_state
 
 FORMAT = "l2l.eprop.checkpoint/1"
 BUNDLED = Path(__file__).resolve().parent.parent / "checkpoints" / "eprop_binary.pt"
@@ -94,7 +100,7 @@ def stored(state: dict[str, Any]) -> dict[str, Any]:
 
 def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The checkpoint or bundle at ``path``, its fields checked once here for every command."""
-    state = load_state(path)
+    state = load_checkpoint_file(path, "l2l eprop import")
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise StateError(f"{path}: not an e-prop checkpoint (expected format {FORMAT})")
     if isinstance(history := state.get("history"), dict):  # files from before: lists already

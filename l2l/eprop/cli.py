@@ -169,7 +169,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     evaluate.set_defaults(func=_evaluate)
 
     report = commands.add_parser("report", help="write docs/results-eprop.md and its figures")
-    report.add_argument("--checkpoint", help="checkpoint or bundle (default: the bundled one)")
+    report.add_argument(
+        "--checkpoint", type=INPUT_FILE, help="checkpoint or bundle (default: the bundled one)"
+    )
     report.add_argument(
         "--backends",
         nargs="+",
@@ -193,10 +195,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     report.add_argument(
         "--study",
+        type=INPUT_FILE,
         help="also evaluate the study-schedule run's checkpoint (runs/eprop-study/checkpoint.pt)",
     )
     report.add_argument(
-        "--authors", help="also evaluate this bundle of the authors' weights (l2l eprop import)"
+        "--authors",
+        type=INPUT_FILE,
+        help="also evaluate this bundle of the authors' weights (l2l eprop import)",
     )
     report.add_argument(
         "--authors-trajectories",

@@ -136,7 +136,7 @@ def _joint_targets(
             return torch.cat(kept)
     raise ConfigError(
         "could not draw safe targets; the task settings leave almost no safe trajectory "
-        f"(steps {config.steps}: the study's runs have 250)"
+        f"(steps {config.steps}: the study's runs have 250, the authors' 249)"
     )
 
 

@@ -14,7 +14,7 @@ from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import DRAWS, MAX_TASKS
 from nmhw.cli.app import json_text
 from nmhw.cli.arguments import DEVICE, INPUT_FILE, output_file
-from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer
+from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer, positive_number
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
 from nmhw.logs import get_logger
 from nmhw.registry import BackendSpec
@@ -24,6 +24,8 @@ log = get_logger(__name__)
 CPU_TASK_CHUNK = 4
 """Tasks per conv-body call on CPU: the fastest in ``benchmarks/bench_maml.py`` on the dev machine
 (one call for the whole meta-batch overflows the cache; results are the same either way)."""
+WEEK_S = 7 * 86400.0
+"""The longest wait between checkpoints a run may ask for."""
 
 TRAIN_FIELDS = (
     "bits", "weight_noise", "iterations", "meta_batch", "ways", "shots", "queries", "inner_steps",
@@ -37,10 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     t = cmds.add_parser("train", help="meta-train (resumes from OUT/checkpoint.pt if present)")
     t.add_argument("--out", type=Path, help="run folder (default runs/maml-<bits>bit)")
-    t.add_argument(
-        "--resume", type=Path, help="start from this checkpoint instead of OUT/checkpoint.pt"
+    start = t.add_mutually_exclusive_group()  # --resume continues a run, --init-from starts one
+    start.add_argument(
+        "--resume", type=INPUT_FILE, help="start from this checkpoint instead of OUT/checkpoint.pt"
     )
-    t.add_argument(
+    start.add_argument(
         "--init-from",
         type=Path,
         help="a fresh run starts from this checkpoint's weights (fine-tuning; a 4-bit run from a "
@@ -67,7 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--seed", type=SEED)
     t.add_argument("--val-every", type=int, help="iterations between validations (250; 0 = never)")
     t.add_argument("--val-tasks", type=int)
-    t.add_argument("--checkpoint-every-s", type=float, default=180.0)
+    t.add_argument("--checkpoint-every-s", type=positive_number(WEEK_S), default=180.0)
     t.add_argument(
         "--device", type=DEVICE, default="cpu", help="cpu or cuda (cuda:LOCAL_RANK under torchrun)"
     )
@@ -206,13 +209,6 @@ def run_train(args: argparse.Namespace) -> int:
     out = args.out or Path(f"runs/maml-{given.get('bits', 32)}bit")
     ctx = init_distributed(args.device)
     checkpointer = Checkpointer(out / "checkpoint.pt", ctx)  # OUT writable, before any work
-    if args.resume is not None and not args.resume.is_file():
-        raise FileNotFoundError(
-            f"--resume {args.resume}: no such checkpoint file (without --resume a run resumes "
-            f"{checkpointer.path} when it exists)"
-        )
-    if args.resume is not None and args.init_from is not None:
-        raise ValueError("--resume continues a run, --init-from starts one: give one of them")
     resume = args.resume or checkpointer.path
     state = read_maml_checkpoint(resume) if resume.is_file() else None
     source = None

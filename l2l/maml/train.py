@@ -34,12 +34,12 @@ from l2l.training import (
     average_gradients,
     check_checkpoint,
     command_history,
+    load_checkpoint_file,
     progress_reporter,
     recorded,
     shard,
 )
 from nmhw.errors import ConfigError, StateError
-from nmhw.io import load_state
 from nmhw.logs import get_logger
 
 log = get_logger(__name__)
@@ -91,7 +91,7 @@ def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
 
 def read_maml_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The checkpoint at ``path``, checked (:func:`require_maml_checkpoint`)."""
-    return require_maml_checkpoint(load_state(path), str(path))
+    return require_maml_checkpoint(load_checkpoint_file(path, "l2l maml import"), str(path))
 
 
 def model_label(config: dict[str, Any]) -> str:

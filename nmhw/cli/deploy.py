@@ -17,6 +17,7 @@ import math
 import torch
 from rich.console import Console
 
+from nmhw.cli.arguments import INPUT_FILE, output_file
 from nmhw.cli.display import ProgressBars, print_report
 from nmhw.cli.numbers import MAX_CORES, SEED, count
 from nmhw.cli.options import add_backend_options, backend_config, deploy_flag_hints
@@ -26,7 +27,7 @@ from nmhw.deploy.calibration import DEFAULT_BATCH, default_batch
 from nmhw.deploy.loading import LoadedModel, exported_batch
 from nmhw.deploy.report import mapping_report
 from nmhw.errors import ConfigError
-from nmhw.io import check_writable, load_state
+from nmhw.io import load_state
 from nmhw.registry import BackendSpec
 
 MAX_BATCH_VALUES = 2**28
@@ -76,7 +77,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="shape of one input sample, for the default calibration batch",
     )
     p.add_argument(
-        "--calibration", metavar="FILE", help="a tensor of model inputs saved with torch.save"
+        "--calibration",
+        type=INPUT_FILE,
+        metavar="FILE",
+        help="a tensor of model inputs saved with torch.save",
     )
     p.add_argument(
         "--batch",
@@ -103,7 +107,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--verify", action="store_true", help="compare hardware and software outputs on a batch"
     )
     p.add_argument(
-        "--save", metavar="FILE", help="write the programmed chip state here (atomically)"
+        "--save",
+        type=output_file("the chip", "chip.pt"),
+        metavar="FILE",
+        help="write the programmed chip state here (atomically)",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=run)
@@ -169,8 +176,6 @@ def _batches(args: argparse.Namespace, loaded: LoadedModel) -> tuple[torch.Tenso
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.save:
-        check_writable(args.save, "--save")  # before any core is programmed
     torch.manual_seed(args.seed)  # a factory-built model's initialisation is reproducible too
     with deploy_flag_hints():
         loaded = load_model(args.model_file, factory=args.factory, trust_pickle=args.trust_pickle)
@@ -198,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         report = mapping_report(chip, verified)
         if args.save:
             chip.save(args.save)
-            report["saved"] = args.save
+            report["saved"] = str(args.save)
     finally:
         chip.close()
     if args.json:

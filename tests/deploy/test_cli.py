@@ -100,6 +100,12 @@ def test_calibration_file_and_more_cores(capsys, tmp_path):
     assert report["cores_available"] == 4 and report["devices_total"] == 342_720
 
 
+def test_an_empty_save_path_is_refused_before_any_core_is_programmed(capsys):
+    with pytest.raises(SystemExit):
+        main(["deploy", "--model", FACTORY, "--backend", "ideal", "--save", ""])
+    assert "--save: is empty; give the chip a file name" in capsys.readouterr().err
+
+
 def test_an_empty_calibration_file_is_refused_rather_than_verified_as_perfect(capsys, tmp_path):
     data = tmp_path / "inputs.pt"
     torch.save(torch.rand(0, 1, 28, 28), data)
@@ -256,9 +262,11 @@ def test_save_to_an_unwritable_path_is_refused_before_programming(
     (tmp_path / "file").write_text("")
     target = tmp_path if where == "directory" else tmp_path / "file" / "chip.pt"
     monkeypatch.setattr(deploy_cli, "deploy", lambda *a, **k: pytest.fail("cores were programmed"))
-    assert main(["deploy", str(exported), "--backend", "ideal", "--save", str(target)]) == 1
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and str(target) in err, err
+    with pytest.raises(SystemExit) as exit_:  # the option's usage error
+        main(["deploy", str(exported), "--backend", "ideal", "--save", str(target)])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exit_.value.code == 2 and last.startswith("nmhw deploy: error: argument --save: ")
+    assert str(target) in last
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
@@ -268,10 +276,11 @@ def test_a_save_path_the_file_system_refuses_is_one_line_before_deploying(
     """Before: ``/proc/x/y`` passed the permission check as root (``os.access``) and failed only
     when written, after every core had been programmed."""
     monkeypatch.setattr(deploy_cli, "deploy", lambda *a, **k: pytest.fail("cores were programmed"))
-    assert main(["deploy", str(exported), "--backend", "ideal", "--save", "/proc/x/y"]) == 1
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("nmhw deploy: error: cannot write /proc/x/y: /proc is not a writable")
+    with pytest.raises(SystemExit) as exit_:
+        main(["deploy", str(exported), "--backend", "ideal", "--save", "/proc/x/y"])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert exit_.value.code == 2
+    assert last.startswith("nmhw deploy: error: argument --save: cannot write /proc/x/y: /proc")
 
 
 def test_a_drawn_batch_too_large_for_memory_is_refused_before_drawing(capsys, exported):

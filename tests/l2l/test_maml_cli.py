@@ -100,11 +100,13 @@ def test_other_settings_on_resume_are_refused(run_dir, capsys):
 def test_a_resume_from_a_missing_checkpoint_does_not_start_afresh(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["maml", "train", "--out", str(out), "--no-progress", "--resume"]
-    assert main([*args, str(tmp_path / "typo.pt")]) == 1
-    assert "typo.pt: no such checkpoint file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, str(tmp_path / "typo.pt")])
+    assert "typo.pt: no such file" in capsys.readouterr().err
     (tmp_path / "a.pt").write_bytes(b"")
-    assert main([*args, str(tmp_path / "a.pt"), "--init-from", str(tmp_path / "a.pt")]) == 1
-    assert "give one of them" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, str(tmp_path / "a.pt"), "--init-from", str(tmp_path / "a.pt")])
+    assert "not allowed with argument" in capsys.readouterr().err
     assert not (out / "checkpoint.pt").exists()
 
 
