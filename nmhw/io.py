@@ -13,6 +13,7 @@ import io
 import os
 import pickle
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -99,7 +100,9 @@ def load_state(path: str | os.PathLike[str]) -> Any:
     if path.stat().st_size == 0:
         raise StateError(f"{path}: the file is empty")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch's note on a pickle's protocol, before refusing it
+            warnings.filterwarnings("ignore", "Detected pickle protocol", UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:  # torch's advice, weights_only=False, would run code
         detail = str(exc).split("WeightsUnpickler error:")[-1].strip().splitlines()[0]
         raise PickleRefused(
