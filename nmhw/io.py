@@ -2,8 +2,8 @@
 
 Everything nmhw saves (core states, deployed chips, checkpoints) is a tree of tensors and plain
 values written with ``torch.save`` to a temporary file beside the target, flushed, fsynced and
-renamed over it — a crash leaves the old file or the new one, never half of one. Loading uses
-``torch.load(weights_only=True)``, which refuses pickled code.
+renamed over it — a crash leaves the old file or the new one, never half of one. Loading takes
+only torch's zip archives, with ``torch.load(weights_only=True)``, which refuses pickled code.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import io
 import os
 import pickle
 import tempfile
-import warnings
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -99,15 +99,21 @@ def load_state(path: str | os.PathLike[str]) -> Any:
         raise StateError(f"{path}: no such file")
     if path.stat().st_size == 0:
         raise StateError(f"{path}: the file is empty")
+    if not zipfile.is_zipfile(path):  # save_state writes torch's zip archive; this is not one
+        with path.open("rb") as fh:
+            pickled = fh.read(1) == b"\x80"  # a pickle's PROTO opcode
+        if pickled:
+            raise PickleRefused(
+                f"{path}: a plain pickle, not a torch.save archive; nmhw reads only tensors and "
+                "plain values and never unpickles code"
+            )
+        raise StateError(f"{path}: not a readable nmhw state file (not a torch.save archive)")
     try:
-        with warnings.catch_warnings():  # torch's note on a pickle's protocol, before refusing it
-            warnings.filterwarnings("ignore", "Detected pickle protocol", UserWarning)
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:  # torch's advice, weights_only=False, would run code
-        detail = str(exc).split("WeightsUnpickler error:")[-1].strip().splitlines()[0]
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:  # torch's advice, weights_only=False, would run code
         raise PickleRefused(
-            f"{path}: not a readable nmhw state file ({detail}); nmhw reads only tensors and "
-            "plain values and never unpickles code"
+            f"{path}: pickles objects other than tensors and plain values; nmhw never unpickles "
+            "code"
         ) from None
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

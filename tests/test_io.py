@@ -76,9 +76,16 @@ def test_a_write_killed_midway_leaves_a_temp_file_that_the_owner_removes_at_star
 def test_a_file_torch_would_need_to_unpickle_is_refused_without_torchs_advice(tmp_path):
     import pickle
 
+    import torch
+
+    (tmp_path / "code.pkl").write_bytes(pickle.dumps(os.getcwd))  # a plain pickle of a global
+    torch.save({"run": os.getcwd}, tmp_path / "code.pt")  # a torch archive that pickles one
     (tmp_path / "bytes.pt").write_bytes(bytes(range(256)) * 4)
-    (tmp_path / "code.pkl").write_bytes(pickle.dumps(os.getcwd))  # a global: would run code
-    for name in ("bytes.pt", "code.pkl"):
-        with pytest.raises(nmhw.errors.StateError, match="never unpickles code") as refused:
+    for name, error, reason in [
+        ("code.pkl", nmhw.errors.PickleRefused, "a plain pickle.*never unpickles code"),
+        ("code.pt", nmhw.errors.PickleRefused, "pickles objects other than.*never unpickles"),
+        ("bytes.pt", nmhw.errors.StateError, "not a torch.save archive"),
+    ]:
+        with pytest.raises(error, match=reason) as refused:
             io.load_state(tmp_path / name)
         assert "weights_only" not in str(refused.value)

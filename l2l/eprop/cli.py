@@ -335,9 +335,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     from l2l.eprop.evaluate import SOFTWARE, evaluate, format_result
 
     _threads(args)
-    if args.backend == SOFTWARE and (
-        args.drift_s or not args.drift_correct or backend_config(args, {})
-    ):
+    chip_options = backend_config(args, {})
+    if args.backend == SOFTWARE and (args.drift_s or not args.drift_correct or chip_options):
         raise ValueError(
             "--backend software runs no chip: drop the chip's options (--drift-s, "
             "--no-drift-correct, --backend-option), or name a backend such as pcm"
@@ -348,7 +347,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         trajectories=args.trajectories,
         seed=args.seed,
         device=args.device,
-        backend_config=backend_config(args, {}),
+        backend_config=chip_options,
         drift_s=args.drift_s,
         drift_correct=args.drift_correct,
     )
