@@ -33,10 +33,10 @@ log = get_logger(__name__)
 SOFTWARE = "software"
 LAYER = "synapses"
 FIRST_RUNS = ("chip", "software")
+"""Where the run the update is computed from takes place (``evaluate``'s ``first_run``)."""
 GATE_TRAJECTORIES = 256
 """Held-out targets (seed 1234) on which a run's best weights must beat the bundle to replace
 it: on 16 the standard error of a mean is as large as the differences between candidates."""
-"""Where the run the update is computed from takes place (``evaluate``'s ``first_run``)."""
 
 
 @dataclass

@@ -17,7 +17,7 @@ import torch
 from l2l.eprop.checkpoint import BUNDLED, commands_of, read_checkpoint
 from l2l.eprop.evaluate import GATE_TRAJECTORIES, SOFTWARE, EvaluationResult, evaluate
 from l2l.eprop.figures import write_figures
-from l2l.eprop.tables import goal_lines, results_table
+from l2l.eprop.tables import GOAL, goal_lines, results_table
 from l2l.reporting import quoted_benchmark
 from l2l.training import command_history, format_command
 from nmhw import available_backends
@@ -122,6 +122,7 @@ def _study_section(
     state = read_checkpoint(study)
     config = state["config"]
     done = state["iteration"]
+    base, shoulder, cm = GOAL[SOFTWARE]
     return [
         "## The study-schedule run, in progress",
         "",
@@ -132,9 +133,13 @@ def _study_section(
             f"{trajectories} held-out targets as the bundle above: its latest weights, which "
             "swing between validations (the training figure). The weights or running average "
             "of lowest validation loss so far (`best.pt`, other targets) become the bundle "
-            "(`l2l eprop bundle --best`) when they beat it in software on ω base, ω shoulder and "
-            f"end effector alike on {GATE_TRAJECTORIES} held-out targets (`l2l eprop evaluate "
-            f"--trajectories {GATE_TRAJECTORIES} --seed 1234`, this report's defaults)."
+            "(`l2l eprop bundle --best`) when, in software, they meet the goal (ω base ≤ "
+            f"{base} and shoulder ≤ {shoulder} rad/s, end effector ≤ {cm} cm) and beat it on "
+            "both joints' ω, on "
+            f"{GATE_TRAJECTORIES} held-out targets (`l2l eprop evaluate --trajectories "
+            f"{GATE_TRAJECTORIES} --seed 1234`, this report's defaults) and on 1,024 others "
+            "(`--trajectories 1024 --seed 30000`), and then meet the goal once more on a fresh "
+            "1,024 (`--seed 40000`)."
         ),
         "",
         *results_table(_evaluate_all(study, backends, trajectories, seed, device)),

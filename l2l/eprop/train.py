@@ -31,7 +31,7 @@ from l2l.eprop.config import TrainConfig
 from l2l.eprop.evaluate import validation_scores
 from l2l.eprop.natural_eprop import meta_loss, run_episode
 from l2l.eprop.networks import LearningSignalGenerator, Trainee
-from l2l.eprop.task import TaskBatch, sample_tasks
+from l2l.eprop.task import TaskBatch, TaskConfig, sample_tasks
 from l2l.provenance import ImportedWeights
 from l2l.training import (
     Checkpointer,
@@ -117,6 +117,28 @@ def _validate(
     return losses
 
 
+def _check_task(
+    state: dict[str, Any], source: str | None, config: TrainConfig, resumed: bool
+) -> None:
+    """A resumed run keeps the task it trains on (another position code or trial length would
+    make its steps a mixture); weights trained from (``init_from``) may move to another."""
+    task = state.get("config", {}).get("task")
+    if source is None or task is None:
+        return
+    saved = TaskConfig.model_validate(task).model_dump()
+    wanted = config.task.model_dump()
+    if saved == wanted:
+        return
+    diff = {k: (saved[k], wanted[k]) for k in wanted if saved[k] != wanted[k]}
+    if resumed:
+        raise ConfigError(
+            f"{source} trains on other task settings (saved, requested): {diff}; a run keeps its "
+            "task: leave the options out to resume, or train another --run-dir with "
+            f"--init-from {source}"
+        )
+    log.warning("task_settings_differ", checkpoint=source, differ=diff)
+
+
 def train(
     config: TrainConfig,
     run_dir: str | os.PathLike[str],
@@ -145,8 +167,7 @@ def train(
             )
     else:
         state, source = _initial_state(config), None
-    if source and state.get("config", {}).get("task") != config.task.model_dump():
-        log.warning("task_settings_differ", checkpoint=source)
+    _check_task(state, source, config, resumed=checkpointer.exists())
     inherited = state.get("config", {}).get("imported_from")
     if config.imported_from is None and inherited is not None:  # fine-tuned released weights
         config = config.model_copy(
