@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from l2l.eprop import evaluate as eprop
+from l2l.eprop.checkpoint import BUNDLED, read_checkpoint
 from l2l.maml import evaluate as maml
 from nmhw.registry import BackendSpec
 
@@ -33,6 +34,8 @@ def run_demo(
     ``{"maml": {spec: result}, "eprop": {spec: summary}, "wall_s": seconds}``, each learner's
     runs in that order. ``on_run(learner, spec)`` is told of each run as it starts."""
     started = time.perf_counter()
+    maml.load_meta_trained(maml_checkpoint)  # a bad file fails now, not after the MAML half
+    read_checkpoint(eprop_checkpoint if eprop_checkpoint is not None else BUNDLED)
     results: dict[str, Any] = {"maml": {}, "eprop": {}}
     for spec in dict.fromkeys(["ideal", backend]):
         name, config = BackendSpec.parse(spec)

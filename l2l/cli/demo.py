@@ -19,6 +19,7 @@ from l2l.eprop.task import MAX_TRAJECTORIES
 from l2l.omniglot.data import DATA_DIR_HELP
 from l2l.omniglot.tasks import MAX_TASKS
 from nmhw.cli.app import json_text
+from nmhw.cli.arguments import INPUT_FILE
 from nmhw.cli.numbers import SEED, count
 
 STUDY_MAML_HW_STEP4 = "≈ software (98.0 % in the authors' code, 500 tasks)"
@@ -49,10 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument(
         "--maml-checkpoint",
+        type=INPUT_FILE,
         help="a MAML checkpoint (`l2l maml train` or `import`), not the bundled one",
     )
     p.add_argument(
         "--eprop-checkpoint",
+        type=INPUT_FILE,
         help="an e-prop checkpoint or bundle (`l2l eprop train` or `import`), not the bundled one",
     )
     p.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -196,6 +196,12 @@ def load_model(
         and state
         and all(isinstance(v, torch.Tensor) for v in state.values())
     ):
+        if isinstance(obj, Mapping) and isinstance(obj.get("format"), str):
+            raise ModelLoadError(
+                f"{path}: a saved {obj['format'][:40]!r} file, not a model (expected {KINDS}); "
+                "a chip saved with `nmhw deploy --save` is restored in Python with "
+                "nmhw.deploy.load_chip(path)"
+            )
         raise ModelLoadError(
             f"{path}: holds a {type(obj).__name__}, not a model or a state_dict (expected {KINDS})"
         )

@@ -224,6 +224,11 @@ def load_chip(
             )
     except BaseException as exc:
         close_cores(cores)
+        if isinstance(exc, ConfigError):  # a saved option this machine cannot honour
+            raise StateError(
+                f"{path}: the chip's saved backend options do not work here ({exc}); override "
+                "them: load_chip(path, ..., backend_config={'device': 'cpu'}, say)"
+            ) from None
         if isinstance(exc, (KeyError, TypeError, ValueError, RuntimeError)):
             raise StateError(
                 f"{path}: corrupt deployed-chip file ({type(exc).__name__}: {str(exc)[:200]})"

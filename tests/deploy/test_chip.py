@@ -166,6 +166,21 @@ def test_a_saved_chip_restores_its_inert_options_and_the_caller_gives_the_rest(t
     assert torch.equal(given(x), chip(x))
 
 
+def test_a_chip_saved_on_a_gpu_names_the_option_to_load_it_elsewhere(tmp_path):
+    """Before: "corrupt deployed-chip file" for cores saved on a GPU this machine lacks."""
+    from nmhw.io import load_state, save_state
+
+    model = nn.Linear(30, 10)
+    deploy(model, backend="quantized", cores=1).save(tmp_path / "chip.pt")
+    state = load_state(tmp_path / "chip.pt")
+    state["backend_config"] = {**state["backend_config"], "device": "meta"}
+    save_state(state, tmp_path / "elsewhere.pt")
+    with pytest.raises(StateError, match=r"options do not work here .*device.*backend_config="):
+        load_chip(tmp_path / "elsewhere.pt", model=model)
+    restored = load_chip(tmp_path / "elsewhere.pt", model=model, backend_config={"device": "cpu"})
+    assert restored.backend_config["device"] == "cpu"
+
+
 @pytest.mark.parametrize(
     ("seed", "cores", "match"),
     [(0, -3, "cores must be a positive integer, got -3"), (-1, 2, "seed must be None or")],

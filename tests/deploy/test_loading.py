@@ -83,6 +83,15 @@ def test_bad_files_give_one_line_errors(content, match, omniglot, tmp_path):
     assert "\n" not in str(info.value)
 
 
+def test_a_saved_chip_is_named_as_one_not_a_model(tmp_path):
+    """Before: "holds a dict, not a model or a state_dict" for `nmhw deploy chip.pt`."""
+    from nmhw.deploy import deploy
+
+    deploy(torch.nn.Linear(4, 2), backend="ideal", cores=1).save(tmp_path / "chip.pt")
+    with pytest.raises(ModelLoadError, match=r"saved 'nmhw.deploy/1' file, not a model.*load_chip"):
+        load_model(tmp_path / "chip.pt")
+
+
 def test_missing_file_and_foreign_zip(tmp_path):
     with pytest.raises(ModelLoadError, match="no such file"):
         load_model(tmp_path / "nope.pt2")

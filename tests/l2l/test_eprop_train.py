@@ -264,6 +264,24 @@ def test_cli_resume_keeps_the_run_settings(tmp_path):
     assert config["task"] == SHORT.model_dump()
 
 
+def test_a_resume_on_another_task_is_refused_but_init_from_may_move(tmp_path, capsys):
+    """Before: a logged warning, and the run went on with another code (issue 16's review)."""
+    run = tmp_path / "run"
+    train(TrainConfig(iterations=1, batch=1, task=SHORT), run)
+    args = ["eprop", "train", "--run-dir", str(run), "--no-progress", "--iterations", "2"]
+    assert main([*args, "--steps", "40"]) == 1
+    err = capsys.readouterr().err
+    assert "'steps': (30, 40)" in err and "--init-from" in err
+    assert read_checkpoint(run / "checkpoint.pt")["iteration"] == 1  # untouched
+    other = SHORT.model_copy(update={"steps": 40})
+    state = train(
+        TrainConfig(iterations=2, batch=1, task=other),
+        tmp_path / "b",
+        init_from=run / "checkpoint.pt",
+    )
+    assert state["config"]["task"]["steps"] == 40
+
+
 def test_lr_given_on_resume_is_the_rate_from_there_on(tmp_path):
     """--lr on a resume is not decayed again by the iterations already done (issue 16)."""
     run = tmp_path / "run"
