@@ -16,6 +16,7 @@ import json
 from collections.abc import Iterator
 from typing import Any
 
+from nmhw.cli.numbers import MAX_CORES
 from nmhw.deploy import DeployError
 from nmhw.errors import ConfigError
 from nmhw.registry import BackendSpec, local_backends, parse_backend_options
@@ -88,5 +89,11 @@ def deploy_flag_hints() -> Iterator[None]:
         if exc.fix is None or exc.fix[0] not in FLAGS:
             raise
         name, value = exc.fix
+        if name == "cores" and value > MAX_CORES:
+            raise type(exc)(
+                f"{exc} (more than the command line's --cores allows, {MAX_CORES}: deploy from "
+                "Python, or on cores with more rows and columns)",
+                exc.fix,
+            ) from None
         flag = FLAGS[name].format(value)
         raise type(exc)(f"{exc} (on the command line: {flag})", exc.fix) from None

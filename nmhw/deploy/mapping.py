@@ -228,9 +228,19 @@ def plan_mapping(
 
 
 def cores_needed(shapes: Sequence[tuple[str, int, int]], core: CoreDescription) -> int:
-    """The fewest cores like ``core`` onto which this placement fits ``shapes``."""
-    cells = sum(r * c for _, r, c in shapes)
-    n = max(1, math.ceil(cells / core.cells))
-    while _place(shapes, [core] * n) is None:
-        n += 1
-    return n
+    """The fewest cores like ``core`` onto which this placement fits ``shapes``: found by
+    doubling the step from the cells' lower bound, then bisecting (one core at a time took
+    20 s for a model needing thousands)."""
+
+    def fits(n: int) -> bool:
+        return _place(shapes, [core] * n) is not None
+
+    low = max(1, math.ceil(sum(r * c for _, r, c in shapes) / core.cells)) - 1  # never fits
+    step = 1
+    while not fits(low + step):
+        low, step = low + step, step * 2
+    high = low + step  # fits; everything up to low did not
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (low, middle) if fits(middle) else (middle, high)
+    return high

@@ -192,6 +192,10 @@ def test_unsupported_layer_too_large_and_nan(capsys, tmp_path):
         capsys, str(big), "--trust-pickle", "--backend", "ideal", "--save", str(save)
     )
     assert not save.exists()
+    small = "ideal:rows=32,cols=32"  # 1000 × 600 onto 32 × 32 cores: 32 × 19 of them
+    assert "needs 608 cores: deploy with cores=608 (more than the command line's --cores" in (
+        run_error(capsys, str(big), "--trust-pickle", "--backend", small)
+    )
     nan = tmp_path / "nan.pt"
     model = nn.Sequential(nn.Linear(4, 3))
     with torch.no_grad():

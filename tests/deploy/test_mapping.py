@@ -89,6 +89,24 @@ def test_placements_are_complete_and_disjoint(shapes):
             plan_mapping(shapes, [CORE] * (n - 1))
 
 
+@pytest.mark.parametrize("side", [48, 64, 100, 256])
+def test_the_bisected_core_count_is_the_fewest_that_fit(side):
+    """The count is bisected; here it is checked against trying one core count after another."""
+    core = CORE.model_copy(update={"rows": side, "cols": side})
+    shapes = [("a", 300, 70), ("b", 70, 300), ("c", 9, 9), ("d", 256, 200)]
+    fewest = next(n for n in itertools.count(1) if _fits(shapes, [core] * n))
+    assert fewest > 1
+    assert cores_needed(shapes, core) == fewest
+
+
+def _fits(shapes, cores):
+    try:
+        plan_mapping(shapes, cores)
+    except MappingError:
+        return False
+    return True
+
+
 def test_too_large_says_how_many_cores():
     with pytest.raises(MappingError, match=r"needs 2 cores: deploy with cores=2") as raised:
         plan_mapping(OMNIGLOT, [CORE])
