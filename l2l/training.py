@@ -149,9 +149,10 @@ def load_weights(module: torch.nn.Module, weights: Any, what: str) -> None:
     (``what`` says whose), not torch's multi-line ``RuntimeError``."""
     try:
         module.load_state_dict(weights)
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0]
-        raise StateError(f"{what} ({first})") from None
+    except RuntimeError as exc:  # "Error(s) in loading state_dict for X:" then one line each
+        lines = [line.strip() for line in str(exc).strip().splitlines()]
+        detail = "; ".join(lines[1:] or lines)
+        raise StateError(f"{what} ({detail[:400]})") from None
 
 
 def recorded(*keys: str) -> BeforeValidator:
@@ -184,6 +185,11 @@ class Checkpointer:
     ) -> None:
         self.path = Path(path)
         self.ctx = ctx
+        if self.path.is_dir():  # the run folder fixes the name: a file name cannot be the fix
+            raise StateError(
+                f"{self.path} is a directory where the run's checkpoint goes; move it away or "
+                "give another run folder"
+            )
         if ctx.is_main:  # a run that could not save must not start: it would lose its work
             check_writable(self.path, "the checkpoint")
         if ctx.is_main and (orphans := remove_orphans(self.path)):  # from a run killed mid-write

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from typing_extensions import Self
 
 from nmhw.constants import CORE_COLS, CORE_ROWS, DEVICES_PER_CELL, SEED_LIMIT
@@ -36,6 +36,11 @@ Region = slice | tuple[int, int] | None
 OUTPUT_GAIN_RANGE = (1e-6, 1e6)
 """Output gains allowed (``set_output_gain``): calibration picks 0.5 to 16; far beyond, the
 converters' steps underflow or overflow float32 and products become NaN."""
+
+
+MAX_CORE_CELLS = 4096 * 4096
+"""The most cells one core may have: 64 times the study's 256 × 256; 65,536 × 65,536 would ask
+16 GiB for each of its state tensors before anything says no."""
 
 
 class CoreConfig(BaseModel):
@@ -55,6 +60,15 @@ class CoreConfig(BaseModel):
     @classmethod
     def _a_device_this_machine_has(cls, device: str) -> str:
         return usable_device(device)
+
+    @model_validator(mode="after")
+    def _cells_a_simulation_can_hold(self) -> Self:
+        if self.rows * self.cols > MAX_CORE_CELLS:
+            raise ValueError(
+                f"a {self.rows} × {self.cols} core has more than {MAX_CORE_CELLS:,} cells "
+                "(4096 × 4096): deploy onto more cores instead"
+            )
+        return self
 
 
 class CoreDescription(BaseModel):

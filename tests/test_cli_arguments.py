@@ -23,6 +23,20 @@ def test_a_device_this_machine_lacks_is_refused(monkeypatch):
             DEVICE(text)
 
 
+def test_a_gpu_past_the_count_or_an_absent_mps_is_refused(monkeypatch):
+    """The branches a machine with one GPU, or a Mac without MPS, takes (none here)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert DEVICE("cuda") == "cuda" and DEVICE("cuda:0") == "cuda:0"
+    with pytest.raises(argparse.ArgumentTypeError, match="cuda:1: this machine has 1 CUDA"):
+        DEVICE("cuda:1")
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    with pytest.raises(argparse.ArgumentTypeError, match="mps: this machine has no usable MPS"):
+        DEVICE("mps")
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: True)
+    assert DEVICE("mps") == "mps"
+
+
 def test_an_output_file_must_be_a_writable_file_name(tmp_path):
     parse = output_file("the report", "results.md")
     assert parse(str(tmp_path / "new" / "page.md")) == tmp_path / "new" / "page.md"

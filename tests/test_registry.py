@@ -53,6 +53,9 @@ def test_create_core_validates_config():
         nmhw.create_core("quantized", weight_bits=1)
     with pytest.raises(nmhw.ConfigError, match="g_max_uS=25.0: not an option"):
         nmhw.create_core("ideal", g_max_uS=25.0)
+    with pytest.raises(nmhw.ConfigError, match="65536 × 65536 core has more than 16,777,216"):
+        nmhw.create_core("pcm", rows=65536, cols=65536)  # before: 16 GiB asked per tensor
+    assert nmhw.create_core("ideal", rows=1, cols=65536).shape == (1, 65536)
 
 
 def test_unknown_backend_lists_the_available_ones():

@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from l2l.models import NetworkConfig
 from l2l.omniglot.data import Resize
+from l2l.omniglot.tasks import MAX_TASKS
 from l2l.provenance import ImportedWeights
 
 
@@ -25,7 +26,7 @@ class TrainConfig(BaseModel):
         "(0: off)",
     )
     iterations: int = Field(30_000, ge=0)
-    meta_batch: int = Field(40, ge=1)
+    meta_batch: int = Field(40, ge=1, le=MAX_TASKS)
     ways: int = Field(5, ge=2)
     shots: int = Field(5, ge=1)
     queries: int = Field(5, ge=1)
@@ -37,7 +38,7 @@ class TrainConfig(BaseModel):
     split: Literal["background", "finn"] = "background"
     seed: int = 0
     val_every: int = Field(250, ge=0, description="iterations between validations (0: never)")
-    val_tasks: int = Field(100, ge=1)
+    val_tasks: int = Field(100, ge=1, le=MAX_TASKS)
     resize: Resize = Field(
         "pil-bilinear", description="how the 105 × 105 images become 28 × 28 (data.RESIZES)"
     )

@@ -84,8 +84,13 @@ def require_maml_checkpoint(state: Any, source: str) -> dict[str, Any]:
     """``state`` if it is a checkpoint written by ``l2l maml train`` or ``import``, else a
     one-line error naming what is wrong: every command checks a loaded checkpoint here."""
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise StateError(f"{source}: not a MAML checkpoint written by `l2l maml train` ({found!r})")
+        if not isinstance(state, dict):
+            found = f"it holds a {type(state).__name__}"
+        elif "format" in state:
+            found = f"its format is {str(state['format'])[:40]!r}, not {CHECKPOINT_FORMAT!r}"
+        else:
+            found = "a dict without a 'format' field"
+        raise StateError(f"{source}: not a MAML checkpoint written by `l2l maml train` ({found})")
     return check_checkpoint(state, MamlCheckpoint, source)
 
 

@@ -13,6 +13,7 @@ import signal
 
 import torch
 
+from nmhw.cli.arguments import INPUT_FILE
 from nmhw.cli.numbers import MAX_CORES, SEED, THREADS, count, integer, positive_number
 from nmhw.cli.options import add_backend_options, backend_config
 from nmhw.constants import DEFAULT_CORES, SEED_LIMIT
@@ -64,10 +65,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_PORT,
         help="TCP port; 0 picks a free one",
     )
-    p.add_argument("--token-file", help="file holding the bearer token clients must send")
+    p.add_argument(
+        "--token-file", type=INPUT_FILE, help="file holding the bearer token clients must send"
+    )
     p.add_argument("--state-dir", help="persist core states here and restore them at start")
     p.add_argument(
         "--curve-secret-key-file",
+        type=INPUT_FILE,
         metavar="FILE",
         help="encrypt with CURVE using this ZeroMQ secret certificate (the TLS role)",
     )

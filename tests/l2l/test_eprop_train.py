@@ -358,8 +358,17 @@ def test_a_checkpoint_of_the_right_format_but_wrong_contents_is_one_line(
 
 def test_networks_of_another_shape_are_one_line(tmp_path):
     state = {**read_checkpoint(BUNDLED), "trainee": {"readout": torch.zeros(2)}}
-    with pytest.raises(StateError, match="networks are not e-prop's"):
+    with pytest.raises(StateError, match="networks are not e-prop's") as raised:
         networks_from(state)
+    message = str(raised.value)  # torch's detail, on one line (it kept only its header)
+    assert "Missing key(s)" in message and "\n" not in message
+
+
+def test_a_run_folder_whose_checkpoint_is_a_directory_says_what_to_do(tmp_path, capsys):
+    """Before: advice to name the checkpoint checkpoint.pt/chip.pt, which no option can do."""
+    (tmp_path / "run" / "checkpoint.pt").mkdir(parents=True)
+    assert main(["eprop", "train", "--run-dir", str(tmp_path / "run"), "--no-progress"]) == 1
+    assert "checkpoint goes; move it away or give another run folder" in capsys.readouterr().err
 
 
 def test_train_into_a_run_dir_that_is_a_file_fails_before_any_work(tmp_path, capsys):

@@ -97,6 +97,14 @@ def test_other_settings_on_resume_are_refused(run_dir, capsys):
     assert "inner_lr" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("option", ["--meta-batch", "--val-tasks"])
+def test_task_counts_past_what_one_draw_holds_are_refused(option, tmp_path, capsys):
+    """Before: an allocation of 3.9 TB failed with torch's RuntimeError."""
+    args = ["maml", "train", "--out", str(tmp_path / "run"), "--no-progress"]
+    assert main([*args, option, "1000000000"]) == 1
+    assert "less than or equal to 10000" in capsys.readouterr().err
+
+
 def test_a_resume_from_a_missing_checkpoint_does_not_start_afresh(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["maml", "train", "--out", str(out), "--no-progress", "--resume"]

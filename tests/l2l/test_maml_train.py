@@ -240,8 +240,13 @@ def test_initializing_from_another_network_says_what_differs():
     source = MetaTrainer(_tiny(iterations=0, ways=3), _images())
     with pytest.raises(ConfigError, match="does not match"):
         MetaTrainer(_tiny(iterations=0), _images()).initialize_from(source.state_dict(), "x.pt")
-    with pytest.raises(StateError, match="not a MAML checkpoint"):
-        MetaTrainer(_tiny(iterations=0), _images()).initialize_from({"format": "other"}, "x.pt")
+    fresh = MetaTrainer(_tiny(iterations=0), _images())
+    with pytest.raises(StateError, match="not a MAML checkpoint .*its format is 'other', not"):
+        fresh.initialize_from({"format": "other"}, "x.pt")
+    with pytest.raises(StateError, match=r"\(a dict without a 'format' field\)"):  # was "(None)"
+        fresh.initialize_from({"a": 1}, "x.pt")
+    with pytest.raises(StateError, match=r"\(it holds a list\)"):
+        fresh.initialize_from([], "x.pt")
 
 
 def test_a_checkpoint_of_other_ways_is_refused_before_the_test_tasks_are_drawn(tmp_path):

@@ -63,7 +63,6 @@ def test_sigkilled_server_restarts_with_the_same_weights(tmp_path, token_file):
             ["--backend", "ideal:g_max_uS=1"],
             "invalid configuration",
         ),  # a spec's options reach the config
-        (["--backend", "ideal", "--token-file", "/nonexistent/token"], "token file"),
     ],
 )
 def test_bad_options_are_refused_before_serving(argv, message, capsys):
@@ -97,6 +96,11 @@ def never_serve(monkeypatch):
         (["--max-message-mib", "0"], "argument --max-message-mib: must be above 0"),
         (["--cores", "0"], "argument --cores: must be an integer from 1 to 256, got 0"),
         (["--cores", "100000"], "argument --cores: must be an integer from 1 to 256"),
+        (["--token-file", "/nonexistent/token"], "argument --token-file: /nonexistent/token: no"),
+        (  # before: "Invalid certificate file", as if it were malformed
+            ["--curve-secret-key-file", "/nonexistent/key"],
+            "argument --curve-secret-key-file: /nonexistent/key: no such file",
+        ),
     ],
 )
 def test_numbers_out_of_range_are_argparse_errors(argv, message, capsys, never_serve):
