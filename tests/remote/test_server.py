@@ -7,6 +7,8 @@ import json
 import socket
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 import torch
@@ -517,15 +519,21 @@ def test_a_busy_reply_with_others_in_flight_is_resent_not_refused(router, monkey
         if resent is not None:
             answer(resent, result=0)
 
+    assert _status_calls_answered_by(serve, port, 3, timeout_s=5.0, retries=0) == [0, 1, 2]
+    assert seen == [0, 1, 2, 0]
+
+
+def _status_calls_answered_by(
+    serve: Callable[[], None], port: int, n: int, *, timeout_s: float, retries: int
+) -> list[Any]:
+    """``n`` status calls ``{"n": i}`` sent at once to a fake server ``serve`` runs on ``port``."""
     thread = threading.Thread(target=serve, daemon=True)
     thread.start()
-    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=5.0, retries=0)
+    connection = Connection(
+        f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=timeout_s, retries=retries
+    )
     try:
-        results = connection.call_many(
-            "status", [({"n": n}, ()) for n in range(3)], core=0, window=3
-        )
-        assert results == [0, 1, 2]
-        assert seen == [0, 1, 2, 0]
+        return connection.call_many("status", [({"n": i}, ()) for i in range(n)], core=0, window=n)
     finally:
         connection.close()
         thread.join(timeout=10)
@@ -672,18 +680,9 @@ def test_after_a_timeout_only_the_unanswered_requests_are_resent(router):
                     [peer, *pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=n)]
                 )
 
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    connection = Connection(f"tcp://127.0.0.1:{port}", token=TOKEN, timeout_s=2.0, retries=1)
-    try:
-        results = connection.call_many(
-            "status", [({"n": n}, ()) for n in range(4)], core=0, window=4
-        )
-        assert results == [0, 1, 2, 3]
-        assert seen == [[0, 1, 2, 3], [2, 3]]
-    finally:
-        connection.close()
-        thread.join(timeout=10)
+    results = _status_calls_answered_by(serve, port, 4, timeout_s=2.0, retries=1)
+    assert results == [0, 1, 2, 3]
+    assert seen == [[0, 1, 2, 3], [2, 3]]
 
 
 def test_a_slow_write_holds_up_only_its_own_core():
