@@ -169,8 +169,10 @@ except ModelLoadError as exc:
 
 
 @pytest.mark.slow
-def test_a_2_gib_bomb_is_refused_in_about_a_second_and_under_1_gb(exported, tmp_path):
-    """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s)."""
+def test_a_2_gib_bomb_is_refused_under_1_gb(exported, tmp_path):
+    """The issue's probe: 2 GiB deflated in about 2 MB (before: 4.45 GB peak, 23 s). The time
+    is printed, not asserted (speed belongs in benchmarks; the test above shows nothing is
+    inflated)."""
     bomb = _bomb(tmp_path / "bomb.pt2", exported, 2048)
     run = subprocess.run(
         [sys.executable, "-c", REFUSE_IN_A_PROCESS, str(bomb)],
@@ -182,4 +184,4 @@ def test_a_2_gib_bomb_is_refused_in_about_a_second_and_under_1_gb(exported, tmp_
     seconds, peak_kib, message = run.stdout.split(" ", 2)
     assert "decompression bomb" in message
     print(f"refused in {float(seconds):.3f} s, process peak RSS {int(peak_kib) / 1024:.0f} MiB")
-    assert float(seconds) < 2.0 and int(peak_kib) < 1_000_000
+    assert int(peak_kib) < 1_000_000
