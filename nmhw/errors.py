@@ -63,5 +63,8 @@ def validation_summary(exc: ValidationError, model: type[BaseModel] | None = Non
 
 def _short_repr(value: object, limit: int = 60) -> str:
     """``repr(value)`` on one line of at most ``limit`` characters (a tensor's is many)."""
-    text = " ".join(repr(value).split())
+    try:
+        text = " ".join(repr(value).split())
+    except ValueError:  # an int past Python's 4,300-digit limit for conversion to text
+        return f"<a {type(value).__name__} too long to show>"
     return text if len(text) <= limit else text[: limit - 1] + "…"

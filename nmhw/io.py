@@ -92,6 +92,25 @@ def save_state(obj: Any, path: str | os.PathLike[str]) -> Path:
     return atomic_write_bytes(path, buffer.getvalue())
 
 
+def _check_members(path: Path) -> None:
+    """torch reads an archive's members without their checksums, so a flipped bit in a tensor
+    would load as another weight: every member must be stored (as torch.save writes them; a
+    compressed one could inflate without bound) and match its CRC-32."""
+    damaged = f"{path}: a damaged nmhw state file"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            packed = [
+                i.filename for i in archive.infolist() if i.compress_type != zipfile.ZIP_STORED
+            ]
+            if packed:
+                raise StateError(f"{path}: compressed members ({packed[0][:80]}), not torch.save's")
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise StateError(f"{damaged} ({exc})") from None
+    if bad is not None:
+        raise StateError(f"{damaged} ({bad[:80]} fails its checksum); restore it from a copy")
+
+
 def load_state(path: str | os.PathLike[str]) -> Any:
     """Load what :func:`save_state` wrote, refusing anything that would execute code."""
     path = Path(path)
@@ -108,6 +127,7 @@ def load_state(path: str | os.PathLike[str]) -> Any:
                 "plain values and never unpickles code"
             )
         raise StateError(f"{path}: not a readable nmhw state file (not a torch.save archive)")
+    _check_members(path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:  # torch's advice, weights_only=False, would run code

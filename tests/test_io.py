@@ -89,3 +89,31 @@ def test_a_file_torch_would_need_to_unpickle_is_refused_without_torchs_advice(tm
         with pytest.raises(error, match=reason) as refused:
             io.load_state(tmp_path / name)
         assert "weights_only" not in str(refused.value)
+
+
+def test_a_flipped_bit_or_a_compressed_member_is_refused_not_loaded(tmp_path):
+    """Before: torch loads members without their checksums, so a state file with one flipped
+    byte in a tensor restored (and a server served) another weight."""
+    import zipfile
+
+    import torch
+
+    io.save_state({"target": torch.linspace(0, 1, 4096)}, tmp_path / "good.pt")
+    data = bytearray((tmp_path / "good.pt").read_bytes())
+    with zipfile.ZipFile(tmp_path / "good.pt") as archive:
+        tensor = max(archive.infolist(), key=lambda i: i.file_size)
+    at = data.index(bytes(torch.linspace(0, 1, 4096).numpy().tobytes()[:64]))
+    assert tensor.header_offset < at  # inside the tensor's member
+    data[at + 2] ^= 0x40
+    (tmp_path / "flipped.pt").write_bytes(bytes(data))
+    with pytest.raises(nmhw.errors.StateError, match=r"damaged .* fails its checksum"):
+        io.load_state(tmp_path / "flipped.pt")
+    with (
+        zipfile.ZipFile(tmp_path / "good.pt") as src,
+        zipfile.ZipFile(tmp_path / "deflated.pt", "w", zipfile.ZIP_DEFLATED) as dst,
+    ):
+        for item in src.infolist():
+            dst.writestr(item.filename, src.read(item))
+    with pytest.raises(nmhw.errors.StateError, match="compressed members"):
+        io.load_state(tmp_path / "deflated.pt")
+    assert torch.equal(io.load_state(tmp_path / "good.pt")["target"], torch.linspace(0, 1, 4096))

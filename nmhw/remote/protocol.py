@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, ValidationErr
 from pydantic_core import from_json, to_json
 
 from nmhw.constants import SEED_LIMIT
-from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError
+from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError, validation_summary
 from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerBusyError, ServerError
 
 PROTOCOL_VERSION = 2
@@ -140,7 +140,10 @@ class Hello(_Strict):
 
 
 # ---------------------------------------------------------------------- per-operation arguments
-Span = Annotated[list[int], Field(min_length=2, max_length=2)]
+Index = Annotated[int, Field(ge=-MAX_DIM, le=MAX_DIM)]
+"""A row or column bound: past any core's size, a peer's 4,300-digit number would fail the
+message that says so."""
+Span = Annotated[list[Index], Field(min_length=2, max_length=2)]
 """A region ``[start, stop)`` of rows or columns; ``None`` means all."""
 
 
@@ -150,8 +153,8 @@ class RegionArgs(_Strict):
 
 
 class ProgramArgs(_Strict):
-    row: NonNegativeInt = 0
-    col: NonNegativeInt = 0
+    row: Annotated[int, Field(ge=0, le=MAX_DIM)] = 0
+    col: Annotated[int, Field(ge=0, le=MAX_DIM)] = 0
     only_changed: bool = True
 
 
@@ -196,11 +199,13 @@ OP_ARGS: dict[str, type[_Strict]] = {
 
 
 def validate(model: type[BaseModel], data: Any, what: str) -> Any:
-    """``model.model_validate(data)`` with a :class:`ProtocolError` that names ``what``."""
+    """``model.model_validate(data)`` with a :class:`ProtocolError` that names ``what`` and each
+    failing field, showing only those fields' values (pydantic's own text repeats the whole
+    input, the header's token included)."""
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ProtocolError(f"invalid {what}: {exc}") from None
+        raise ProtocolError(f"invalid {what}: {validation_summary(exc, model)}") from None
 
 
 # ---------------------------------------------------------------------- errors on the wire
@@ -350,8 +355,8 @@ def read_header(view: memoryview) -> dict[str, Any]:
         raise ProtocolError("the header must be a JSON object")
     if header.get("v") != PROTOCOL_VERSION:
         raise ProtocolError(
-            f"protocol version {header.get('v')!r} received, this side speaks {PROTOCOL_VERSION}; "
-            "install matching nmhw versions on client and server"
+            f"protocol version {header.get('v')!r:.40} received, this side speaks "
+            f"{PROTOCOL_VERSION}; install matching nmhw versions on client and server"
         )
     return header
 
@@ -381,6 +386,8 @@ def decode_arrays(specs: Sequence[ArraySpec], frames: Sequence[memoryview]) -> l
     tensors = []
     for i, (spec, frame) in enumerate(zip(specs, frames, strict=True)):
         dtype = DTYPES[spec.dtype]
+        if math.prod(max(n, 1) for n in spec.shape) > MAX_DIM:  # numpy's limit, even if empty
+            raise ProtocolError(f"array {i} has too many elements for its shape {spec.shape}")
         expected = math.prod(spec.shape) * dtype.itemsize
         if frame.nbytes != expected:
             raise ProtocolError(

@@ -172,6 +172,42 @@ def test_malformed_requests_get_protocol_errors(server, frames, code):
     assert_still_serving(server)
 
 
+def test_a_refused_header_is_not_echoed_with_its_token(server, caplog):
+    """Before: pydantic's message repeated the whole header, the token's tail included, in the
+    reply and the server's log."""
+    header = {"v": PROTOCOL_VERSION, "op": "status", "core": 0, "token": TOKEN}  # no "id"
+    with caplog.at_level("INFO"):
+        reply = raw_request(server.url, [json.dumps(header).encode()])
+    assert (
+        reply["error"]["code"] == "protocol" and "id: field required" in reply["error"]["message"]
+    )
+    assert TOKEN[-8:] not in reply["error"]["message"] and TOKEN[-8:] not in caplog.text
+    assert_still_serving(server)
+
+
+@pytest.mark.parametrize(
+    ("op", "field", "value", "message"),
+    [
+        ("read", "args", '{"rows": [0, 1%s]}', "rows.1=100000"),
+        ("program", "args", '{"row": 1%s}', "…: input should be less than or equal to"),
+        ("read", "v", "1%s", "protocol version 1000000"),
+        ("read", "arrays", '[{"dtype": "float32", "shape": [0, 2147483647, 2147483647]}]', "too"),
+    ],
+)
+def test_huge_numbers_in_a_header_are_protocol_errors(server, op, field, value, message):
+    """Before: a 4,000-digit row could not be put into check_region's message, and an empty
+    array of 2**62 elements failed numpy's reshape: both an ``internal`` error and a traceback;
+    a 4,000-digit version was echoed whole."""
+    fields = {"v": str(PROTOCOL_VERSION), "id": "1", "op": f'"{op}"', "token": f'"{TOKEN}"'}
+    fields |= {"core": "0", field: value.replace("%s", "0" * 4000)}
+    header = "{" + ", ".join(f'"{k}": {v}' for k, v in fields.items()) + "}"
+    arrays = [b""] if field == "arrays" else []
+    reply = raw_request(server.url, [header.encode(), *arrays])
+    assert reply["error"]["code"] == "protocol" and message in reply["error"]["message"], reply
+    assert len(reply["error"]["message"]) < 400
+    assert_still_serving(server)
+
+
 def test_truncated_array_frame_is_refused(server):
     frames = request("matvec", arrays=(torch.zeros(4, 256),))
     frames[1] = frames[1][:-7]
