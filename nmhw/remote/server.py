@@ -26,7 +26,6 @@ import ipaddress
 import itertools
 import math
 import os
-import queue
 import threading
 import time
 from typing import Any
@@ -38,6 +37,7 @@ from nmhw.errors import ConfigError
 from nmhw.logs import get_logger
 from nmhw.memory import trim_freed_memory
 from nmhw.remote.backlog import WorkerBacklog
+from nmhw.remote.dispatch import CoreQueues, Deferred
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import load_curve_keys, token_matches
@@ -140,7 +140,7 @@ class CoreServer:
         self._context: zmq.Context | None = None
         self._frontend: threading.Thread | None = None
         self._threads: list[threading.Thread] = []
-        self._jobs: queue.SimpleQueue[list[Any] | None] = queue.SimpleQueue()
+        self._jobs = CoreQueues()
         self._stopping = threading.Event()
         self._stopped = threading.Event()
         self.url: str | None = None
@@ -213,8 +213,7 @@ class CoreServer:
         if self._context is None or self._stopping.is_set():
             return
         self._stopping.set()
-        for _ in self._threads:
-            self._jobs.put(None)
+        self._jobs.close()
         for t in self._threads:  # the socket's thread still forwards their last replies
             t.join()
         self._control.send(b"TERMINATE")
@@ -278,9 +277,9 @@ class CoreServer:
             self._large_since_trim = True
         peer = bytes(frames[0])
         reply = self.handle(frames[1:], wait=False, room=self._backlog.has_room(peer))
-        if reply is None:
+        if isinstance(reply, Deferred):
             self._backlog.add(peer)
-            self._jobs.put(frames)
+            self._jobs.put(reply.core, frames)
         else:
             self._reply(frontend, [frames[0], *reply])
 
@@ -313,21 +312,26 @@ class CoreServer:
         sock.copy_threshold = COPY_BELOW_BYTES
         sock.connect(address)
         try:
-            while (frames := self._jobs.get()) is not None:
-                if not self._stopping.is_set():
-                    sock.send_multipart([frames[0], *self.handle(frames[1:])], copy=False)
+            while (job := self._jobs.take()) is not None:
+                core, frames = job
+                try:
+                    if not self._stopping.is_set():
+                        sock.send_multipart([frames[0], *self.handle(frames[1:])], copy=False)
+                finally:
+                    self._jobs.done(core)
         finally:
             sock.close()
 
     # ------------------------------------------------------------------ one request
     def handle(
         self, frames: list[Any], *, wait: bool = True, room: bool = True
-    ) -> list[Any] | None:
+    ) -> list[Any] | Deferred:
         """The reply frames for one request's frames; never raises.
 
-        ``wait=False`` (the socket's thread) answers None instead of running an operation that
-        changes a core or would wait for the core's lock: those go to a worker, which calls
-        this again with ``wait=True``; or, without ``room`` for the peer's, ``busy``."""
+        ``wait=False`` (the socket's thread) answers :class:`Deferred` (the request's core)
+        instead of running an operation that changes a core or would wait for the core's lock:
+        those go to a worker, which calls this again with ``wait=True``; or, without ``room``
+        for the peer's, ``busy``."""
         rid = None
         op = None
         try:
@@ -353,15 +357,15 @@ class CoreServer:
                 seed = validate(OP_ARGS[op], request.args, "hello arguments").seed
                 if seed is not None:  # a session on a fresh core: a worker may wait for its lock
                     if not wait:
-                        return self._backlog.defer(room)
+                        return self._defer(request, room)
                     self.hosted.start_session(request.core, seed)
                 result = self.hello()
             elif not wait and op in MUTATING_OPS:
-                return self._backlog.defer(room)
+                return self._defer(request, room)
             else:
                 result = self.hosted.execute(op, request.core, request.args, tensors, wait=wait)
                 if result is BUSY:
-                    return self._backlog.defer(room)
+                    return self._defer(request, room)
             return pack({"v": PROTOCOL_VERSION, "id": rid, "ok": True}, result=result)
         except Exception as exc:  # every failure becomes a reply; the server keeps serving
             code = error_code(exc)
@@ -378,6 +382,12 @@ class CoreServer:
                 message = str(exc).encode("utf-8", "backslashreplace").decode()
             error = {"code": code, "message": message}
             return pack({"v": PROTOCOL_VERSION, "id": rid, "ok": False, "error": error})
+
+    def _defer(self, request: Request, room: bool) -> Deferred:
+        """For a worker if the peer has ``room``, else ``busy``. A core index that is missing
+        or out of range queues too: the worker answers with the error."""
+        self._backlog.defer(room)
+        return Deferred(request.core)
 
     def hello(self) -> dict[str, Any]:
         return Hello(

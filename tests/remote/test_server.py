@@ -756,6 +756,43 @@ def test_a_slow_write_holds_up_only_its_own_core():
                 c.close()
 
 
+def test_writes_queued_for_a_held_core_leave_the_workers_to_other_cores():
+    """Before: one queue for all workers; writes waiting for core 0's lock took both workers,
+    and a write to idle core 1 waited behind them (the fuzzing's: 7 s, then a timeout)."""
+    with thread_server(workers=2) as server:
+        hosted_core = server.hosted.cores[0]
+        program, writing, finish = hosted_core.program, threading.Event(), threading.Event()
+
+        def slow_program(*args, **kwargs):
+            writing.set()
+            finish.wait(30)
+            return program(*args, **kwargs)
+
+        hosted_core.program = slow_program
+        writers = [remote(server, core=0, timeout_s=30.0) for _ in range(3)]
+        other = remote(server, core=1, timeout_s=30.0)
+        w = torch.rand(256, 256)
+        threads = [threading.Thread(target=c.program, args=(w,)) for c in writers]
+        try:
+            threads[0].start()
+            assert writing.wait(10)
+            for t in threads[1:]:
+                t.start()
+            time.sleep(0.5)  # the two other writes reach the server and queue for core 0
+            done = threading.Thread(target=other.program, args=(w,))
+            done.start()
+            done.join(10)
+            assert not done.is_alive() and all(t.is_alive() for t in threads)
+            assert torch.equal(other.read(), w)
+        finally:
+            finish.set()
+            for t in threads:
+                t.join(timeout=30)
+            for c in (*writers, other):
+                c.close()
+        assert torch.equal(server.hosted.cores[0].read(), w)  # all three writes ran
+
+
 def test_execute_without_waiting_leaves_a_busy_core_alone():
     hosted = HostedCores([nmhw.create_core("ideal")])
     with hosted.locks[0]:
