@@ -54,3 +54,29 @@ def test_a_failed_request_logs_its_exception_but_not_the_token(
         records = [json.loads(line) for line in err.splitlines()]
         record = next(r for r in records if r["event"] == "request_failed")
         assert "boom in the core" in record["exception"]
+
+
+def test_a_refused_header_logs_neither_the_header_nor_its_token(capsys, restore_loggers):
+    """Before: the request_refused line quoted pydantic's repr of the header, token and all."""
+    configure_logging("info", json=True)
+    server = CoreServer(HostedCores([nmhw.create_core("ideal")]), token=SECRET)
+    header = json.dumps({"v": 2, "op": "status", "token": SECRET, "core": 0}).encode()  # no id
+    assert json.loads(bytes(server.handle([header])[0]))["error"]["code"] == "protocol"
+    record = json.loads(capsys.readouterr().err.splitlines()[-1])
+    assert record["event"] == "request_refused" and "id: field required" in record["reason"]
+    assert SECRET[-6:] not in json.dumps(record)
+
+
+def test_refused_handshakes_make_at_most_a_line_a_second(capsys, restore_loggers, monkeypatch):
+    """Before: a line per refused handshake, 80 kB of log a second from a stranger in a loop."""
+    from nmhw.remote import zap
+
+    configure_logging("info", json=True)
+    clock = iter([100.0, 100.1, 100.2, 101.3])
+    monkeypatch.setattr(zap.time, "monotonic", lambda: next(clock))
+    authenticator = zap.TokenAuthenticator(SECRET, curve=False)
+    knock = [b"1.0", b"1", b"nmhw", b"10.0.0.9", b"", b"PLAIN", b"admin", b"wrong"]
+    replies = [authenticator.reply(knock) for _ in range(4)]
+    assert all(r[2] == b"400" for r in replies)
+    records = [json.loads(line) for line in capsys.readouterr().err.splitlines()]
+    assert [r["refused_since_last_line"] for r in records] == [1, 3]

@@ -28,7 +28,7 @@ from nmhw import CoreConfig, CoreDescription, MVMCore, ProgramReport
 from nmhw.core import Region, check_batch, check_gain, check_matrix, check_region
 from nmhw.errors import ConfigError
 from nmhw.remote.errors import ProtocolError
-from nmhw.remote.keys import load_curve_keys, read_token_file
+from nmhw.remote.keys import check_token, load_curve_keys, read_token_file
 from nmhw.remote.protocol import Hello, vectors_that_fit
 
 _URL = re.compile(r"^(?:tcp://)?(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
@@ -88,7 +88,7 @@ class RemoteConfig(CoreConfig):
         """The token to send, read from ``token_file`` when that is given."""
         if self.token_file is not None:
             return read_token_file(self.token_file)
-        return None if self.token is None else self.token.get_secret_value()
+        return None if self.token is None else check_token(self.token.get_secret_value())
 
 
 class RemoteCore(MVMCore):

@@ -38,6 +38,22 @@ def read_token_file(path: str | os.PathLike[str]) -> str:
         raise ConfigError(f"cannot read the token file {path}: {exc}") from None
     if not token:
         raise ConfigError(f"the token file {path} is empty; put a long random token in it")
+    return check_token(token, f"the token in {path}")
+
+
+MAX_TOKEN_BYTES = 255
+"""The longest password ZeroMQ's PLAIN handshake carries (one length byte)."""
+
+
+def check_token(token: str, what: str = "the bearer token") -> str:
+    """``token`` if a PLAIN handshake can carry it: with a longer one a server would start and
+    no client could ever connect (libzmq's ``Invalid argument``)."""
+    size = len(token.encode("utf-8"))
+    if not 0 < size <= MAX_TOKEN_BYTES:
+        raise ConfigError(
+            f"{what} has {size} bytes; a token has 1 to {MAX_TOKEN_BYTES} (`nmhw serve` makes "
+            "a 43-character one when given none)"
+        )
     return token
 
 

@@ -40,7 +40,7 @@ from nmhw.remote.backlog import WorkerBacklog
 from nmhw.remote.dispatch import CoreQueues, Deferred
 from nmhw.remote.errors import AuthenticationError
 from nmhw.remote.hosting import BUSY, HostedCores
-from nmhw.remote.keys import load_curve_keys, token_matches
+from nmhw.remote.keys import check_token, load_curve_keys, token_matches
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -117,8 +117,7 @@ class CoreServer:
         curve_secret_key_file: str | os.PathLike[str] | None = None,
         busy_poll_us: float = DEFAULT_BUSY_POLL_US,
     ) -> None:
-        if not token:
-            raise ConfigError("the server needs a non-empty bearer token")
+        check_token(token)
         if workers < 1 or not 0 <= busy_poll_us <= 1e6:
             raise ConfigError("need workers >= 1, 0 <= busy_poll_us <= 1e6")
         hosted.limit_replies(int(max_message_bytes))  # replies obey the requests' limit
@@ -265,7 +264,8 @@ class CoreServer:
                     self._reply(frontend, frames)
                 if frontend in ready:
                     self._request(frontend)
-                last = time.perf_counter()
+                if replies in ready or frontend in ready:  # not a handshake: strangers that
+                    last = time.perf_counter()  # keep knocking must not keep this thread spinning
         finally:
             for sock in (frontend, replies, control, zap):
                 sock.close()

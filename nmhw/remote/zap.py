@@ -12,6 +12,8 @@ key pair derived from the token (:func:`~nmhw.remote.keys.token_curve_keypair`).
 from __future__ import annotations
 
 import hmac
+import math
+import time
 from collections.abc import Sequence
 
 import zmq
@@ -25,6 +27,9 @@ log = get_logger(__name__)
 ZAP_ENDPOINT = "inproc://zeromq.zap.01"
 """Where libzmq sends a context's ZAP requests (fixed by RFC 27)."""
 ZAP_DOMAIN = "nmhw"
+REFUSALS_LOGGED_EVERY_S = 1.0
+"""Refused handshakes make at most one log line a second, counting the others: a stranger
+knocking in a loop wrote 80 kB of log a second (7 GB a day)."""
 
 
 class TokenAuthenticator:
@@ -34,6 +39,7 @@ class TokenAuthenticator:
         self._password = token.encode("utf-8")
         self._curve_key = zmq.utils.z85.decode(token_curve_keypair(token)[0]) if curve else None
         self._mechanism = b"CURVE" if curve else b"PLAIN"
+        self._refused, self._logged_at = 0, -math.inf
 
     def allows(self, mechanism: bytes, credentials: Sequence[bytes]) -> bool:
         """Whether these handshake credentials carry the token (compared in constant time)."""
@@ -54,11 +60,16 @@ class TokenAuthenticator:
         request_id, address, mechanism = frames[1], frames[3], frames[5]
         if self.allows(mechanism, frames[6:]):
             return [b"1.0", request_id, b"200", b"OK", b"client", b""]
-        log.warning(
-            "handshake_refused",
-            peer=address.decode("ascii", "replace"),
-            mechanism=mechanism.decode("ascii", "replace"),
-        )
+        self._refused += 1
+        now = time.monotonic()
+        if now - self._logged_at >= REFUSALS_LOGGED_EVERY_S:
+            log.warning(
+                "handshake_refused",
+                peer=address.decode("ascii", "replace"),
+                mechanism=mechanism.decode("ascii", "replace"),
+                refused_since_last_line=self._refused,
+            )
+            self._refused, self._logged_at = 0, now
         return [b"1.0", request_id, b"400", b"missing or wrong bearer token", b"", b""]
 
     def answer(self, sock: zmq.Socket) -> None:

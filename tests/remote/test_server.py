@@ -99,7 +99,8 @@ def request(op: str, *, token: str | None = TOKEN, arrays=(), **fields) -> list:
 def test_missing_or_wrong_token_is_refused(server, token):
     config = {} if token is None else {"token": token}
     start = time.monotonic()
-    with pytest.raises(AuthenticationError, match="bearer token"):
+    refused = (ConfigError, "0 bytes") if token == "" else (AuthenticationError, "bearer token")
+    with pytest.raises(refused[0], match=refused[1]):  # an empty token is refused at home
         nmhw.create_core("remote", url=server.url, timeout_s=5.0, **config)
     assert time.monotonic() - start < 4.0  # refused at the handshake, not by a 5 s timeout
     # A peer with the token at the handshake but another one in its header is refused too.
@@ -109,6 +110,16 @@ def test_missing_or_wrong_token_is_refused(server, token):
     # Without the token at the handshake nothing is answered at all.
     assert raw_request(server.url, request("read"), 1000, password=token or None) is None
     assert_still_serving(server)
+
+
+def test_a_token_past_what_a_handshake_carries_is_refused_on_both_sides():
+    """Before: a server with a 256-byte token started, and no client could ever connect
+    (libzmq's ``Invalid argument``)."""
+    long = "x" * 256
+    with pytest.raises(ConfigError, match="has 256 bytes; a token has 1 to 255"):
+        CoreServer(HostedCores([nmhw.create_core("ideal")]), token=long)
+    with pytest.raises(ConfigError, match="has 256 bytes"):
+        nmhw.create_core("remote", url="tcp://127.0.0.1:9", token=long)
 
 
 def test_token_is_not_shown_by_the_client_config(server):
@@ -172,16 +183,15 @@ def test_malformed_requests_get_protocol_errors(server, frames, code):
     assert_still_serving(server)
 
 
-def test_a_refused_header_is_not_echoed_with_its_token(server, caplog):
+def test_a_refused_header_is_not_echoed_with_its_token(server):
     """Before: pydantic's message repeated the whole header, the token's tail included, in the
-    reply and the server's log."""
+    reply (and the server's log: tests/test_logs.py)."""
     header = {"v": PROTOCOL_VERSION, "op": "status", "core": 0, "token": TOKEN}  # no "id"
-    with caplog.at_level("INFO"):
-        reply = raw_request(server.url, [json.dumps(header).encode()])
+    reply = raw_request(server.url, [json.dumps(header).encode()])
     assert (
         reply["error"]["code"] == "protocol" and "id: field required" in reply["error"]["message"]
     )
-    assert TOKEN[-8:] not in reply["error"]["message"] and TOKEN[-8:] not in caplog.text
+    assert TOKEN[-8:] not in reply["error"]["message"]
     assert_still_serving(server)
 
 
