@@ -55,8 +55,9 @@ def remove_orphans(path: str | os.PathLike[str]) -> list[Path]:
     :func:`atomic_write_bytes`); returns them. Call it where no other writer of ``path`` runs,
     at the start of the program that owns the file."""
     path = Path(path)
-    orphans = sorted(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
-    for orphan in orphans:
+    pattern = f".{glob.escape(path.name)}.*.tmp"
+    orphans = sorted(p for p in path.parent.glob(pattern) if p.is_file() or p.is_symlink())
+    for orphan in orphans:  # a directory of that name is not ours: left alone
         orphan.unlink(missing_ok=True)
     return orphans
 
@@ -114,6 +115,8 @@ def _check_members(path: Path) -> None:
 def load_state(path: str | os.PathLike[str]) -> Any:
     """Load what :func:`save_state` wrote, refusing anything that would execute code."""
     path = Path(path)
+    if path.is_dir():
+        raise StateError(f"{path}: a directory, not a state file")
     if not path.is_file():
         raise StateError(f"{path}: no such file")
     if path.stat().st_size == 0:

@@ -91,9 +91,16 @@ class HostedCores:
             path = self.state_path(i)
             if orphans := remove_orphans(path):  # a server killed while writing left them
                 log.info("orphan_temp_files_removed", files=[str(o) for o in orphans])
-            if path.exists():
+            if path.exists() or path.is_symlink():  # a dangling link is not "no state"
                 try:
-                    core.load_state_dict(state := load_state(path))
+                    state = load_state(path)
+                except StateError as exc:
+                    raise StateError(
+                        f"cannot restore core {i}: {exc}; move it aside (the core then starts "
+                        "fresh) or put back a copy"
+                    ) from None
+                try:
+                    core.load_state_dict(state)
                 except StateError as exc:
                     raise StateError(
                         f"cannot restore core {i} from {path}: {exc}. Serve the backend and config "

@@ -38,6 +38,29 @@ def test_a_damaged_state_file_is_a_state_error_on_restore(tmp_path):
         hosted(1, tmp_path).restore()
 
 
+@pytest.mark.parametrize("damage", ["truncated", "directory", "dangling link"])
+def test_an_unreadable_state_file_says_to_move_it_not_to_serve_another_backend(tmp_path, damage):
+    """Before: a truncated file was told to serve the backend it was saved with; core 1's file
+    as a directory read "no such file"; a dangling link started core 1 fresh without a word."""
+    good = nmhw.create_core("ideal", seed=0).state_dict()
+    save_state(good, tmp_path / "core-0.pt")
+    path = tmp_path / "core-1.pt"
+    if damage == "truncated":
+        save_state(good, path)
+        path.write_bytes(path.read_bytes()[:-100])
+    elif damage == "directory":
+        path.mkdir()
+    else:
+        path.symlink_to(tmp_path / "gone.pt")
+    (tmp_path / ".core-1.pt.abc.tmp").mkdir()  # before: IsADirectoryError from the orphan sweep
+    with pytest.raises(
+        StateError, match=r"cannot restore core 1: .*core-1.pt: .*move it aside"
+    ) as e:
+        hosted(2, tmp_path).restore()
+    assert "Serve the backend" not in str(e.value)
+    assert (tmp_path / ".core-1.pt.abc.tmp").is_dir()  # not ours: left alone
+
+
 def test_a_session_starts_a_fresh_core_of_the_same_config_and_persists_it(tmp_path):
     import torch
 
