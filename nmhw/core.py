@@ -289,6 +289,11 @@ def check_region(region: Region, size: int, what: str) -> slice:
     return slice(int(start), int(stop))
 
 
+MAX_MAGNITUDE = 1e15
+"""The largest weight or input a core takes: a pcm core squares weights for its read noise and
+column norms, and 1e20 came back as NaN from every matvec (float32 ends at 3.4e38)."""
+
+
 def check_tensor(value: Any, what: str) -> torch.Tensor:
     """``value`` (a tensor or numpy array of finite real numbers) as float32, on its device."""
     if isinstance(value, np.ndarray):
@@ -319,9 +324,19 @@ def check_tensor(value: Any, what: str) -> torch.Tensor:
     return value
 
 
+def check_magnitude(value: torch.Tensor, what: str) -> torch.Tensor:
+    """``value`` (finite: :func:`check_tensor`) if no entry exceeds :data:`MAX_MAGNITUDE`."""
+    if value.numel() and float(value.abs().max()) > MAX_MAGNITUDE:
+        raise CoreInputError(
+            f"{what} has values of magnitude above {MAX_MAGNITUDE:g}, whose squares overflow a "
+            "core's float32 arithmetic (read noise, norms); scale the data down"
+        )
+    return value
+
+
 def check_batch(x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
     """``x`` checked and as a (batch, |rows|) float32 tensor, and whether it was one vector."""
-    xt = check_tensor(x, "x")
+    xt = check_magnitude(check_tensor(x, "x"), "x")
     squeeze = xt.dim() == 1
     if squeeze:
         xt = xt.unsqueeze(0)
@@ -336,7 +351,7 @@ def check_batch(x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
 
 def check_matrix(value: Any, what: str) -> torch.Tensor:
     """``value`` checked as a non-empty 2-D float32 matrix, on its device."""
-    t = check_tensor(value, what)
+    t = check_magnitude(check_tensor(value, what), what)
     if t.dim() != 2 or 0 in t.shape:
         raise CoreInputError(
             f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}"

@@ -204,6 +204,7 @@ class CoreConformance:
         [
             torch.full((4, 4), float("nan")),
             torch.full((4, 4), float("inf")),
+            torch.full((4, 4), 1e20),  # finite, but its square is not in float32
             torch.zeros(4),
             torch.zeros(2, 3, 4),
             torch.zeros((0, 4)),
@@ -211,7 +212,7 @@ class CoreConformance:
             torch.zeros((4, 4), dtype=torch.complex64),
             [[1.0, 2.0]],
         ],
-        ids=["nan", "inf", "1d", "3d", "empty", "bool", "complex", "list"],
+        ids=["nan", "inf", "huge", "1d", "3d", "empty", "bool", "complex", "list"],
     )
     def test_program_rejects_bad_weights_without_changing_state(self, make_core, bad):
         core = make_core()
@@ -237,6 +238,8 @@ class CoreConformance:
             core.matvec(torch.zeros(3, rows + 1))
         with pytest.raises(CoreInputError, match="NaN"):
             core.matvec(torch.full((3, rows), float("nan")))
+        with pytest.raises(CoreInputError, match="magnitude above"):
+            core.matvec(torch.full((3, rows), 1e20))
         with pytest.raises(CoreInputError):
             core.advance_time(-1.0)
         with pytest.raises(CoreInputError):
