@@ -31,6 +31,7 @@ from nmhw.remote.protocol import (
     AdvanceTimeArgs,
     ColumnsArgs,
     LoadStateArgs,
+    NoArgs,
     ProgramArgs,
     RegionArgs,
     decode_tree,
@@ -73,7 +74,7 @@ class HostedCores:
                 "stats": core.stats,
                 "output_gain": core.output_gain,
             },
-            "state": lambda core, a, t: core.state_dict(),
+            "state": self._state,
             "load_state": self._load_state,
             "set_output_gain": self._set_output_gain,
         }
@@ -217,6 +218,17 @@ class HostedCores:
             raise CoreInputError("read takes no arrays")
         return core.read(rows=self._span(a.rows), cols=self._span(a.cols))
 
+    def _state(self, core: MVMCore, a: NoArgs, tensors: list[torch.Tensor]) -> dict[str, Any]:
+        state, limit = core.state_dict(), self.max_reply_bytes
+        size = HEADER_ALLOWANCE_BYTES + _tensor_bytes(state)
+        if limit is not None and size > limit:  # the client would refuse the reply itself
+            raise ProtocolError(
+                f"this core's state is {size:,} bytes, over the server's message limit of "
+                f"{limit:,}; restart `nmhw serve` with --max-message-mib {-(-size // 2**20)} "
+                "or more"
+            )
+        return state
+
     def _matvec(self, core: MVMCore, a: RegionArgs, tensors: list[torch.Tensor]) -> torch.Tensor:
         x = self._one_matrix(tensors, "matvec inputs")
         cols = check_region(self._span(a.cols), core.shape[1], "cols")
@@ -260,3 +272,14 @@ def _core_index(path: Path) -> int | None:
     """The ``i`` of a ``core-<i>.pt`` file name (None for a name of another form)."""
     digits = path.stem.removeprefix("core-")
     return int(digits) if digits.isascii() and digits.isdigit() else None
+
+
+def _tensor_bytes(tree: Any) -> int:
+    """The bytes of the tensors in a state tree (dicts and lists of them), as sent whole."""
+    if isinstance(tree, torch.Tensor):
+        return tree.numel() * tree.element_size()
+    if isinstance(tree, dict):
+        return sum(_tensor_bytes(v) for v in tree.values())
+    if isinstance(tree, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in tree)
+    return 0

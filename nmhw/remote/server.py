@@ -264,8 +264,7 @@ class CoreServer:
                     self._reply(frontend, frames)
                 if frontend in ready:
                     self._request(frontend)
-                if replies in ready or frontend in ready:  # not a handshake: strangers that
-                    last = time.perf_counter()  # keep knocking must not keep this thread spinning
+                last = time.perf_counter()
         finally:
             for sock in (frontend, replies, control, zap):
                 sock.close()

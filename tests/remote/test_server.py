@@ -226,6 +226,16 @@ def test_truncated_array_frame_is_refused(server):
     assert_still_serving(server)
 
 
+def test_a_state_over_the_message_limit_names_the_limit_to_serve_with():
+    """Before: the server sent it anyway and the client refused the reply: "exceeds the limit
+    ...; send smaller blocks", though the client had sent nothing big."""
+    with thread_server(cores=1, max_message_bytes=64 * 1024) as server:
+        core = remote(server)
+        with pytest.raises(ProtocolError, match=r"state is .* --max-message-mib 1 or more"):
+            core.state_dict()
+        assert_still_serving(server)
+
+
 def test_oversized_messages_are_refused_and_the_server_keeps_serving():
     limit = 64 * 1024
     with thread_server(max_message_bytes=limit) as server:
