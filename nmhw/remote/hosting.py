@@ -45,6 +45,10 @@ BUSY = object()
 """What ``execute(..., wait=False)`` returns when the core's lock is held: nothing was run."""
 
 
+ARRAYLESS_OPS = frozenset({"read", "drift_correct", "advance_time", "status", "state"})
+"""Operations whose request carries no arrays."""
+
+
 class HostedCores:
     """Cores served to clients; ``execute`` is the whole server-side behaviour of the protocol.
 
@@ -147,6 +151,8 @@ class HostedCores:
         holds the core's lock."""
         self._check_index(repr(op), index)
         parsed = validate(OP_ARGS[op], args, f"{op} arguments")
+        if tensors and op in ARRAYLESS_OPS:  # refused, not silently dropped
+            raise CoreInputError(f"{op} takes no arrays")
         lock = self.locks[index]
         if not lock.acquire(blocking=wait):
             return BUSY
@@ -214,8 +220,6 @@ class HostedCores:
         return report.model_dump(mode="json")
 
     def _read(self, core: MVMCore, a: RegionArgs, tensors: list[torch.Tensor]) -> torch.Tensor:
-        if tensors:
-            raise CoreInputError("read takes no arrays")
         return core.read(rows=self._span(a.rows), cols=self._span(a.cols))
 
     def _state(self, core: MVMCore, a: NoArgs, tensors: list[torch.Tensor]) -> dict[str, Any]:

@@ -289,6 +289,9 @@ def test_oversized_messages_are_refused_and_the_server_keeps_serving():
         ("set_output_gain", (torch.ones(2, 256),), {}, "one 1-D float32"),
         ("set_output_gain", (torch.full((256,), float("nan")),), {}, "NaN"),
         ("set_output_gain", (torch.full((256,), 1e-45),), {}, "from 1e-06 to 1e+06"),
+        ("status", (torch.zeros(2),), {}, "status takes no arrays"),  # before: ignored
+        ("drift_correct", (torch.zeros(2),), {}, "drift_correct takes no arrays"),
+        ("read", (torch.zeros(2),), {}, "read takes no arrays"),
     ],
 )
 def test_invalid_tensors_and_ranges_get_input_errors(server, op, arrays, args, match):
