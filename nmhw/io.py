@@ -15,7 +15,7 @@ import pickle
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
@@ -93,46 +93,57 @@ def save_state(obj: Any, path: str | os.PathLike[str]) -> Path:
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def _check_members(path: Path) -> None:
+def _check_members(path: Path, fh: BinaryIO) -> None:
     """torch reads an archive's members without their checksums, so a flipped bit in a tensor
     would load as another weight: every member must be stored (as torch.save writes them; a
     compressed one could inflate without bound) and match its CRC-32."""
     damaged = f"{path}: a damaged nmhw state file"
     try:
-        with zipfile.ZipFile(path) as archive:
+        with zipfile.ZipFile(fh) as archive:
             packed = [
                 i.filename for i in archive.infolist() if i.compress_type != zipfile.ZIP_STORED
             ]
             if packed:
                 raise StateError(f"{path}: compressed members ({packed[0][:80]}), not torch.save's")
             bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        raise StateError(f"{damaged} ({exc})") from None
+    except (zipfile.BadZipFile, OSError, EOFError, RuntimeError, ValueError) as exc:
+        raise StateError(f"{damaged} ({exc})") from None  # RuntimeError: "encrypted"
     if bad is not None:
-        raise StateError(f"{damaged} ({bad[:80]} fails its checksum); restore it from a copy")
+        raise StateError(
+            f"{damaged} ({bad[:80]} fails its checksum); restore it from a copy (a file torch "
+            "saved with torch.serialization.set_crc32_options(False) must be saved again with "
+            "it on)"
+        )
 
 
 def load_state(path: str | os.PathLike[str]) -> Any:
-    """Load what :func:`save_state` wrote, refusing anything that would execute code."""
+    """Load what :func:`save_state` wrote, refusing anything that would execute code. The file
+    is opened once, so a writer replacing the path meanwhile (a training run's checkpoint)
+    cannot swap what was checked for what loads."""
     path = Path(path)
     if path.is_dir():
         raise StateError(f"{path}: a directory, not a state file")
     if not path.is_file():
         raise StateError(f"{path}: no such file")
-    if path.stat().st_size == 0:
+    with path.open("rb") as fh:
+        return _load_checked(path, fh)
+
+
+def _load_checked(path: Path, fh: BinaryIO) -> Any:
+    if os.fstat(fh.fileno()).st_size == 0:
         raise StateError(f"{path}: the file is empty")
-    if not zipfile.is_zipfile(path):  # save_state writes torch's zip archive; this is not one
-        with path.open("rb") as fh:
-            pickled = fh.read(1) == b"\x80"  # a pickle's PROTO opcode
-        if pickled:
+    if not zipfile.is_zipfile(fh):  # save_state writes torch's zip archive; this is not one
+        fh.seek(0)
+        if fh.read(1) == b"\x80":  # a pickle's PROTO opcode
             raise PickleRefused(
                 f"{path}: a plain pickle, not a torch.save archive; nmhw reads only tensors and "
                 "plain values and never unpickles code"
             )
         raise StateError(f"{path}: not a readable nmhw state file (not a torch.save archive)")
-    _check_members(path)
+    _check_members(path, fh)
+    fh.seek(0)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(fh, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:  # torch's advice, weights_only=False, would run code
         raise PickleRefused(
             f"{path}: pickles objects other than tensors and plain values; nmhw never unpickles "

@@ -116,4 +116,10 @@ def test_a_flipped_bit_or_a_compressed_member_is_refused_not_loaded(tmp_path):
             dst.writestr(item.filename, src.read(item))
     with pytest.raises(nmhw.errors.StateError, match="compressed members"):
         io.load_state(tmp_path / "deflated.pt")
+    encrypted = bytearray((tmp_path / "good.pt").read_bytes())
+    central = encrypted.index(b"PK\x01\x02")  # the first member's central directory entry
+    encrypted[central + 8] |= 1  # its "encrypted" flag: before, testzip's RuntimeError
+    (tmp_path / "encrypted.pt").write_bytes(bytes(encrypted))
+    with pytest.raises(nmhw.errors.StateError, match="damaged .*encrypted"):
+        io.load_state(tmp_path / "encrypted.pt")
     assert torch.equal(io.load_state(tmp_path / "good.pt")["target"], torch.linspace(0, 1, 4096))

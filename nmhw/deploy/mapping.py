@@ -230,7 +230,8 @@ def plan_mapping(
 def cores_needed(shapes: Sequence[tuple[str, int, int]], core: CoreDescription) -> int:
     """The fewest cores like ``core`` onto which this placement fits ``shapes``: found by
     doubling the step from the cells' lower bound, then bisecting (one core at a time took
-    20 s for a model needing thousands)."""
+    20 s for a model needing thousands). The count returned always fits; it is the fewest if
+    more cores never make the greedy placement fail, which held in every case tried."""
 
     def fits(n: int) -> bool:
         return _place(shapes, [core] * n) is not None

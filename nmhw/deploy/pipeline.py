@@ -226,8 +226,9 @@ def load_chip(
         close_cores(cores)
         if isinstance(exc, ConfigError):  # a saved option this machine cannot honour
             raise StateError(
-                f"{path}: the chip's saved backend options do not work here ({exc}); override "
-                "them: load_chip(path, ..., backend_config={'device': 'cpu'}, say)"
+                f"{path}: the backend options (the file's, with yours applied) do not work here "
+                f"({exc}); override them: load_chip(path, ..., backend_config={{'device': 'cpu'}}, "
+                "say)"
             ) from None
         if isinstance(exc, (KeyError, TypeError, ValueError, RuntimeError)):
             raise StateError(

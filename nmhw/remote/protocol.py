@@ -26,7 +26,7 @@ from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import from_json, to_json
 
 from nmhw.constants import SEED_LIMIT
@@ -110,7 +110,7 @@ class Request(_Header):
     id: int
     op: Op
     token: str | None = None
-    core: NonNegativeInt | None = None
+    core: Annotated[int, Field(ge=0, le=MAX_DIM)] | None = None
     args: dict[str, Any] = {}
     arrays: Annotated[list[ArraySpec], Field(max_length=MAX_ARRAYS)] = []
 

@@ -28,8 +28,9 @@ ZAP_ENDPOINT = "inproc://zeromq.zap.01"
 """Where libzmq sends a context's ZAP requests (fixed by RFC 27)."""
 ZAP_DOMAIN = "nmhw"
 REFUSALS_LOGGED_EVERY_S = 1.0
-"""Refused handshakes make at most one log line a second, counting the others: a stranger
-knocking in a loop wrote 80 kB of log a second (7 GB a day)."""
+"""Refused handshakes make at most one log line a second, which names the latest peer and
+counts those refused since the last line (a second's last refusals show on the next line, if
+one comes): a stranger knocking in a loop wrote 80 kB of log a second (7 GB a day)."""
 
 
 class TokenAuthenticator:

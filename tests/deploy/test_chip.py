@@ -175,7 +175,7 @@ def test_a_chip_saved_on_a_gpu_names_the_option_to_load_it_elsewhere(tmp_path):
     state = load_state(tmp_path / "chip.pt")
     state["backend_config"] = {**state["backend_config"], "device": "meta"}
     save_state(state, tmp_path / "elsewhere.pt")
-    with pytest.raises(StateError, match=r"options do not work here .*device.*backend_config="):
+    with pytest.raises(StateError, match=r"options .*do not work here .*device.*backend_config="):
         load_chip(tmp_path / "elsewhere.pt", model=model)
     restored = load_chip(tmp_path / "elsewhere.pt", model=model, backend_config={"device": "cpu"})
     assert restored.backend_config["device"] == "cpu"

@@ -201,6 +201,7 @@ def test_a_refused_header_is_not_echoed_with_its_token(server):
         ("read", "args", '{"rows": [0, 1%s]}', "rows.1=100000"),
         ("program", "args", '{"row": 1%s}', "…: input should be less than or equal to"),
         ("read", "v", "1%s", "protocol version 1000000"),
+        ("read", "core", "1%s", "core=100000"),  # before: echoed whole, 4,363 characters
         ("read", "arrays", '[{"dtype": "float32", "shape": [0, 2147483647, 2147483647]}]', "too"),
     ],
 )
