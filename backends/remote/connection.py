@@ -27,7 +27,12 @@ import zmq
 import zmq.utils.monitor
 
 from nmhw.logs import get_logger
-from nmhw.remote.errors import AuthenticationError, ProtocolError, RemoteTimeoutError
+from nmhw.remote.errors import (
+    AuthenticationError,
+    ProtocolError,
+    RemoteTimeoutError,
+    error_from_wire,
+)
 from nmhw.remote.keys import PLAIN_USERNAME, token_curve_keypair
 from nmhw.remote.protocol import (
     COPY_BELOW_BYTES,
@@ -38,7 +43,6 @@ from nmhw.remote.protocol import (
     check_frames,
     decode_arrays,
     decode_tree,
-    error_from_wire,
     pack,
     parse_header,
     read_header,

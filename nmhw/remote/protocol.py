@@ -30,8 +30,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import from_json, to_json
 
 from nmhw.constants import SEED_LIMIT
-from nmhw.errors import ConfigError, CoreInputError, NmhwError, StateError, validation_summary
-from nmhw.remote.errors import AuthenticationError, ProtocolError, ServerBusyError, ServerError
+from nmhw.errors import validation_summary
+from nmhw.remote.errors import ProtocolError
 
 PROTOCOL_VERSION = 2
 """2 added ``set_output_gain`` and the output gains in ``status``; a peer of another version is
@@ -206,31 +206,6 @@ def validate(model: type[BaseModel], data: Any, what: str) -> Any:
         return model.model_validate(data)
     except ValidationError as exc:
         raise ProtocolError(f"invalid {what}: {validation_summary(exc, model)}") from None
-
-
-# ---------------------------------------------------------------------- errors on the wire
-_ERROR_CODES: tuple[tuple[str, type[NmhwError]], ...] = (
-    ("auth", AuthenticationError),
-    ("protocol", ProtocolError),
-    ("input", CoreInputError),
-    ("state", StateError),
-    ("config", ConfigError),
-    ("busy", ServerBusyError),
-)
-
-
-def error_code(exc: BaseException) -> str:
-    """The wire code of an exception; anything unexpected is ``internal``."""
-    for code, cls in _ERROR_CODES:
-        if isinstance(exc, cls):
-            return code
-    return "internal"
-
-
-def error_from_wire(info: ErrorInfo) -> NmhwError:
-    """The exception a client raises for an error reply (the same class the server's core
-    raised)."""
-    return dict(_ERROR_CODES).get(info.code, ServerError)(info.message)
 
 
 # ---------------------------------------------------------------------- trees of values and arrays

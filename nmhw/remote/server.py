@@ -38,7 +38,7 @@ from nmhw.logs import get_logger
 from nmhw.memory import trim_freed_memory
 from nmhw.remote.backlog import WorkerBacklog
 from nmhw.remote.dispatch import CoreQueues, Deferred
-from nmhw.remote.errors import AuthenticationError
+from nmhw.remote.errors import AuthenticationError, error_code
 from nmhw.remote.hosting import BUSY, HostedCores
 from nmhw.remote.keys import check_token, load_curve_keys, token_matches
 from nmhw.remote.protocol import (
@@ -51,7 +51,6 @@ from nmhw.remote.protocol import (
     Request,
     check_frames,
     decode_arrays,
-    error_code,
     pack,
     parse_header,
     read_header,
