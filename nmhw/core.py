@@ -18,6 +18,7 @@ proxy for a core elsewhere (``remote``) implements ``MVMCore`` directly.
 from __future__ import annotations
 
 import abc
+import math
 import secrets
 from collections.abc import Iterable, Mapping
 from typing import Any, ClassVar
@@ -294,8 +295,9 @@ MAX_MAGNITUDE = 1e15
 column norms, and 1e20 came back as NaN from every matvec (float32 ends at 3.4e38)."""
 
 
-def check_tensor(value: Any, what: str) -> torch.Tensor:
-    """``value`` (a tensor or numpy array of finite real numbers) as float32, on its device."""
+def check_tensor(value: Any, what: str, max_magnitude: float = math.inf) -> torch.Tensor:
+    """``value`` (a tensor or numpy array of finite real numbers, none of magnitude above
+    ``max_magnitude``) as float32, on its device."""
     if isinstance(value, np.ndarray):
         value = torch.from_numpy(value)
     if not isinstance(value, torch.Tensor):
@@ -312,23 +314,20 @@ def check_tensor(value: Any, what: str) -> torch.Tensor:
     ):
         raise CoreInputError(f"{what} must hold real numbers, got dtype {value.dtype}")
     value = value.detach().to(torch.float32)
-    finite = (
-        bool(np.isfinite(value.numpy()).all())  # several times cheaper than torch on CPU
-        if value.device.type == "cpu"
-        else bool(torch.isfinite(value).all())
-    )
-    if not finite:
+    if not value.numel():
+        return value
+    if value.device.type == "cpu":  # numpy's min and max: a pass each, no temporary array
+        a = value.numpy()
+        low, high = float(a.min()), float(a.max())  # both NaN if any entry is
+    else:
+        low, high = (float(v) for v in torch.aminmax(value))
+    if not (math.isfinite(low) and math.isfinite(high)):
         raise CoreInputError(
             f"{what} contains NaN or infinite values; clean the data before sending it to a core"
         )
-    return value
-
-
-def check_magnitude(value: torch.Tensor, what: str) -> torch.Tensor:
-    """``value`` (finite: :func:`check_tensor`) if no entry exceeds :data:`MAX_MAGNITUDE`."""
-    if value.numel() and float(value.abs().max()) > MAX_MAGNITUDE:
+    if max(-low, high) > max_magnitude:
         raise CoreInputError(
-            f"{what} has values of magnitude above {MAX_MAGNITUDE:g}, whose squares overflow a "
+            f"{what} has values of magnitude above {max_magnitude:g}, whose squares overflow a "
             "core's float32 arithmetic (read noise, norms); scale the data down"
         )
     return value
@@ -336,7 +335,7 @@ def check_magnitude(value: torch.Tensor, what: str) -> torch.Tensor:
 
 def check_batch(x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
     """``x`` checked and as a (batch, |rows|) float32 tensor, and whether it was one vector."""
-    xt = check_magnitude(check_tensor(x, "x"), "x")
+    xt = check_tensor(x, "x", MAX_MAGNITUDE)
     squeeze = xt.dim() == 1
     if squeeze:
         xt = xt.unsqueeze(0)
@@ -351,7 +350,7 @@ def check_batch(x: Any, rows: slice) -> tuple[torch.Tensor, bool]:
 
 def check_matrix(value: Any, what: str) -> torch.Tensor:
     """``value`` checked as a non-empty 2-D float32 matrix, on its device."""
-    t = check_magnitude(check_tensor(value, what), what)
+    t = check_tensor(value, what, MAX_MAGNITUDE)
     if t.dim() != 2 or 0 in t.shape:
         raise CoreInputError(
             f"{what} must be a non-empty 2-D matrix (rows, cols), got shape {tuple(t.shape)}"

@@ -94,9 +94,14 @@ class _Strict(BaseModel):
     model_config = ConfigDict(strict=True, frozen=True, extra="forbid")
 
 
+Count = Annotated[int, Field(ge=0, le=MAX_DIM)]
+"""A dimension, core index or offset: bounded, so that no peer's 4,300-digit number reaches a
+message that would have to print it."""
+
+
 class ArraySpec(_Strict):
     dtype: DtypeName
-    shape: Annotated[list[Annotated[int, Field(ge=0, le=MAX_DIM)]], Field(max_length=MAX_NDIM)]
+    shape: Annotated[list[Count], Field(max_length=MAX_NDIM)]
 
 
 class _Header(_Strict):
@@ -110,7 +115,7 @@ class Request(_Header):
     id: int
     op: Op
     token: str | None = None
-    core: Annotated[int, Field(ge=0, le=MAX_DIM)] | None = None
+    core: Count | None = None
     args: dict[str, Any] = {}
     arrays: Annotated[list[ArraySpec], Field(max_length=MAX_ARRAYS)] = []
 
@@ -141,8 +146,7 @@ class Hello(_Strict):
 
 # ---------------------------------------------------------------------- per-operation arguments
 Index = Annotated[int, Field(ge=-MAX_DIM, le=MAX_DIM)]
-"""A row or column bound: past any core's size, a peer's 4,300-digit number would fail the
-message that says so."""
+"""A region's bound: negative ones reach check_region, which says what is allowed."""
 Span = Annotated[list[Index], Field(min_length=2, max_length=2)]
 """A region ``[start, stop)`` of rows or columns; ``None`` means all."""
 
@@ -153,8 +157,8 @@ class RegionArgs(_Strict):
 
 
 class ProgramArgs(_Strict):
-    row: Annotated[int, Field(ge=0, le=MAX_DIM)] = 0
-    col: Annotated[int, Field(ge=0, le=MAX_DIM)] = 0
+    row: Count = 0
+    col: Count = 0
     only_changed: bool = True
 
 
