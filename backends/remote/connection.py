@@ -51,6 +51,11 @@ from nmhw.remote.protocol import (
 
 log = get_logger(__name__)
 
+_monitor_numbers = itertools.count()
+"""Each monitor gets its own inproc address: pyzmq's default names it after the socket's file
+descriptor, which a new socket can reuse while libzmq still holds a closed one's monitor endpoint
+(a "Address already in use" from a fresh connection)."""
+
 BUSY_PAUSE_S = 0.01
 """Wait before resending a request answered ``busy`` when no other of ours is on its way."""
 
@@ -105,7 +110,8 @@ class Connection:
             sock.plain_username, sock.plain_password = PLAIN_USERNAME, self._token.encode("utf-8")
         sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
         self._monitor = sock.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
+            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH,
+            addr=f"inproc://nmhw-connection-monitor-{next(_monitor_numbers)}",
         )
         sock.connect(self.url)
         return sock

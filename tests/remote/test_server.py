@@ -524,6 +524,14 @@ def test_stale_replies_are_dropped_and_the_deadline_still_holds(router):
         thread.join(timeout=10)
 
 
+def test_many_connections_made_and_closed_never_collide_on_a_monitor_address():
+    """Before: each connection's handshake monitor was named after its socket's file descriptor,
+    which a new socket reuses while libzmq still holds the closed one's monitor endpoint; CI
+    failed on an "Address already in use" from a fresh client (70 of 400 here, made in a row)."""
+    for _ in range(400):
+        Connection("tcp://127.0.0.1:9", token=TOKEN, timeout_s=1.0, retries=0).close()
+
+
 def test_a_late_busy_reply_does_not_extend_the_deadline(router, monkeypatch):
     """Before: after a ``busy`` near the deadline the resent request waited a whole timeout
     more (up to about twice ``timeout_s`` for one call)."""
