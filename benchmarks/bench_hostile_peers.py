@@ -2,6 +2,7 @@
 
     python benchmarks/bench_hostile_peers.py [--flood-mib 600] [--replies 30] [--reply-mib 16]
                                              [--idle 110] [--max-open-files 128] [--max-seconds 30]
+                                             [--knock-seconds 10]
 
 Each probe gets a fresh ``nmhw serve --backend ideal --cores 1`` (127.0.0.1, ephemeral port):
 
@@ -17,6 +18,10 @@ For each it prints the bytes the probe got the kernel to accept, the server's re
 (RSS, ``/proc``) before, at its peak (sampled every 20 ms) and after, and how long a legitimate
 client then took to connect, program and read back a block (while the idle connections are
 still open). Every probe stops at ``--max-seconds``.
+
+4. *knocking*: for ``--knock-seconds`` a peer opens connections with a wrong token as fast as it
+   is refused, once against the default busy poll (2 ms) and once with ``--busy-poll-us 0``:
+   the handshakes a second and the server's CPU time (``/proc``) as a share of one core.
 """
 
 from __future__ import annotations
@@ -34,12 +39,14 @@ from bench_remote import start_server
 
 import nmhw
 from nmhw.remote.hostile import (
+    cpu_seconds,
     flood_unfinished_message,
     idle_connections,
     null_handshake,
     plain_handshake,
     rss_bytes,
     unread_replies,
+    wrong_token_handshakes,
 )
 from nmhw.remote.keys import new_token
 
@@ -75,6 +82,25 @@ def serve_client(url: str, token: str) -> float:
     return time.monotonic() - start
 
 
+def knocking(token_file: Path, busy_poll_us: float, seconds: float) -> None:
+    """Print the handshakes a second a wrong-token peer gets refused and the server's CPU."""
+    proc, url = start_server(token_file, 1, 1, busy_poll_us)
+    try:
+        time.sleep(1.0)
+        cpu, start = cpu_seconds(proc.pid), time.monotonic()
+        knocks = wrong_token_handshakes(url, seconds)
+        elapsed = time.monotonic() - start
+        share = (cpu_seconds(proc.pid) - cpu) / elapsed
+        print(
+            f"knocking, wrong token, busy poll {busy_poll_us:g} us: {knocks / elapsed:.0f} "
+            f"handshakes/s, server CPU {100 * share:.0f} % of a core",
+            flush=True,
+        )
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -85,6 +111,7 @@ def main() -> None:
     ap.add_argument("--idle", type=int, default=110)
     ap.add_argument("--max-open-files", type=int, default=128)
     ap.add_argument("--max-seconds", type=float, default=30.0)
+    ap.add_argument("--knock-seconds", type=float, default=10.0)
     args = ap.parse_args()
     token = new_token()
     batch = (args.reply_mib << 20) // (256 * 4)
@@ -154,6 +181,8 @@ def main() -> None:
             finally:
                 proc.kill()
                 proc.wait()
+        for busy_poll_us in (2000.0, 0.0):
+            knocking(token_file, busy_poll_us, args.knock_seconds)
     print(f"# load average {os.getloadavg()[0]:.2f}")
 
 

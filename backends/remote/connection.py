@@ -9,8 +9,9 @@ A request the server answers ``busy`` (it holds as many of this connection's as 
 not run, whatever it does: it is resent once an earlier one is answered, within the same deadline.
 
 The token is also the handshake's credential (:mod:`nmhw.remote.zap`): the PLAIN password, or
-with CURVE a key pair derived from it. Until a socket's handshake has succeeded, its replies are
-awaited together with its monitor's events, so a refused token is an
+with CURVE a key pair derived from it. Until a socket's handshake has succeeded, its replies (and,
+when a refusal took the socket's pipe before the first send, room to send) are awaited together
+with its monitor's events, so a refused token is an
 :class:`~nmhw.remote.errors.AuthenticationError` at once rather than a timeout.
 """
 
@@ -121,27 +122,31 @@ class Connection:
             self._monitor.close()
             self._monitor = None
 
-    def _handshake_done(self, sock: zmq.Socket, deadline: float) -> bool:
-        """Wait until the socket's handshake succeeded or a reply is ready; False on a timeout.
-        Raises :class:`AuthenticationError` if the server refused the token at the handshake."""
+    def _await(self, sock: zmq.Socket, event: int, deadline: float) -> bool:
+        """Wait until ``sock`` is ready for ``event`` (``zmq.POLLIN``: a reply; ``zmq.POLLOUT``:
+        room to send, which a refused handshake takes away with its pipe); False on a timeout.
+        Until the handshake has succeeded its monitor is watched too, and a refused token
+        raises :class:`AuthenticationError`."""
         poller = zmq.Poller()
-        for s in (sock, self._monitor):
-            poller.register(s, zmq.POLLIN)
-        while self._monitor is not None:
+        poller.register(sock, event)
+        if self._monitor is not None:
+            poller.register(self._monitor, zmq.POLLIN)
+        while True:
             ready = dict(poller.poll(max(0, int((deadline - time.monotonic()) * 1000))))
             if not ready:
                 return False
-            if self._monitor not in ready:
-                return True  # a reply: the handshake went through
-            event = zmq.utils.monitor.recv_monitor_message(self._monitor)["event"]
-            if event == zmq.EVENT_HANDSHAKE_FAILED_AUTH:
+            if self._monitor is None or self._monitor not in ready:
+                return True
+            if zmq.utils.monitor.recv_monitor_message(self._monitor)["event"] == (
+                zmq.EVENT_HANDSHAKE_FAILED_AUTH
+            ):
                 raise AuthenticationError(
                     f"{self.url} refused the bearer token at the handshake; pass the token the "
                     "server was started with"
                 )
+            poller.unregister(self._monitor)
             sock.disable_monitor()
             self._close_monitor()
-        return True
 
     def call(
         self,
@@ -257,11 +262,12 @@ class Connection:
                     try:
                         sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
                     except zmq.Again:
-                        time.sleep(min(self.timeout_s, 0.1))
-                        return False
+                        if not self._await(sock, zmq.POLLOUT, deadline):
+                            return False
+                        continue
                     waiting.add(rid)
                     sent += 1
-                if self._monitor is not None and not self._handshake_done(sock, deadline):
+                if self._monitor is not None and not self._await(sock, zmq.POLLIN, deadline):
                     return False
                 try:
                     views = check_frames(sock.recv_multipart(copy=False), self.max_message_bytes)

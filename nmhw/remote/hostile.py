@@ -2,13 +2,15 @@
 
 Each speaks just enough ZMTP 3.0 over a plain TCP socket (RFC 23) to do what a well-behaved
 libzmq peer never would — finish a NULL handshake and then never end a message, hold
-connections open doing nothing — or uses a real DEALER that never reads its replies. They are
+connections open doing nothing — or uses a real DEALER that never reads its replies, or
+knocks again and again with a wrong token. They are
 bounded in bytes and time, and meant for loopback tests of one's own server only
 (``tests/remote/test_hostile_peers.py``, ``benchmarks/bench_hostile_peers.py``).
 """
 
 from __future__ import annotations
 
+import os
 import socket
 import struct
 import time
@@ -120,6 +122,30 @@ def unread_replies(url: str, token: str, count: int, batch: int, cols: int = 256
         header = {"v": PROTOCOL_VERSION, "id": i, "op": "matvec", "token": token, "core": 0}
         sock.send_multipart(pack(header, arrays=(x,), args={}), copy=False)
     return sock
+
+
+def wrong_token_handshakes(url: str, seconds: float, pause_s: float = 0.004) -> int:
+    """Open a DEALER with a wrong token, wait ``pause_s`` for its refusal, close it, and again,
+    for ``seconds``; the number of handshakes tried."""
+    context, count = zmq.Context.instance(), 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        sock = context.socket(zmq.DEALER)
+        sock.linger = 0
+        sock.plain_username, sock.plain_password = PLAIN_USERNAME, b"wrong"
+        sock.connect(url)
+        time.sleep(pause_s)
+        sock.close()
+        count += 1
+    return count
+
+
+def cpu_seconds(pid: int, thread_id: int | None = None) -> float:
+    """The CPU time, user and system, that process ``pid`` (or its thread ``thread_id``, a
+    native id) has used so far (Linux)."""
+    task = f"/proc/{pid}" if thread_id is None else f"/proc/{pid}/task/{thread_id}"
+    fields = Path(f"{task}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_bytes(pid: int) -> int:

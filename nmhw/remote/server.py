@@ -238,8 +238,8 @@ class CoreServer:
     ) -> None:
         """The socket's thread: answers what it can at once, queues the rest for the workers,
         and answers libzmq's questions about connecting peers (ZAP).
-        For ``busy_poll_s`` after each message it polls without sleeping: a client that sends
-        its next request within that time does not wait for this thread to be woken."""
+        For ``busy_poll_s`` after each client's message it polls without sleeping: a client that
+        sends its next request within that time does not wait for this thread to be woken."""
         poller = zmq.Poller()
         for sock in (frontend, replies, control, zap):
             poller.register(sock, zmq.POLLIN)
@@ -257,6 +257,8 @@ class CoreServer:
                     return
                 if zap in ready:
                     self._authenticator.answer(zap)
+                    if len(ready) == 1:
+                        continue  # a handshake is not a client's traffic: no spin for it
                 if replies in ready:
                     frames = replies.recv_multipart(copy=False)
                     self._backlog.done(bytes(frames[0]))

@@ -4,10 +4,12 @@ serving."""
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -29,6 +31,7 @@ from nmhw.remote import (
 )
 from nmhw.remote import server as server_module
 from nmhw.remote.backlog import REQUESTS_AT_WORKERS
+from nmhw.remote.hostile import cpu_seconds, wrong_token_handshakes
 from nmhw.remote.hosting import BUSY
 from nmhw.remote.keys import PLAIN_USERNAME
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
@@ -43,14 +46,18 @@ def raw_request(
     url: str, frames: list, wait_ms: int = REPLY_WAIT_MS, password: str | None = TOKEN
 ) -> dict | None:
     """Send arbitrary frames from a fresh socket that authenticates at the handshake with
-    ``password`` (None: not at all); the reply header, or None if none came."""
+    ``password`` (None: not at all); the reply header, or None if none came (a refused
+    handshake can drop the socket's only pipe before the send, which then waits for none)."""
     sock = zmq.Context.instance().socket(zmq.DEALER)
-    sock.linger = 0
+    sock.linger, sock.sndtimeo = 0, wait_ms
     if password is not None:
         sock.plain_username, sock.plain_password = PLAIN_USERNAME, password.encode()
     sock.connect(url)
     try:
-        sock.send_multipart(frames)
+        try:
+            sock.send_multipart(frames)
+        except zmq.Again:
+            return None
         if not sock.poll(wait_ms):
             return None
         return json.loads(sock.recv_multipart()[0])
@@ -110,6 +117,20 @@ def test_missing_or_wrong_token_is_refused(server, token):
     # Without the token at the handshake nothing is answered at all.
     assert raw_request(server.url, request("read"), 1000, password=token or None) is None
     assert_still_serving(server)
+
+
+def test_a_token_refused_before_the_first_send_is_named_not_a_timeout(server):
+    """Before: a handshake refused within a millisecond, before the client's first send, took
+    the socket's pipe with it; the send found no room and the attempt was counted a timeout, so
+    a wrong token read "no reply within 5 s" (in 1 to 2 of 5 runs of the test above; 4 of 6
+    runs of 100 of these connections, given one attempt each, had one)."""
+    for _ in range(300):
+        connection = Connection(server.url, token="wrong", timeout_s=5.0, retries=0)
+        try:
+            with pytest.raises(AuthenticationError, match="refused the bearer token"):
+                connection.call("hello")
+        finally:
+            connection.close()
 
 
 def test_a_token_past_what_a_handshake_carries_is_refused_on_both_sides():
@@ -869,6 +890,18 @@ def test_serves_whether_or_not_it_busy_polls(busy_poll_us):
             time.sleep(0.01)  # past the busy poll: the thread is asleep when the request comes
             assert torch.equal(core.matvec(w[:4]), w[:4] @ core.read())
         core.close()
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads Linux's /proc")
+def test_strangers_handshakes_do_not_start_the_busy_poll():
+    """Before: every handshake, refused or not, set the socket thread spinning, so strangers
+    with a wrong token kept a core busy (250 a second: 62 % of one at the default 2 ms)."""
+    with thread_server(busy_poll_us=1e6) as server:  # a second's spin after each message
+        wrong_token_handshakes(server.url, 0.1)
+        before = cpu_seconds(os.getpid(), server._frontend.native_id)
+        time.sleep(0.5)
+        spent = cpu_seconds(os.getpid(), server._frontend.native_id) - before
+        assert spent < 0.15  # spinning: ~0.5 s
 
 
 def test_busy_poll_out_of_range_is_refused():
