@@ -237,9 +237,8 @@ def _train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from l2l.cli.progress import progress_bar
-    from l2l.eprop.checkpoint import LEGACY_RECIPE, bundle, read_checkpoint
+    from l2l.eprop.checkpoint import LEGACY_RECIPE, read_checkpoint
     from l2l.eprop.train import TrainConfig, train
-    from l2l.training import init_distributed
 
     _threads(args)
     resume = Path(args.run_dir) / "checkpoint.pt"
@@ -254,21 +253,15 @@ def _train(args: argparse.Namespace) -> int:
         given["lr_from_iteration"] = None
     config = TrainConfig(**{**(LEGACY_RECIPE if base else {}), **base, **given})
     with progress_bar("e-prop meta-training", enabled=not args.no_progress) as on_progress:
-        state = train(
+        train(
             config,
             args.run_dir,
             device=args.device,
             init_from=args.init_from,
             on_progress=on_progress,
             command=args.command_line,
+            bundle_to=args.bundle,
         )
-    # only rank 0 validates and averages, so only its state is the whole run's
-    if (
-        args.bundle
-        and state["iteration"] >= config.iterations
-        and init_distributed(args.device).is_main
-    ):
-        bundle(state, args.bundle)
     return 0
 
 

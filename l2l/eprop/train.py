@@ -147,9 +147,11 @@ def train(
     init_from: str | os.PathLike[str] | None = None,
     on_progress: ProgressCallback | None = None,
     command: str = "",
+    bundle_to: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Meta-train until ``config.iterations``, resuming from ``run_dir/checkpoint.pt`` if present
-    (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state.
+    (else from ``init_from``, a checkpoint or bundle); returns the final checkpoint state, and
+    writes it as a bundle to ``bundle_to`` too if the run got to the end.
     ``command`` (the command line) goes into the checkpoint's command history; rank 0 tells
     ``on_progress`` how far it is.
     SIGTERM or Ctrl-C stops after the current iteration and saves (see :class:`GracefulStop`)."""
@@ -329,6 +331,8 @@ def train(
                 )
                 break
     final = snapshot()
-    if ctx.is_main:
+    if ctx.is_main:  # only rank 0 validates and averages, so only its state is the whole run's
         checkpointer.save(stored(final))
+        if bundle_to is not None and iteration >= config.iterations:
+            bundle(final, bundle_to)
     return final

@@ -174,19 +174,19 @@ def _rank_cli(rank: int, world: int, port: int, run_dir: str) -> None:
 
     import torch.distributed as dist
 
-    import l2l.eprop.checkpoint
+    import l2l.eprop.train
 
     os.environ.update(
         MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
     )
-    write = l2l.eprop.checkpoint.bundle
+    write = l2l.eprop.train.bundle
 
     def logged(state, path):
         with open(os.path.join(run_dir, "bundled-by"), "a") as log:
-            log.write(f"{rank}\n")
+            log.write(f"{rank} {os.path.basename(path)}\n")
         return write(state, path)
 
-    l2l.eprop.checkpoint.bundle = logged
+    l2l.eprop.train.bundle = logged
     args = ["eprop", "train", "--run-dir", run_dir, "--iterations", "1", "--batch", "4"]
     args += ["--steps", "120", "--threads", "1", "--no-progress"]
     assert main([*args, "--bundle", os.path.join(run_dir, "bundle.pt")]) == 0
@@ -206,7 +206,8 @@ def test_under_torchrun_only_rank_0_writes_the_bundle(tmp_path):
         join=True,
         start_method="spawn",
     )
-    assert (tmp_path / "bundled-by").read_text() == "0\n"
+    bundles = (tmp_path / "bundled-by").read_text().splitlines()
+    assert [line for line in bundles if line.endswith("bundle.pt")] == ["0 bundle.pt"]
     assert read_checkpoint(tmp_path / "bundle.pt")["iteration"] == 1
 
 
