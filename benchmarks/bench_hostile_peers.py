@@ -19,9 +19,10 @@ For each it prints the bytes the probe got the kernel to accept, the server's re
 client then took to connect, program and read back a block (while the idle connections are
 still open). Every probe stops at ``--max-seconds``.
 
-4. *knocking*: for ``--knock-seconds`` a peer opens connections with a wrong token as fast as it
-   is refused, once against the default busy poll (2 ms) and once with ``--busy-poll-us 0``:
-   the handshakes a second and the server's CPU time (``/proc``) as a share of one core.
+4. *knocking*: for ``--knock-seconds`` a peer opens connections with a wrong token, each as soon
+   as the last was refused, once against the default busy poll (2 ms) and once with
+   ``--busy-poll-us 0``: the refusals a second, the server's CPU time (``/proc``) as a share of
+   one core, and per refusal.
 """
 
 from __future__ import annotations
@@ -83,7 +84,7 @@ def serve_client(url: str, token: str) -> float:
 
 
 def knocking(token_file: Path, busy_poll_us: float, seconds: float) -> None:
-    """Print the handshakes a second a wrong-token peer gets refused and the server's CPU."""
+    """Print how often a wrong-token peer gets refused and what it costs the server's CPU."""
     proc, url = start_server(token_file, 1, 1, busy_poll_us)
     try:
         time.sleep(1.0)
@@ -93,7 +94,8 @@ def knocking(token_file: Path, busy_poll_us: float, seconds: float) -> None:
         share = (cpu_seconds(proc.pid) - cpu) / elapsed
         print(
             f"knocking, wrong token, busy poll {busy_poll_us:g} us: {knocks / elapsed:.0f} "
-            f"handshakes/s, server CPU {100 * share:.0f} % of a core",
+            f"refused/s, server CPU {100 * share:.0f} % of a core, "
+            f"{1e6 * share * elapsed / max(knocks, 1):.0f} us a refusal",
             flush=True,
         )
     finally:

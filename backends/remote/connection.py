@@ -262,7 +262,12 @@ class Connection:
                     try:
                         sock.send_multipart(frames, flags=zmq.NOBLOCK, copy=False)
                     except zmq.Again:
-                        if not self._await(sock, zmq.POLLOUT, deadline):
+                        if waiting:  # read their replies meanwhile: each renews the deadline
+                            break
+                        if (
+                            not self._await(sock, zmq.POLLOUT, deadline)
+                            or time.monotonic() >= deadline
+                        ):
                             return False
                         continue
                     waiting.add(rid)

@@ -124,20 +124,24 @@ def unread_replies(url: str, token: str, count: int, batch: int, cols: int = 256
     return sock
 
 
-def wrong_token_handshakes(url: str, seconds: float, pause_s: float = 0.004) -> int:
-    """Open a DEALER with a wrong token, wait ``pause_s`` for its refusal, close it, and again,
-    for ``seconds``; the number of handshakes tried."""
-    context, count = zmq.Context.instance(), 0
+def wrong_token_handshakes(url: str, seconds: float, refusal_wait_s: float = 1.0) -> int:
+    """Open a DEALER with a wrong token, wait (up to ``refusal_wait_s``) for its refusal, close
+    it, and again, for ``seconds``; the number of handshakes refused."""
+    context, refused = zmq.Context.instance(), 0
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         sock = context.socket(zmq.DEALER)
         sock.linger = 0
         sock.plain_username, sock.plain_password = PLAIN_USERNAME, b"wrong"
+        monitor = sock.get_monitor_socket(
+            zmq.EVENT_HANDSHAKE_FAILED_AUTH, addr=f"inproc://nmhw-knock-{refused}-{time.time_ns()}"
+        )
         sock.connect(url)
-        time.sleep(pause_s)
+        refused += bool(monitor.poll(int(refusal_wait_s * 1000)))
+        sock.disable_monitor()
+        monitor.close()
         sock.close()
-        count += 1
-    return count
+    return refused
 
 
 def cpu_seconds(pid: int, thread_id: int | None = None) -> float:

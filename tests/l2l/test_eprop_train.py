@@ -207,6 +207,7 @@ def test_under_torchrun_only_rank_0_writes_the_bundle(tmp_path):
         start_method="spawn",
     )
     bundles = (tmp_path / "bundled-by").read_text().splitlines()
+    assert all(line.startswith("0 ") for line in bundles)  # best.pt too: rank 0 validates
     assert [line for line in bundles if line.endswith("bundle.pt")] == ["0 bundle.pt"]
     assert read_checkpoint(tmp_path / "bundle.pt")["iteration"] == 1
 

@@ -895,9 +895,10 @@ def test_serves_whether_or_not_it_busy_polls(busy_poll_us):
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads Linux's /proc")
 def test_strangers_handshakes_do_not_start_the_busy_poll():
     """Before: every handshake, refused or not, set the socket thread spinning, so strangers
-    with a wrong token kept a core busy (250 a second: 62 % of one at the default 2 ms)."""
+    with a wrong token kept a core busy (860 refusals a second: 77 % of one at the default 2 ms,
+    44 % with no spin; benchmarks/bench_hostile_peers.py)."""
     with thread_server(busy_poll_us=1e6) as server:  # a second's spin after each message
-        wrong_token_handshakes(server.url, 0.1)
+        assert wrong_token_handshakes(server.url, 0.1) > 0
         before = cpu_seconds(os.getpid(), server._frontend.native_id)
         time.sleep(0.5)
         spent = cpu_seconds(os.getpid(), server._frontend.native_id) - before
