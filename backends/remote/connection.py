@@ -49,13 +49,9 @@ from nmhw.remote.protocol import (
     read_header,
     validate,
 )
+from nmhw.remote.zap import handshake_monitor
 
 log = get_logger(__name__)
-
-_monitor_numbers = itertools.count()
-"""Each monitor gets its own inproc address: pyzmq's default names it after the socket's file
-descriptor, which a new socket can reuse while libzmq still holds a closed one's monitor endpoint
-(a "Address already in use" from a fresh connection)."""
 
 BUSY_PAUSE_S = 0.01
 """Wait before resending a request answered ``busy`` when no other of ours is on its way."""
@@ -110,9 +106,8 @@ class Connection:
         else:
             sock.plain_username, sock.plain_password = PLAIN_USERNAME, self._token.encode("utf-8")
         sock.rcvtimeo = max(1, int(self.timeout_s * 1000))
-        self._monitor = sock.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH,
-            addr=f"inproc://nmhw-connection-monitor-{next(_monitor_numbers)}",
+        self._monitor = handshake_monitor(
+            sock, zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_HANDSHAKE_FAILED_AUTH
         )
         sock.connect(self.url)
         return sock

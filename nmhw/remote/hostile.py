@@ -21,6 +21,7 @@ import zmq
 
 from nmhw.remote.keys import PLAIN_USERNAME
 from nmhw.remote.protocol import PROTOCOL_VERSION, pack
+from nmhw.remote.zap import handshake_monitor
 
 FRAME_BYTES = 1 << 20
 """Each frame of the unfinished message: well under any ``MAXMSGSIZE``."""
@@ -133,9 +134,7 @@ def wrong_token_handshakes(url: str, seconds: float, refusal_wait_s: float = 1.0
         sock = context.socket(zmq.DEALER)
         sock.linger = 0
         sock.plain_username, sock.plain_password = PLAIN_USERNAME, b"wrong"
-        monitor = sock.get_monitor_socket(
-            zmq.EVENT_HANDSHAKE_FAILED_AUTH, addr=f"inproc://nmhw-knock-{refused}-{time.time_ns()}"
-        )
+        monitor = handshake_monitor(sock, zmq.EVENT_HANDSHAKE_FAILED_AUTH)
         sock.connect(url)
         refused += bool(monitor.poll(int(refusal_wait_s * 1000)))
         sock.disable_monitor()

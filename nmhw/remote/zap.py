@@ -12,6 +12,7 @@ key pair derived from the token (:func:`~nmhw.remote.keys.token_curve_keypair`).
 from __future__ import annotations
 
 import hmac
+import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -23,6 +24,18 @@ from nmhw.logs import get_logger
 from nmhw.remote.keys import PLAIN_USERNAME, token_curve_keypair
 
 log = get_logger(__name__)
+
+_monitor_numbers = itertools.count()
+
+
+def handshake_monitor(sock: zmq.Socket, events: int) -> zmq.Socket:
+    """A PAIR socket receiving ``sock``'s handshake ``events``, at an inproc address of its own:
+    pyzmq's default names it after the socket's file descriptor, which a new socket can reuse
+    while libzmq still holds a closed one's monitor endpoint ("Address already in use")."""
+    return sock.get_monitor_socket(
+        events, addr=f"inproc://nmhw-handshake-monitor-{next(_monitor_numbers)}"
+    )
+
 
 ZAP_ENDPOINT = "inproc://zeromq.zap.01"
 """Where libzmq sends a context's ZAP requests (fixed by RFC 27)."""
